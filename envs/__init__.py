@@ -1,0 +1,32 @@
+"""Environments: `envs.make(name, **options)` builds a Brax-style MJX environment."""
+
+import inspect
+
+from envs.walker import Walker
+
+_TASKS = {
+    'walker_stand': (Walker, {'task': 'stand'}),
+    'walker_walk': (Walker, {'task': 'walk'}),
+    'walker_run': (Walker, {'task': 'run'}),
+}
+
+
+def names():
+  return sorted(_TASKS)
+
+
+def make(name: str, **options):
+  """Builds the environment `name` (walker_walk, walker_stand, walker_run).
+
+  Options (keyword only): action_repeat=2, image_size=64, camera='side', shadows=True,
+  reflection=True, supersample=1, solver_iterations=None, ls_iterations=None.
+  """
+  if name not in _TASKS:
+    raise ValueError(f'unknown environment {name!r}; known: {", ".join(names())}')
+  cls, fixed = _TASKS[name]
+  allowed = set(inspect.signature(cls.__init__).parameters) - {'self'} - set(fixed)
+  unknown = sorted(set(options) - allowed)
+  if unknown:
+    raise TypeError(f'unknown option(s) for {name}: {", ".join(unknown)}; '
+                    f'known: {", ".join(sorted(allowed))}')
+  return cls(**fixed, **options)

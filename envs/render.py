@@ -1,0 +1,375 @@
+"""Pure-JAX analytic ray caster for the walker scene (a floor plane and capsules).
+
+It draws what MuJoCo's OpenGL renderer draws for DMC's walker, from MJX pose data only, so it
+jit-compiles, vmaps and scans on the CPU and the GPU alike (no host callback, no OpenGL):
+
+- the camera and the spot light follow the subtree centre of mass (MuJoCo's `trackcom`);
+- a gradient sky as a function of ray elevation only (the skybox's random white dots are left out);
+- the floor rectangle with its checker texture; outside it the sky shows;
+- every capsule in its material colour; fixed-function Blinn-Phong lighting from the headlight
+  (a directional light along the view) and the spot light (cutoff and exponent);
+- optionally a shadow ray towards the spot light and the floor's planar reflection of the
+  walker (MuJoCo blends the mirrored scene under the floor with the floor's reflectance);
+- optionally `supersample` x `supersample` rays per pixel, averaged (MuJoCo renders offscreen
+  with 4x multisampling, so 2 matches its anti-aliased edges).
+
+The scene constants are read from the `mujoco.MjModel` (one source of truth: the XML). A few
+constants of MuJoCo's GL pipeline that the model does not carry (the sky gradient's profile) were
+fitted to MuJoCo's own frames; `tests/test_render.py` checks the result against
+`mujoco.Renderer`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+_FAR = 1e6
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderOptions:
+  image_size: int = 64
+  camera: str = 'side'
+  shadows: bool = True
+  reflection: bool = True
+  supersample: int = 1
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scene:
+  """Constant scene data read from the model, as arrays (a pytree, so it can close over jit)."""
+  capsule_ids: jax.Array        # [G] geom ids of the capsules drawn
+  capsule_radius: jax.Array     # [G]
+  capsule_half: jax.Array       # [G] half-lengths along the geom's z axis
+  capsule_rgb: jax.Array        # [G, 3]
+  capsule_specular: jax.Array   # [G]
+  capsule_shininess: jax.Array  # [G] OpenGL exponent (MuJoCo's shininess x 128)
+  track_body: jax.Array         # [] body whose subtree COM the camera and light follow
+  cam_offset: jax.Array         # [3] camera position minus subtree COM (trackcom)
+  cam_mat: jax.Array            # [3, 3] camera frame, columns are its x, y, z axes
+  tan_half_fovy: jax.Array      # []
+  light_offset: jax.Array       # [3] spot light position minus subtree COM
+  light_dir: jax.Array          # [3]
+  light_cos_cutoff: jax.Array   # []
+  light_exponent: jax.Array     # []
+  light_diffuse: jax.Array      # [3]
+  light_specular: jax.Array     # [3]
+  light_ambient: jax.Array      # [3]
+  head_ambient: jax.Array       # [3]
+  head_diffuse: jax.Array       # [3]
+  head_specular: jax.Array      # [3]
+  floor_lo: jax.Array           # [2] x, y corners of the floor rectangle
+  floor_hi: jax.Array           # [2]
+  checker_rgb1: jax.Array       # [3]
+  checker_rgb2: jax.Array       # [3]
+  checker_period: jax.Array     # [] metres per texture repeat (two checks)
+  floor_specular: jax.Array     # []
+  floor_shininess: jax.Array    # []
+  floor_reflectance: jax.Array  # []
+  sky_table: jax.Array          # [181, 3] skybox colour per degree of elevation, -90..90
+
+
+def _texture_rgb(model: mujoco.MjModel, texid: int) -> Tuple[np.ndarray, np.ndarray]:
+  """The two colours of a builtin checker or gradient texture, read from its pixels."""
+  adr, w, h = model.tex_adr[texid], model.tex_width[texid], model.tex_height[texid]
+  nch = model.tex_nchannel[texid]
+  data = model.tex_data[adr:adr + w * h * nch].reshape(h, w, nch)[..., :3].astype(np.float64)
+  return data / 255.0, np.array([w, h])
+
+
+def _sky_table(model: mujoco.MjModel) -> np.ndarray:
+  """Skybox colour as a function of elevation, sampled from the model's own cube texture.
+
+  The builtin gradient depends on elevation only; its random white dots are averaged in over
+  a window of texels, as the renderer's texture filtering does at 64 x 64. Faces are stored +x, -x, +y (up), -y (down), +z, -z as MuJoCo
+  lays out skybox textures; rows run from the top of each face.
+  """
+  sky_tex = [t for t in range(model.ntex) if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_SKYBOX]
+  if not sky_tex:
+    return np.zeros((181, 3))
+  tex, (w, h6) = _texture_rgb(model, sky_tex[0])
+  size = w
+  faces = tex.reshape(6, size, size, 3)
+  table = np.zeros((181, 3))
+  for i, el in enumerate(np.deg2rad(np.arange(-90, 91))):
+    if abs(el) <= np.pi / 4:
+      face, v = faces[0], np.tan(el)                  # side face, centre column: v = tan(el)
+    else:
+      face = faces[2] if el > 0 else faces[3]         # top / bottom face: v = cot(|el|)
+      v = 1.0 / np.tan(abs(el))
+    row = int(round((1.0 - v) / 2.0 * (size - 1)))
+    r0, r1 = max(0, row - 8), min(size, row + 9)
+    c0 = size // 2 - 40
+    table[i] = face[r0:r1, c0:c0 + 81].reshape(-1, 3).mean(axis=0)
+  return table
+
+
+def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
+  """Reads every constant the ray caster needs from `model`."""
+  cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, options.camera)
+  if cam_id < 0:
+    names = [model.camera(i).name for i in range(model.ncam)]
+    raise ValueError(f'camera {options.camera!r} not in the model; known: {names}')
+  if model.cam_mode[cam_id] != mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM:
+    raise ValueError(f'camera {options.camera!r} must use mode="trackcom"')
+  if model.nlight != 1:
+    raise ValueError(f'the walker scene has one spot light; this model has {model.nlight}')
+
+  # Trackcom offsets are the world offsets from the subtree COM at qpos0.
+  data = mujoco.MjData(model)
+  mujoco.mj_forward(model, data)
+  body = model.cam_bodyid[cam_id]
+  com0 = data.subtree_com[body]
+  cam_offset = data.cam_xpos[cam_id] - com0
+  light_offset = data.light_xpos[0] - data.subtree_com[model.light_bodyid[0]]
+
+  capsules = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+  planes = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+  if len(planes) != 1:
+    raise ValueError(f'the walker scene has one floor plane; this model has {len(planes)}')
+  floor = planes[0]
+
+  def material(g):
+    mat = model.geom_matid[g]
+    if mat < 0:
+      return model.geom_rgba[g, :3], 0.5, 0.5, 0.0
+    return (model.mat_rgba[mat, :3], model.mat_specular[mat], model.mat_shininess[mat],
+            model.mat_reflectance[mat])
+
+  caps_mat = [material(g) for g in capsules]
+  floor_rgb, floor_spec, floor_shin, floor_refl = material(floor)
+  floor_mat = model.geom_matid[floor]
+  tex = model.mat_texid[floor_mat, mujoco.mjtTextureRole.mjTEXROLE_RGB]
+  checker, _ = _texture_rgb(model, tex)
+  # The checker builtin is a 2 x 2 pattern: rgb1 in two opposite quadrants, rgb2 in the others.
+  h, w = checker.shape[:2]
+  rgb1 = checker[h // 4, w // 4] * floor_rgb
+  rgb2 = checker[h // 4, 3 * w // 4] * floor_rgb
+  texrepeat = model.mat_texrepeat[floor_mat, 0]
+  sky_table = _sky_table(model)
+
+  half = np.array([model.geom_size[floor, 0], model.geom_size[floor, 1]])
+  centre = model.geom_pos[floor, :2]
+  vis = model.vis.headlight
+  f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float32))
+  return Scene(
+      capsule_ids=jnp.asarray(np.array(capsules, dtype=np.int32)),
+      capsule_radius=f32(model.geom_size[capsules, 0]),
+      capsule_half=f32(model.geom_size[capsules, 1]),
+      capsule_rgb=f32([c[0] for c in caps_mat]),
+      capsule_specular=f32([c[1] for c in caps_mat]),
+      capsule_shininess=f32([128.0 * c[2] for c in caps_mat]),
+      track_body=jnp.asarray(np.int32(body)),
+      cam_offset=f32(cam_offset),
+      cam_mat=f32(data.cam_xmat[cam_id].reshape(3, 3)),
+      tan_half_fovy=f32(np.tan(np.deg2rad(model.cam_fovy[cam_id]) / 2)),
+      light_offset=f32(light_offset),
+      light_dir=f32(model.light_dir0[0] / np.linalg.norm(model.light_dir0[0])),
+      light_cos_cutoff=f32(np.cos(np.deg2rad(model.light_cutoff[0]))),
+      light_exponent=f32(model.light_exponent[0]),
+      light_diffuse=f32(model.light_diffuse[0]),
+      light_specular=f32(model.light_specular[0]),
+      light_ambient=f32(model.light_ambient[0]),
+      head_ambient=f32(vis.ambient),
+      head_diffuse=f32(vis.diffuse),
+      head_specular=f32(vis.specular),
+      floor_lo=f32(centre - half),
+      floor_hi=f32(centre + half),
+      checker_rgb1=f32(rgb1),
+      checker_rgb2=f32(rgb2),
+      checker_period=f32(2.0 / texrepeat),
+      floor_specular=f32(floor_spec),
+      floor_shininess=f32(128.0 * floor_shin),
+      floor_reflectance=f32(floor_refl),
+      sky_table=f32(sky_table),
+  )
+
+
+def _dot(a, b):
+  return jnp.sum(a * b, axis=-1)
+
+
+def _normalize(v):
+  return v * jax.lax.rsqrt(jnp.maximum(_dot(v, v), 1e-20))[..., None]
+
+
+def _capsule_hits(ro, rd, a, b, radius):
+  """Ray parameter t of the first hit of rays [P, 3] with capsules [G] (segment a-b, radius).
+
+  Returns t [P, G], _FAR where a ray misses. `rd` must be unit length.
+  """
+  ba = (b - a)[None]                                  # [1, G, 3]
+  oa = ro[:, None, :] - a[None]                       # [P, G, 3]
+  rd_ = rd[:, None, :]
+  baba = _dot(ba, ba)
+  bard = _dot(ba, rd_)
+  baoa = _dot(ba, oa)
+  rdoa = _dot(rd_, oa)
+  oaoa = _dot(oa, oa)
+  r2 = radius[None] ** 2
+  qa = baba - bard * bard
+  qb = baba * rdoa - baoa * bard
+  qc = baba * oaoa - baoa * baoa - r2 * baba
+  disc = qb * qb - qa * qc
+  t_body = (-qb - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(qa > 1e-12, qa, 1e-12)
+  y = baoa + t_body * bard
+  body_ok = (disc >= 0) & (y > 0) & (y < baba) & (qa > 1e-12)
+  # Otherwise the ray may hit one of the two end spheres.
+  oc = jnp.where((y <= 0)[..., None], oa, ro[:, None, :] - b[None])
+  sb = _dot(rd_, oc)
+  sc = _dot(oc, oc) - r2
+  sdisc = sb * sb - sc
+  t_cap = -sb - jnp.sqrt(jnp.maximum(sdisc, 0.0))
+  cap_ok = sdisc > 0
+  t = jnp.where(body_ok, t_body, jnp.where(cap_ok, t_cap, _FAR))
+  return jnp.where(t > 1e-4, t, _FAR)
+
+
+def _capsule_normal(p, a, b, radius):
+  ba = b - a
+  h = jnp.clip(_dot(p - a, ba) / jnp.maximum(_dot(ba, ba), 1e-12), 0.0, 1.0)
+  return (p - a - h[..., None] * ba) / radius[..., None]
+
+
+def _first_capsule(ro, rd, a, b, radius):
+  t = _capsule_hits(ro, rd, a, b, radius)
+  idx = jnp.argmin(t, axis=-1)
+  return jnp.take_along_axis(t, idx[:, None], axis=-1)[:, 0], idx
+
+
+def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_specular):
+  """One light's diffuse + specular term of the fixed-function OpenGL model."""
+  ndl = _dot(n, l)
+  h = _normalize(l + v)
+  ndh = jnp.maximum(_dot(n, h), 0.0)
+  spec = jnp.where(ndl > 0, jnp.power(ndh, shininess), 0.0)
+  return (jnp.maximum(ndl, 0.0)[..., None] * light_diffuse * diffuse
+          + (spec * specular)[..., None] * light_specular)
+
+
+def _spot(scene, p, light_pos):
+  """Direction to the spot light and its cone factor at points p."""
+  to_light = _normalize(light_pos - p)
+  cos_angle = _dot(-to_light, scene.light_dir)
+  cone = jnp.where(cos_angle >= scene.light_cos_cutoff,
+                   jnp.power(jnp.maximum(cos_angle, 0.0), scene.light_exponent), 0.0)
+  return to_light, cone
+
+
+def _shade(scene, p, n, v, diffuse, specular, shininess, light_pos, head_dir, shadowed):
+  """Colour of surface points lit by the headlight and the (possibly shadowed) spot light."""
+  color = (scene.head_ambient + scene.light_ambient) * diffuse
+  color += _blinn_phong(n, head_dir, v, diffuse, specular, shininess,
+                        scene.head_diffuse, scene.head_specular)
+  to_light, cone = _spot(scene, p, light_pos)
+  spot = _blinn_phong(n, to_light, v, diffuse, specular, shininess,
+                      scene.light_diffuse, scene.light_specular)
+  lit = cone * (1.0 - shadowed)
+  return color + lit[..., None] * spot
+
+
+def _sky(scene, rd):
+  """Skybox colour of unit directions [P, 3], linear between whole degrees of elevation."""
+  el = jnp.degrees(jnp.arcsin(jnp.clip(rd[:, 2], -1.0, 1.0))) + 90.0
+  lo = jnp.clip(jnp.floor(el), 0, 179).astype(jnp.int32)
+  frac = (el - lo)[:, None]
+  return (1.0 - frac) * scene.sky_table[lo] + frac * scene.sky_table[lo + 1]
+
+
+def _pixel_rays(scene: Scene, size: int, supersample: int):
+  """Unit ray directions in the camera frame, [size * size * s * s, 3], row-major from the top."""
+  n = size * supersample
+  c = (jnp.arange(n, dtype=jnp.float32) + 0.5) / n * 2.0 - 1.0
+  x = c[None, :] * scene.tan_half_fovy              # square image: aspect 1
+  y = -c[:, None] * scene.tan_half_fovy
+  d = jnp.stack(jnp.broadcast_arrays(x, y, -jnp.ones_like(x)), axis=-1)
+  return _normalize(d.reshape(-1, 3)), n
+
+
+def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
+  """Renders one frame, uint8 [size, size, 3], from MJX pose data of one world.
+
+  geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3], subtree_com [nbody, 3] (as in mjx.Data).
+  """
+  size, ss = options.image_size, options.supersample
+  com = subtree_com[scene.track_body]
+  eye = com + scene.cam_offset
+  light_pos = com + scene.light_offset
+  dirs_cam, n = _pixel_rays(scene, size, ss)
+  rd = dirs_cam @ scene.cam_mat.T
+  ro = jnp.broadcast_to(eye, rd.shape)
+  head_dir = scene.cam_mat[:, 2]                     # towards the viewer: light along the view
+
+  centre = geom_xpos[scene.capsule_ids]
+  axis = geom_xmat[scene.capsule_ids][:, :, 2]
+  a = centre - scene.capsule_half[:, None] * axis
+  b = centre + scene.capsule_half[:, None] * axis
+  radius = scene.capsule_radius
+
+  def occluded(points):
+    if not options.shadows:
+      return jnp.zeros(points.shape[:-1])
+    to_light = light_pos - points
+    dist = jnp.sqrt(_dot(to_light, to_light))
+    t, _ = _first_capsule(points, to_light / dist[..., None], a, b, radius)
+    return (t < dist).astype(jnp.float32)
+
+  def shade_capsules(ro_, rd_, t, idx):
+    p = ro_ + t[:, None] * rd_
+    nrm = _capsule_normal(p, a[idx], b[idx], radius[idx])
+    return _shade(scene, p, nrm, -rd_, scene.capsule_rgb[idx], scene.capsule_specular[idx],
+                  scene.capsule_shininess[idx], light_pos, head_dir, occluded(p))
+
+  # Primary rays: capsules, then the floor, then the sky.
+  t_cap, idx = _first_capsule(ro, rd, a, b, radius)
+  t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[:, 2] / jnp.minimum(rd[:, 2], -1e-6), _FAR)
+  pf = ro + t_floor[:, None] * rd
+  on_floor = (t_floor < _FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
+  t_floor = jnp.where(on_floor, t_floor, _FAR)
+
+  cap_color = shade_capsules(ro, rd, t_cap, idx)
+
+  check = (jnp.floor(pf[:, 0] / (0.5 * scene.checker_period))
+           + jnp.floor(pf[:, 1] / (0.5 * scene.checker_period))) % 2
+  albedo = jnp.where((check == 0)[:, None], scene.checker_rgb1, scene.checker_rgb2)
+  up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), pf.shape)
+  floor_color = _shade(scene, pf, up, -rd, albedo, scene.floor_specular, scene.floor_shininess,
+                       light_pos, head_dir, occluded(pf))
+  if options.reflection:
+    rd_m = rd * jnp.array([1.0, 1.0, -1.0])
+    t_m, idx_m = _first_capsule(pf, rd_m, a, b, radius)
+    # Where no capsule is mirrored the floor keeps its own colour (MuJoCo's frames show no sky
+    # in the floor).
+    floor_color = jnp.clip(floor_color, 0.0, 1.0)
+    mirrored = jnp.clip(shade_capsules(pf, rd_m, t_m, idx_m), 0.0, 1.0)
+    floor_color = jnp.where((t_m < _FAR)[:, None],
+                            (1.0 - scene.floor_reflectance) * floor_color
+                            + scene.floor_reflectance * mirrored, floor_color)
+
+  sky = _sky(scene, rd)
+
+  color = jnp.where((t_cap < t_floor)[:, None], cap_color,
+                    jnp.where(on_floor[:, None], floor_color, sky))
+  color = jnp.clip(color, 0.0, 1.0).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+  return (color * 255.0 + 0.5).astype(jnp.uint8)
+
+
+def silhouette(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
+  """Boolean [size, size]: which pixel centres see a capsule first (the walker's mask)."""
+  size = options.image_size
+  com = subtree_com[scene.track_body]
+  dirs_cam, _ = _pixel_rays(scene, size, 1)
+  rd = dirs_cam @ scene.cam_mat.T
+  ro = jnp.broadcast_to(com + scene.cam_offset, rd.shape)
+  centre = geom_xpos[scene.capsule_ids]
+  axis = geom_xmat[scene.capsule_ids][:, :, 2]
+  half = scene.capsule_half[:, None] * axis
+  t, _ = _first_capsule(ro, rd, centre - half, centre + half, scene.capsule_radius)
+  return (t < _FAR).reshape(size, size)

@@ -1,0 +1,222 @@
+"""DMC's planar walker (stand, walk, run) in MuJoCo MJX, observed as 64x64 RGB pixels.
+
+Follows Brax's Env/State conventions (`reset(key) -> State`, `step(state, action) -> State`,
+one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
+
+- Physics: `envs/assets/walker.xml`, the suite's model and numbers (timestep 0.0025 s, 10
+  physics steps per control step, 1000 control steps per episode). MJX `impl="jax"`. The
+  solver keeps MuJoCo's defaults (Newton, 100 iterations, 50 line-search iterations) unless
+  `solver_iterations` / `ls_iterations` say otherwise; tests/test_walker_parity.py measures
+  the qpos error against dm_control after one control step (see BENCHMARKS.md for the numbers
+  with the defaults).
+- Reward: dm_control's `walker` task formula (tolerance with gaussian and linear sigmoids),
+  computed per control step at the post-step state and summed over `action_repeat`.
+- Episodes: reset as dm_control's `randomize_limited_and_rotational_joints` (limited hinges
+  uniform in range, the torso pitch uniform in [-pi, pi], root slides at 0, zero velocity).
+  The time limit gives `is_last` without `is_terminal`. The step after an `is_last` step ignores
+  its action and returns the first state of a new episode (`is_first`, reward 0), as the
+  dm_env protocol and DreamerV3's replay expect.
+- Non-finite physics restarts the episode (`is_first` on the reset observation) and is counted
+  in `metrics['physics_resets']`; it never crashes nor emits a NaN observation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from envs import render as render_lib
+
+XML_PATH = os.path.join(os.path.dirname(__file__), 'assets', 'walker.xml')
+
+# dm_control/suite/walker.py
+_STAND_HEIGHT = 1.2
+_WALK_SPEED = 1.0
+_RUN_SPEED = 8.0
+TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
+
+CONTROL_TIMESTEP = 0.025          # seconds per control step (dm_control's walker)
+TIME_LIMIT = 25.0                 # seconds per episode
+
+
+def tolerance(x, lower, upper, margin, sigmoid='gaussian', value_at_margin=0.1):
+  """dm_control.utils.rewards.tolerance for margin > 0 and the two sigmoids the walker uses."""
+  in_bounds = (lower <= x) & (x <= upper)
+  d = jnp.where(x < lower, lower - x, x - upper) / margin
+  if sigmoid == 'gaussian':
+    scale = np.sqrt(-2.0 * np.log(value_at_margin))
+    value = jnp.exp(-0.5 * (d * scale) ** 2)
+  elif sigmoid == 'linear':
+    scaled = d * (1.0 - value_at_margin)
+    value = jnp.where(jnp.abs(scaled) < 1.0, 1.0 - scaled, 0.0)
+  else:
+    raise ValueError(f'unknown sigmoid {sigmoid!r}; known: gaussian, linear')
+  return jnp.where(in_bounds, 1.0, value)
+
+
+def walker_reward(torso_height, torso_upright, horizontal_velocity, move_speed):
+  """dm_control's PlanarWalker.get_reward from the three physical quantities it reads."""
+  standing = tolerance(torso_height, _STAND_HEIGHT, jnp.inf, _STAND_HEIGHT / 2)
+  upright = (1.0 + torso_upright) / 2.0
+  stand_reward = (3.0 * standing + upright) / 4.0
+  if move_speed == 0.0:
+    return stand_reward
+  move_reward = tolerance(horizontal_velocity, move_speed, jnp.inf, move_speed / 2,
+                          sigmoid='linear', value_at_margin=0.5)
+  return stand_reward * (5.0 * move_reward + 1.0) / 6.0
+
+
+def _subtree_linvel(data: mjx.Data) -> jax.Array:
+  """The `subtreelinvel` sensor's value per body, as filled in by mjx.subtree_vel.
+
+  MJX keeps it among the JAX backend's own fields; this is the one place that reads them.
+  """
+  return data._impl.subtree_linvel  # pylint: disable=protected-access
+
+
+class Walker(Env):
+  """One walker world. Observation: uint8 image [size, size, 3]."""
+
+  def __init__(self, task: str = 'walk', action_repeat: int = 2, image_size: int = 64,
+               camera: str = 'side', shadows: bool = True, reflection: bool = True,
+               supersample: int = 1, solver_iterations: Optional[int] = None,
+               ls_iterations: Optional[int] = None):
+    if task not in TASK_SPEEDS:
+      raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
+    for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
+                        ('supersample', supersample)):
+      if not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f'{name} must be a positive integer, got {value!r}')
+    self.task = task
+    self.action_repeat = int(action_repeat)
+    self._move_speed = TASK_SPEEDS[task]
+    self.mj_model = mujoco.MjModel.from_xml_path(XML_PATH)
+    if solver_iterations is not None:
+      self.mj_model.opt.iterations = int(solver_iterations)
+    if ls_iterations is not None:
+      self.mj_model.opt.ls_iterations = int(ls_iterations)
+    self.n_substeps = int(round(CONTROL_TIMESTEP / self.mj_model.opt.timestep))
+    self.episode_control_steps = int(round(TIME_LIMIT / CONTROL_TIMESTEP))
+    self.model = mjx.put_model(self.mj_model, impl='jax')
+    self.render_options = render_lib.RenderOptions(
+        image_size=int(image_size), camera=camera, shadows=shadows, reflection=reflection,
+        supersample=int(supersample))
+    self.scene = render_lib.make_scene(self.mj_model, self.render_options)
+
+    m = self.mj_model
+    self._torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, 'torso')
+    limited, lo, hi, unlimited_hinge = [], [], [], []
+    for j in range(m.njnt):
+      adr = m.jnt_qposadr[j]
+      jtype = int(m.jnt_type[j])
+      if m.jnt_limited[j] and jtype in (int(mujoco.mjtJoint.mjJNT_HINGE),
+                                        int(mujoco.mjtJoint.mjJNT_SLIDE)):
+        limited.append(adr)
+        lo.append(m.jnt_range[j, 0])
+        hi.append(m.jnt_range[j, 1])
+      elif not m.jnt_limited[j] and jtype == int(mujoco.mjtJoint.mjJNT_HINGE):
+        unlimited_hinge.append(adr)
+    self._limited_adr = jnp.array(limited, dtype=jnp.int32)
+    self._limited_lo = jnp.array(lo, dtype=jnp.float32)
+    self._limited_hi = jnp.array(hi, dtype=jnp.float32)
+    self._hinge_adr = jnp.array(unlimited_hinge, dtype=jnp.int32)
+
+  # -- Brax Env interface ------------------------------------------------------------------
+
+  @property
+  def observation_size(self):
+    s = self.render_options.image_size
+    return (s, s, 3)
+
+  @property
+  def action_size(self) -> int:
+    return self.mj_model.nu
+
+  @property
+  def backend(self) -> str:
+    return 'mjx'
+
+  @property
+  def agent_steps_per_episode(self) -> int:
+    return self.episode_control_steps // self.action_repeat
+
+  def reset(self, rng: jax.Array) -> State:
+    rng, key = jax.random.split(rng)
+    data = self._reset_data(key)
+    zero = jnp.zeros((), jnp.float32)
+    info = {
+        'rng': rng, 'control_step': jnp.zeros((), jnp.int32),
+        'is_first': jnp.ones((), jnp.bool_), 'is_last': jnp.zeros((), jnp.bool_),
+        'is_terminal': jnp.zeros((), jnp.bool_), 'episode_return': zero,
+    }
+    metrics = {'physics_resets': jnp.zeros((), jnp.int32)}
+    return State(pipeline_state=data, obs=self.render(data), reward=zero, done=zero,
+                 metrics=metrics, info=info)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    rng, key = jax.random.split(state.info['rng'])
+
+    def control_step(data, _):
+      data = data.replace(ctrl=action)
+      data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), data)
+      data = self._post_step(data)
+      return data, self.reward(data)
+
+    stepped, rewards = jax.lax.scan(control_step, state.pipeline_state, None,
+                                    length=self.action_repeat)
+    finite = jnp.all(jnp.isfinite(stepped.qpos)) & jnp.all(jnp.isfinite(stepped.qvel))
+    new_episode = state.info['is_last'] | ~finite
+    data = jax.tree_util.tree_map(lambda r, s: jnp.where(new_episode, r, s),
+                                  self._reset_data(key), stepped)
+    reward = jnp.where(new_episode, 0.0, jnp.sum(rewards))
+    control = jnp.where(new_episode, 0, state.info['control_step'] + self.action_repeat)
+    is_last = control >= self.episode_control_steps
+    episode_return = jnp.where(new_episode, 0.0, state.info['episode_return'] + reward)
+    info = dict(state.info, rng=rng, control_step=control, is_first=new_episode,
+                is_last=is_last, is_terminal=jnp.zeros((), jnp.bool_),
+                episode_return=episode_return)
+    metrics = dict(state.metrics, physics_resets=state.metrics['physics_resets']
+                   + (~finite).astype(jnp.int32))
+    return state.replace(pipeline_state=data, obs=self.render(data), reward=reward,
+                         done=is_last.astype(jnp.float32), metrics=metrics, info=info)
+
+  # -- pieces ------------------------------------------------------------------------------
+
+  def _reset_data(self, key: jax.Array) -> mjx.Data:
+    k_lim, k_hinge = jax.random.split(key)
+    qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+    qpos = qpos.at[self._limited_adr].set(jax.random.uniform(
+        k_lim, self._limited_lo.shape, minval=self._limited_lo, maxval=self._limited_hi))
+    qpos = qpos.at[self._hinge_adr].set(jax.random.uniform(
+        k_hinge, self._hinge_adr.shape, minval=-jnp.pi, maxval=jnp.pi))
+    data = mjx.make_data(self.model).replace(qpos=qpos)
+    return self._post_step(data)
+
+  def _post_step(self, data: mjx.Data) -> mjx.Data:
+    """Positions and the torso subtree velocity at the current (qpos, qvel).
+
+    mjx.step leaves kinematics from before its integration; reward and pixels need them at
+    the new state, as dm_control's (legacy) step provides.
+    """
+    data = mjx.kinematics(self.model, data)
+    data = mjx.com_pos(self.model, data)
+    data = mjx.com_vel(self.model, data)
+    return mjx.subtree_vel(self.model, data)
+
+  def reward(self, data: mjx.Data) -> jax.Array:
+    torso = self._torso
+    return walker_reward(data.xpos[torso, 2], data.xmat[torso, 2, 2],
+                         _subtree_linvel(data)[torso, 0], self._move_speed)
+
+  def render(self, data: mjx.Data) -> jax.Array:
+    return render_lib.render(self.scene, self.render_options, data.geom_xpos, data.geom_xmat,
+                             data.subtree_com)
