@@ -162,22 +162,13 @@ class Walker(Env):
                  metrics=metrics, info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
-    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
     rng, key = jax.random.split(state.info['rng'])
-
-    def control_step(data, _):
-      data = data.replace(ctrl=action)
-      data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), data)
-      data = self._post_step(data)
-      return data, self.reward(data)
-
-    stepped, rewards = jax.lax.scan(control_step, state.pipeline_state, None,
-                                    length=self.action_repeat)
+    stepped, reward = self.physics_step(state.pipeline_state, action)
     finite = jnp.all(jnp.isfinite(stepped.qpos)) & jnp.all(jnp.isfinite(stepped.qvel))
     new_episode = state.info['is_last'] | ~finite
     data = jax.tree_util.tree_map(lambda r, s: jnp.where(new_episode, r, s),
                                   self._reset_data(key), stepped)
-    reward = jnp.where(new_episode, 0.0, jnp.sum(rewards))
+    reward = jnp.where(new_episode, 0.0, reward)
     control = jnp.where(new_episode, 0, state.info['control_step'] + self.action_repeat)
     is_last = control >= self.episode_control_steps
     episode_return = jnp.where(new_episode, 0.0, state.info['episode_return'] + reward)
@@ -190,6 +181,19 @@ class Walker(Env):
                          done=is_last.astype(jnp.float32), metrics=metrics, info=info)
 
   # -- pieces ------------------------------------------------------------------------------
+
+  def physics_step(self, data: mjx.Data, action: jax.Array):
+    """`action_repeat` control steps of physics; returns the new data and the summed reward."""
+    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+
+    def control_step(data, _):
+      data = data.replace(ctrl=action)
+      data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), data)
+      data = self._post_step(data)
+      return data, self.reward(data)
+
+    data, rewards = jax.lax.scan(control_step, data, None, length=self.action_repeat)
+    return data, jnp.sum(rewards)
 
   def _reset_data(self, key: jax.Array) -> mjx.Data:
     k_lim, k_hinge = jax.random.split(key)

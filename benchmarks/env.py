@@ -1,0 +1,95 @@
+"""Frames per second of the walker: rendering alone, physics alone, physics + render.
+
+python benchmarks/env.py --sizes 1 16 256 1024 4096 --out bench_env.jsonl
+
+Each measurement runs `--scan` agent steps (or frames) inside one jitted lax.scan over a
+vmapped batch, warm, synchronised, the median of `--repeats` calls. An agent step is
+action_repeat x 10 physics steps and one rendered frame. Also the latency of one jitted agent
+step (one call, no scan) at `--latency-envs` environments.
+"""
+
+import argparse
+import datetime
+
+import jax
+import jax.numpy as jnp
+
+import os
+import sys
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import envs
+from benchmarks.common import commit, device_name, time_fn, write_jsonl
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--env', default='walker_walk')
+  p.add_argument('--sizes', type=int, nargs='+', default=[1, 16, 256])
+  p.add_argument('--scan', type=int, default=10, help='agent steps per timed call')
+  p.add_argument('--repeats', type=int, default=5)
+  p.add_argument('--parts', nargs='+', default=['render', 'physics', 'step'],
+                 choices=['render', 'physics', 'step'])
+  p.add_argument('--latency-envs', type=int, default=16)
+  p.add_argument('--solver-iterations', type=int, default=None)
+  p.add_argument('--ls-iterations', type=int, default=None)
+  p.add_argument('--out', default=None, help='append JSON lines here')
+  args = p.parse_args()
+
+  env = envs.make(args.env, solver_iterations=args.solver_iterations,
+                  ls_iterations=args.ls_iterations)
+  dev, rev = device_name(), commit()
+  base = dict(bench='env', env=args.env, device=dev, commit=rev,
+              date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
+              solver_iterations=int(env.mj_model.opt.iterations),
+              ls_iterations=int(env.mj_model.opt.ls_iterations))
+  print(f'# device: {dev}  commit: {rev}  solver iterations {base["solver_iterations"]}, '
+        f'ls {base["ls_iterations"]}')
+  print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
+
+  def run_render(states):
+    def body(i, _):
+      data = states.pipeline_state
+      # A different pose each iteration so XLA cannot hoist the render out of the loop.
+      data = data.replace(geom_xpos=data.geom_xpos + 1e-4 * i.astype(jnp.float32))
+      return i + 1, jax.vmap(env.render)(data)[:, 0, 0, 0].sum()
+    return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=args.scan)[1]
+
+  def run_physics(states, key):
+    def body(carry, k):
+      data = carry
+      a = jax.random.uniform(k, (data.qpos.shape[0], env.action_size), minval=-1, maxval=1)
+      data, r = jax.vmap(env.physics_step)(data, a)
+      return data, r.sum()
+    return jax.lax.scan(body, states.pipeline_state, jax.random.split(key, args.scan))
+
+  def run_step(states, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (s.reward.shape[0], env.action_size), minval=-1, maxval=1)
+      s = jax.vmap(env.step)(s, a)
+      return s, s.obs[:, 0, 0, 0].sum()
+    return jax.lax.scan(body, states, jax.random.split(key, args.scan))
+
+  fns = {'render': jax.jit(run_render), 'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}
+  reset = jax.jit(jax.vmap(env.reset))
+  for n in args.sizes:
+    states = reset(jax.random.split(jax.random.PRNGKey(n), n))
+    for part in args.parts:
+      call_args = (states,) if part == 'render' else (states, jax.random.PRNGKey(1))
+      med, times = time_fn(fns[part], *call_args, repeats=args.repeats)
+      fps = n * args.scan / med
+      print(f'{part:8s} {n:6d} {fps:12.0f} {1e3 * med:9.2f}', flush=True)
+      write_jsonl(args.out, dict(base, part=part, num_envs=n, scan=args.scan,
+                                 frames_per_s=fps, median_s=med, times_s=times))
+
+  n = args.latency_envs
+  states = reset(jax.random.split(jax.random.PRNGKey(0), n))
+  step = jax.jit(jax.vmap(env.step))
+  action = jnp.zeros((n, env.action_size))
+  med, times = time_fn(step, states, action, repeats=max(args.repeats, 10))
+  print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')
+  write_jsonl(args.out, dict(base, part='step_latency', num_envs=n, median_s=med, times_s=times))
+
+
+if __name__ == '__main__':
+  main()
