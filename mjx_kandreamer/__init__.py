@@ -1,0 +1,1 @@
+"""mjx-kandreamer: DreamerV3 with swappable KAN / FastKAN modules."""

@@ -1,0 +1,162 @@
+"""Kolmogorov-Arnold layers: B-spline KAN and Gaussian-RBF FastKAN (the paper's Section 4.4).
+
+Both layers put a learnable univariate function on every edge (input i -> output o) and sum
+over inputs: y_o = sum_i phi_oi(x_i).
+
+- KAN:     phi(x) = w_b * silu(x) + w_s * sum_j c_j B_j(x), cubic B-splines (k = 3) on a fixed
+           uniform grid of G = 8 intervals over [-5, 5]; w_b trainable per edge, initialised
+           N(0, (0.5/sqrt(in))^2); w_s = 1/sqrt(in) fixed; coefficients [in, out, G + k]
+           contracted with the basis by one einsum.
+- FastKAN: phi(x) = w_b * b(x) + w_s * sum_k c_k exp(-((x - mu_k)/h)^2), G = 8 fixed centres
+           on [-2, 2], h = (hi - lo)/(G - 1); w_b = w_s = 1, the base branch is an ordinary
+           Linear of silu(x) (DreamerV3's init, with bias), the RBF features [N, D, G] are
+           contracted with weights [D, G, out].
+           Input normalisation (our choice, used in every module): RMSNorm with a learned scale
+           (DreamerV3's norm, no shift) on the input of the RBF branch only, so that inputs sit
+           on the [-2, 2] grid whatever their scale; the base branch sees the raw input, as in
+           the reference fast-kan (which uses LayerNorm there).
+
+Grids, centres and w_s are constants, not parameters. Bases are computed in float32 whatever
+the input dtype (a bf16 basis is off by ~1e-2) and cast to the compute dtype just before the
+contraction. Any leading batch dimensions are accepted.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# The paper's values (Section 4.4); configs/ repeat them per module.
+KAN_GRID, KAN_ORDER, KAN_RANGE = 8, 3, (-5.0, 5.0)
+FASTKAN_GRID, FASTKAN_RANGE = 8, (-2.0, 2.0)
+
+
+def bspline_basis(x, lo: float, hi: float, grid_size: int, order: int) -> jax.Array:
+  """Uniform B-spline basis of `order` on [lo, hi] with `grid_size` intervals.
+
+  Knots t_j = lo + j h, h = (hi - lo)/grid_size, j = -order .. grid_size + order; the input is
+  clamped to [lo, hi]. Returns float32 [..., grid_size + order] (Cox-de Boor recursion).
+  """
+  if grid_size < 1 or order < 0:
+    raise ValueError(f'bspline_basis needs grid_size >= 1 and order >= 0, got {grid_size}, {order}')
+  if not hi > lo:
+    raise ValueError(f'bspline_basis needs hi > lo, got [{lo}, {hi}]')
+  x = jnp.clip(jnp.asarray(x, jnp.float32), lo, hi)[..., None]
+  h = (hi - lo) / grid_size
+  knots = jnp.asarray(lo + h * np.arange(-order, grid_size + order + 1), jnp.float32)
+  basis = ((x >= knots[:-1]) & (x < knots[1:])).astype(jnp.float32)
+  # x == hi lies on the right edge of the last interior interval: close that interval.
+  last = order + grid_size - 1
+  basis = basis.at[..., last].set(jnp.where(x[..., 0] >= hi, 1.0, basis[..., last]))
+  basis = basis.at[..., last + 1].set(jnp.where(x[..., 0] >= hi, 0.0, basis[..., last + 1]))
+  for p in range(1, order + 1):
+    left = (x - knots[:-(p + 1)]) / (knots[p:-1] - knots[:-(p + 1)])
+    right = (knots[p + 1:] - x) / (knots[p + 1:] - knots[1:-p])
+    basis = left * basis[..., :-1] + right * basis[..., 1:]
+  return basis
+
+
+def rbf_basis(x, lo: float, hi: float, grid_size: int) -> jax.Array:
+  """Gaussian RBFs exp(-((x - mu_k)/h)^2), mu = linspace(lo, hi, G), h = (hi - lo)/(G - 1).
+
+  Returns float32 [..., grid_size].
+  """
+  if grid_size < 2:
+    raise ValueError(f'rbf_basis needs grid_size >= 2, got {grid_size}')
+  if not hi > lo:
+    raise ValueError(f'rbf_basis needs hi > lo, got [{lo}, {hi}]')
+  centres = jnp.asarray(np.linspace(lo, hi, grid_size), jnp.float32)
+  h = (hi - lo) / (grid_size - 1)
+  x = jnp.asarray(x, jnp.float32)[..., None]
+  return jnp.exp(-jnp.square((x - centres) / h))
+
+
+def dreamer_init(fan_in_axes=(0,)):
+  """DreamerV3's weight init: truncated normal on [-2, 2], std 1.1368 / sqrt(fan_in)."""
+  def init(key, shape, dtype=jnp.float32):
+    fan_in = int(np.prod([shape[a] for a in fan_in_axes]))
+    std = 1.1368 * np.sqrt(1.0 / fan_in)
+    return std * jax.random.truncated_normal(key, -2.0, 2.0, shape, dtype)
+  return init
+
+
+def _flatten(x):
+  return x.reshape(-1, x.shape[-1]), x.shape[:-1]
+
+
+class RMSNorm(nn.Module):
+  """x * rsqrt(mean(x^2) + eps) * scale, in float32; scale only (DreamerV3)."""
+  eps: float = 1e-4
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    scale = self.param('scale', nn.initializers.ones, (x.shape[-1],), jnp.float32)
+    x32 = x.astype(jnp.float32)
+    y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + self.eps) * scale
+    return y.astype(self.dtype)
+
+
+class KAN(nn.Module):
+  """B-spline KAN layer [..., in] -> [..., features]."""
+  features: int
+  grid_size: int = KAN_GRID
+  order: int = KAN_ORDER
+  grid_range: tuple = KAN_RANGE
+  coef_init_scale: float = 0.1
+  dtype: Any = jnp.float32          # compute dtype; parameters stay float32
+
+  @nn.compact
+  def __call__(self, x):
+    x, lead = _flatten(x)
+    d_in, nb = x.shape[-1], self.grid_size + self.order
+    base_std = 0.5 / np.sqrt(d_in)
+    w_b = self.param('base_weight', nn.initializers.normal(base_std), (d_in, self.features),
+                     jnp.float32)
+    # Small noise on the coefficients (pykan / efficient-kan fit c to noise of scale ~0.1/G).
+    coef = self.param('spline_coef', nn.initializers.normal(self.coef_init_scale / self.grid_size),
+                      (d_in, self.features, nb), jnp.float32)
+    w_s = 1.0 / np.sqrt(d_in)                          # fixed, not a parameter
+    basis = bspline_basis(x, *self.grid_range, self.grid_size, self.order).astype(self.dtype)
+    base = nn.silu(x.astype(self.dtype)) @ w_b.astype(self.dtype)
+    spline = jnp.einsum('nib,iob->no', basis, coef.astype(self.dtype))
+    y = base + (w_s * spline).astype(self.dtype)
+    return y.reshape(*lead, self.features)
+
+
+class FastKAN(nn.Module):
+  """Gaussian-RBF FastKAN layer [..., in] -> [..., features]."""
+  features: int
+  grid_size: int = FASTKAN_GRID
+  grid_range: tuple = FASTKAN_RANGE
+  input_norm: bool = True           # RMSNorm of one feature keeps only its sign: off for 1-D inputs
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    x, lead = _flatten(x)
+    d_in = x.shape[-1]
+    normed = RMSNorm(dtype=jnp.float32, name='rbf_norm')(x) if self.input_norm else x
+    basis = rbf_basis(normed, *self.grid_range, self.grid_size).astype(self.dtype)   # [N, D, G]
+    w = self.param('rbf_weight', dreamer_init((0, 1)), (d_in, self.grid_size, self.features),
+                   jnp.float32)
+    rbf = jnp.einsum('ndg,dgo->no', basis, w.astype(self.dtype))
+    base = nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32,
+                    kernel_init=dreamer_init(), bias_init=nn.initializers.zeros,
+                    name='base')(nn.silu(x.astype(self.dtype)))
+    return (base + rbf).reshape(*lead, self.features)
+
+
+def kan_param_count(d_in: int, d_out: int, grid_size: int = KAN_GRID, order: int = KAN_ORDER) -> int:
+  """Closed form: spline coefficients + base weights."""
+  return d_in * d_out * (grid_size + order) + d_in * d_out
+
+
+def fastkan_param_count(d_in: int, d_out: int, grid_size: int = FASTKAN_GRID,
+                        input_norm: bool = True) -> int:
+  """Closed form: RBF weights + base Linear (weights and bias) + the RBF branch's norm scale."""
+  return d_in * d_out * grid_size + d_in * d_out + d_out + (d_in if input_norm else 0)

@@ -1,0 +1,123 @@
+"""B-spline and RBF bases against scipy and their formulas; KAN / FastKAN layers."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from scipy.interpolate import BSpline
+
+from mjx_kandreamer import kan
+
+
+@pytest.mark.parametrize('grid_size,order', [(8, 3), (5, 2), (4, 1)])
+def test_bspline_basis_matches_scipy(grid_size, order):
+  lo, hi = -5.0, 5.0
+  x = np.random.default_rng(0).uniform(lo, hi, 500).astype(np.float32)
+  ours = np.asarray(kan.bspline_basis(x, lo, hi, grid_size, order))
+  assert ours.shape == (500, grid_size + order) and ours.dtype == np.float32
+  h = (hi - lo) / grid_size
+  knots = lo + h * np.arange(-order, grid_size + order + 1)
+  for j in range(grid_size + order):
+    ref = BSpline.basis_element(knots[j:j + order + 2], extrapolate=False)(x.astype(np.float64))
+    ref = np.nan_to_num(ref)
+    np.testing.assert_allclose(ours[:, j], ref, atol=1e-5)
+  np.testing.assert_allclose(ours.sum(-1), 1.0, atol=1e-5)   # partition of unity inside
+
+
+def test_bspline_basis_is_clamped_and_float32():
+  lo, hi = -5.0, 5.0
+  inside = kan.bspline_basis(jnp.array([lo, hi]), lo, hi, 8, 3)
+  outside = kan.bspline_basis(jnp.array([-50.0, 50.0], jnp.bfloat16), lo, hi, 8, 3)
+  assert outside.dtype == jnp.float32
+  np.testing.assert_allclose(outside, inside, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(outside).sum(-1), 1.0, atol=1e-5)
+
+
+def test_rbf_basis_matches_formula():
+  x = np.random.default_rng(1).uniform(-3, 3, (4, 7)).astype(np.float32)
+  ours = np.asarray(kan.rbf_basis(jnp.asarray(x, jnp.bfloat16), -2.0, 2.0, 8))
+  assert ours.shape == (4, 7, 8) and ours.dtype == np.float32
+  mu = np.linspace(-2, 2, 8)
+  h = 4.0 / 7.0
+  xb = np.asarray(jnp.asarray(x, jnp.bfloat16).astype(jnp.float32), np.float64)
+  ref = np.exp(-(((xb[..., None] - mu) / h) ** 2))
+  np.testing.assert_allclose(ours, ref, atol=1e-6)
+
+
+def _count(params):
+  return sum(int(np.prod(p.shape)) for p in jax.tree_util.tree_leaves(params))
+
+
+@pytest.mark.parametrize('layer,count', [
+    (kan.KAN(20), kan.kan_param_count(37, 20)),
+    (kan.FastKAN(20), kan.fastkan_param_count(37, 20)),
+])
+def test_layer_shapes_and_parameter_counts(layer, count):
+  x = jnp.ones((2, 3, 37), jnp.float32)
+  params = layer.init(jax.random.PRNGKey(0), x)
+  assert _count(params) == count
+  y = layer.apply(params, x)
+  assert y.shape == (2, 3, 20) and y.dtype == jnp.float32
+  names = {'/'.join(str(k.key) for k in path) for path, _ in
+           jax.tree_util.tree_flatten_with_path(params)[0]}
+  # Fixed parts (grid, centres, bandwidth, w_s) are not trainable parameters.
+  assert not any(n for n in names if 'grid' in n or 'centre' in n or 'spline_scale' in n)
+
+
+def test_kan_init_statistics():
+  params = kan.KAN(512).init(jax.random.PRNGKey(0), jnp.ones((1, 256)))['params']
+  std = float(np.std(np.asarray(params['base_weight'])))
+  assert abs(std - 0.5 / np.sqrt(256)) < 0.05 * 0.5 / np.sqrt(256)
+
+
+@pytest.mark.parametrize('layer', [kan.KAN(16, dtype=jnp.bfloat16), kan.FastKAN(16, dtype=jnp.bfloat16)])
+def test_bf16_compute_and_far_inputs_have_finite_gradients(layer):
+  x = jnp.array([[-1e4, -6.0, 0.0, 6.0, 1e4, 3.0]], jnp.float32)
+  params = layer.init(jax.random.PRNGKey(0), x)
+  for leaf in jax.tree_util.tree_leaves(params):
+    assert leaf.dtype == jnp.float32
+  loss = lambda p, x: jnp.sum(layer.apply(p, x).astype(jnp.float32) ** 2)
+  gp, gx = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, x)
+  assert layer.apply(params, x).dtype == jnp.bfloat16
+  for leaf in jax.tree_util.tree_leaves((gp, gx)):
+    assert np.all(np.isfinite(np.asarray(leaf, np.float32)))
+
+
+@pytest.mark.parametrize('first,second', [
+    (kan.KAN(8), kan.KAN(1)),
+    # The RMSNorm of a single feature is only its sign: the 1-D input layer goes without it.
+    (kan.FastKAN(8, input_norm=False), kan.FastKAN(1)),
+])
+def test_small_network_fits_sine(first, second):
+  class Net(nn.Module):
+    first: nn.Module
+    second: nn.Module
+
+    def __call__(self, x):
+      return self.second(self.first(x))
+
+  x = jnp.linspace(-2, 2, 256)[:, None]
+  y = jnp.sin(np.pi * x / 2)
+  net = Net(first, second)
+  params = net.init(jax.random.PRNGKey(0), x)
+  opt = optax.adam(1e-2)
+  state = opt.init(params)
+
+  @jax.jit
+  def step(params, state):
+    loss, g = jax.value_and_grad(lambda p: jnp.mean((net.apply(p, x) - y) ** 2))(params)
+    updates, state = opt.update(g, state)
+    return optax.apply_updates(params, updates), state, loss
+
+  for _ in range(400):
+    params, state, loss = step(params, state)
+  assert float(loss) < 1e-3, f'{type(first).__name__} MSE {float(loss):.2e}'
+
+
+def test_bad_basis_arguments():
+  with pytest.raises(ValueError, match='grid_size'):
+    kan.bspline_basis(jnp.zeros(3), -1, 1, 0, 3)
+  with pytest.raises(ValueError, match='hi > lo'):
+    kan.rbf_basis(jnp.zeros(3), 1, -1, 8)
