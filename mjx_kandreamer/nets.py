@@ -1,0 +1,225 @@
+"""Backbones of DreamerV3's feed-forward modules, swappable per module (the paper's Section 4).
+
+- Vector modules (reward, continue, actor, critic) take `mlp | kan | fastkan`:
+  [..., D] -> [..., width]. An MLP layer is Linear -> RMSNorm -> SiLU (DreamerV3); a KAN or
+  FastKAN layer is the edge-function layer of `kan.py` (no extra norm or activation: the
+  learnable edge functions are the nonlinearity).
+- Image modules take `cnn | kan | fastkan`. The encoder maps uint8 images [..., 64, 64, 3] to
+  features; the KAN kinds flatten the image to 12288 values (uint8/255 - 0.5) first. The decoder
+  maps features to images in [0, 1] [..., 64, 64, 3]; the KAN kinds produce a flat 12288 vector
+  that is reshaped to the image, then a sigmoid, as the CNN's output.
+- The GRU sequence model is never swapped (rssm.py).
+
+`make_backbone(module, kind, ...)` is the one factory; a wrong combination fails at build time
+with a ValueError naming the module and the kinds it allows.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_kandreamer.kan import KAN, FastKAN, RMSNorm, dreamer_init
+
+VECTOR_MODULES = ('reward', 'continue', 'actor', 'critic')
+IMAGE_MODULES = ('encoder', 'decoder')
+VECTOR_KINDS = ('mlp', 'kan', 'fastkan')
+IMAGE_KINDS = ('cnn', 'kan', 'fastkan')
+
+
+class Linear(nn.Module):
+  """Dense layer with DreamerV3's init; float32 parameters, compute in `dtype`."""
+  features: int
+  dtype: Any = jnp.float32
+  kernel_init: Any = None
+
+  @nn.compact
+  def __call__(self, x):
+    return nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32,
+                    kernel_init=self.kernel_init or dreamer_init(),
+                    bias_init=nn.initializers.zeros, name='dense')(x.astype(self.dtype))
+
+
+class MLP(nn.Module):
+  """`depth` x [Linear -> RMSNorm -> SiLU] of `width` units."""
+  width: int
+  depth: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    for i in range(self.depth):
+      x = Linear(self.width, self.dtype, name=f'linear{i}')(x)
+      x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
+    return x
+
+
+class KANStack(nn.Module):
+  """`depth` KAN or FastKAN layers of `width` units."""
+  width: int
+  depth: int
+  kind: str = 'kan'
+  grid_size: int | None = None      # None: the layer's default (the paper's values, kan.py)
+  order: int | None = None
+  grid_range: Sequence[float] | None = None
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    kw = {k: v for k, v in (('grid_size', self.grid_size), ('grid_range', self.grid_range))
+          if v is not None}
+    if 'grid_range' in kw:
+      kw['grid_range'] = tuple(kw['grid_range'])
+    for i in range(self.depth):
+      if self.kind == 'kan':
+        order = {} if self.order is None else {'order': self.order}
+        x = KAN(self.width, **kw, **order, dtype=self.dtype, name=f'kan{i}')(x)
+      else:
+        x = FastKAN(self.width, **kw, dtype=self.dtype, name=f'fastkan{i}')(x)
+    return x
+
+
+def _image_in(image):
+  return image.astype(jnp.float32) / 255.0 - 0.5
+
+
+class ConvEncoder(nn.Module):
+  """DreamerV3's CNN: stages of Conv 5x5 (stride 1, SAME) -> 2x2 max-pool -> RMSNorm -> SiLU."""
+  depth: int = 16
+  mults: Sequence[int] = (2, 3, 4, 4)
+  kernel: int = 5
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, image):
+    x = _image_in(image).astype(self.dtype)
+    lead = x.shape[:-3]
+    x = x.reshape(-1, *x.shape[-3:])
+    for i, m in enumerate(self.mults):
+      x = nn.Conv(self.depth * m, (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
+                  param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)),
+                  name=f'conv{i}')(x)
+      x = nn.max_pool(x, (2, 2), (2, 2))
+      x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
+    return x.reshape(*lead, -1)
+
+
+class ConvDecoder(nn.Module):
+  """Features -> (4, 4, C) -> nearest-2x upsample + Conv 5x5 stages -> 3 channels -> sigmoid."""
+  image_shape: Sequence[int] = (64, 64, 3)
+  depth: int = 16
+  mults: Sequence[int] = (2, 3, 4, 4)
+  kernel: int = 5
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, feat):
+    lead = feat.shape[:-1]
+    stages = len(self.mults)
+    side = self.image_shape[0] // 2 ** stages
+    chans = [self.depth * m for m in reversed(self.mults)]
+    x = Linear(side * side * chans[0], self.dtype, name='project')(feat.reshape(-1, feat.shape[-1]))
+    x = x.reshape(-1, side, side, chans[0])
+    x = nn.silu(RMSNorm(dtype=self.dtype, name='norm_in')(x))
+    for i, c in enumerate(chans[1:]):
+      x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+      x = nn.Conv(c, (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
+                  param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)), name=f'conv{i}')(x)
+      x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
+    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+    x = nn.Conv(self.image_shape[-1], (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
+                param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)), name='out')(x)
+    return jax.nn.sigmoid(x.astype(jnp.float32)).reshape(*lead, *self.image_shape)
+
+
+class KANEncoder(nn.Module):
+  """Flattened image (12288 values) -> KAN / FastKAN stack."""
+  width: int
+  depth: int
+  kind: str = 'kan'
+  layer_kwargs: Any = None
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, image):
+    x = _image_in(image)
+    x = x.reshape(*x.shape[:-3], -1)
+    return KANStack(self.width, self.depth, self.kind, dtype=self.dtype,
+                    **(self.layer_kwargs or {}), name='stack')(x)
+
+
+class KANDecoder(nn.Module):
+  """Features -> KAN / FastKAN hidden layers -> one KAN layer to 12288 -> image, sigmoid."""
+  width: int
+  depth: int
+  kind: str = 'kan'
+  image_shape: Sequence[int] = (64, 64, 3)
+  layer_kwargs: Any = None
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, feat):
+    kw = self.layer_kwargs or {}
+    x = feat
+    if self.depth > 1:
+      x = KANStack(self.width, self.depth - 1, self.kind, dtype=self.dtype, **kw, name='stack')(x)
+    x = KANStack(int(np.prod(self.image_shape)), 1, self.kind, dtype=self.dtype, **kw,
+                 name='out')(x)
+    x = jax.nn.sigmoid(x.astype(jnp.float32))
+    return x.reshape(*feat.shape[:-1], *self.image_shape)
+
+
+def _check(module, kind, width, depth, allowed):
+  if kind not in allowed:
+    raise ValueError(f'{module}: backbone kind {kind!r} is not allowed for this module; '
+                     f'allowed: {", ".join(allowed)}')
+  for name, v in (('width', width), ('depth', depth)):
+    if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1):
+      raise ValueError(f'{module}: {name} must be a positive integer, got {v!r}')
+
+
+def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
+                  *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
+                  image_shape: Sequence[int] = (64, 64, 3), grid_size: int | None = None,
+                  order: int | None = None, grid_range: Sequence[float] | None = None,
+                  dtype: Any = jnp.float32) -> nn.Module:
+  """The backbone of DreamerV3 module `module` ('reward', ..., 'decoder') of kind `kind`.
+
+  `width` / `depth` size MLP and KAN stacks; `cnn_depth` / `cnn_mults` size the CNNs; `grid_size`,
+  `order` and `grid_range` override the KAN / FastKAN defaults (8, 3, [-5, 5] / 8, [-2, 2]).
+  """
+  if module == 'sequence':
+    raise ValueError('sequence: the GRU sequence model is never swapped (rssm.py builds it)')
+  if module in VECTOR_MODULES:
+    allowed = VECTOR_KINDS
+  elif module in IMAGE_MODULES:
+    allowed = IMAGE_KINDS
+  else:
+    raise ValueError(f'unknown module {module!r}; known: {", ".join(VECTOR_MODULES + IMAGE_MODULES)}')
+  needs_size = kind != 'cnn'
+  _check(module, kind, width if needs_size else None, depth if needs_size else None, allowed)
+  if needs_size and (width is None or depth is None):
+    raise ValueError(f'{module}: kind {kind!r} needs width and depth')
+  kw = {}
+  if kind in ('kan', 'fastkan'):
+    if grid_size is not None:
+      kw['grid_size'] = grid_size
+    if kind == 'kan' and order is not None:
+      kw['order'] = order
+    if grid_range is not None:
+      kw['grid_range'] = tuple(grid_range)
+  if kind == 'mlp':
+    return MLP(width, depth, dtype=dtype, name=module)
+  if module in VECTOR_MODULES:
+    return KANStack(width, depth, kind, dtype=dtype, **kw, name=module)
+  if module == 'encoder':
+    if kind == 'cnn':
+      return ConvEncoder(cnn_depth, tuple(cnn_mults), dtype=dtype, name=module)
+    return KANEncoder(width, depth, kind, kw, dtype=dtype, name=module)
+  if kind == 'cnn':
+    return ConvDecoder(tuple(image_shape), cnn_depth, tuple(cnn_mults), dtype=dtype, name=module)
+  return KANDecoder(width, depth, kind, tuple(image_shape), kw, dtype=dtype, name=module)
