@@ -1,0 +1,106 @@
+"""Hand-computed values for DreamerV3's transforms, distributions and optimizer."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_kandreamer import dists, optim
+
+
+def test_symlog_symexp_values_and_inverse():
+  x = jnp.array([-10.0, -1.0, 0.0, 1.0, np.e - 1])
+  np.testing.assert_allclose(dists.symlog(x), [-np.log(11), -np.log(2), 0, np.log(2), 1.0], rtol=1e-6)
+  np.testing.assert_allclose(dists.symexp(dists.symlog(x)), x, rtol=1e-5, atol=1e-6)
+
+
+def test_twohot_encoding_by_hand():
+  bins = jnp.array([-2.0, 0.0, 1.0, 5.0])
+  enc = np.asarray(dists.twohot_encode(jnp.array([0.25, 3.0, -5.0, 9.0, 1.0]), bins))
+  np.testing.assert_allclose(enc[0], [0, 0.75, 0.25, 0])     # 0.25 between 0 and 1
+  np.testing.assert_allclose(enc[1], [0, 0, 0.5, 0.5])       # 3 halfway between 1 and 5
+  np.testing.assert_allclose(enc[2], [1, 0, 0, 0])           # clipped below
+  np.testing.assert_allclose(enc[3], [0, 0, 0, 1])           # clipped above
+  np.testing.assert_allclose(enc[4], [0, 0, 1, 0], atol=1e-7)
+
+
+def test_twohot_bins_and_mean():
+  bins = dists.twohot_bins()
+  assert bins.shape == (255,) and float(bins[127]) == 0.0
+  np.testing.assert_allclose(float(bins[-1]), np.expm1(20.0), rtol=1e-5)
+  # Zero logits (a zero-initialised output layer) predict exactly 0: the bins are symmetric.
+  assert float(dists.TwoHot(jnp.zeros(255), bins).mean()) == 0.0
+  # Logits equal to log of a two-hot target give back the target's value.
+  target = dists.twohot_encode(jnp.array(3.7), bins)
+  head = dists.TwoHot(jnp.log(target + 1e-30), bins)
+  np.testing.assert_allclose(float(head.mean()), 3.7, rtol=1e-4)
+  np.testing.assert_allclose(float(head.log_prob(jnp.array(3.7))),
+                             float(jnp.sum(target * jnp.log(target + 1e-30))), atol=1e-4)
+
+
+def test_unimix_and_straight_through():
+  probs = dists.unimix_probs(jnp.array([0.0, np.log(3.0)]), 0.01)
+  np.testing.assert_allclose(probs, [0.99 * 0.25 + 0.005, 0.99 * 0.75 + 0.005], rtol=1e-6)
+  sample = dists.straight_through_sample(jax.random.PRNGKey(0), probs)
+  assert set(np.asarray(sample).round(6).tolist()) <= {0.0, 1.0}
+  grad = jax.grad(lambda l: dists.straight_through_sample(
+      jax.random.PRNGKey(0), dists.unimix_probs(l, 0.01))[1])(jnp.zeros(2))
+  np.testing.assert_allclose(grad, 0.99 * np.array([-0.25, 0.25]), rtol=1e-5)
+
+
+def test_categorical_kl_and_entropy_by_hand():
+  p, q = jnp.array([0.5, 0.5]), jnp.array([0.25, 0.75])
+  np.testing.assert_allclose(float(dists.categorical_kl(p, q)),
+                             0.5 * np.log(2) + 0.5 * np.log(2 / 3), rtol=1e-6)
+  np.testing.assert_allclose(float(dists.categorical_entropy(p)), np.log(2), rtol=1e-6)
+
+
+def test_bounded_normal():
+  d = dists.BoundedNormal(jnp.array([0.0, 100.0]), jnp.array([-2.0, 50.0]))
+  np.testing.assert_allclose(d.mean, [0.0, 1.0], atol=1e-6)
+  np.testing.assert_allclose(d.std, [0.9 * 0.5 + 0.1, 1.0], rtol=1e-6)
+  x = jnp.array([0.55, 1.0])
+  ref = -0.5 * (0.55 / 0.55) ** 2 - np.log(0.55) - 0.5 * np.log(2 * np.pi) - 0.5 * np.log(2 * np.pi)
+  np.testing.assert_allclose(float(d.log_prob(x)), ref, rtol=1e-5)
+
+
+def test_agc_by_hand():
+  tx = optim.adaptive_grad_clip(0.3)
+  params = {'a': jnp.array([3.0, 4.0]), 'b': jnp.array([0.0])}      # ||a|| = 5, ||b|| = 0
+  grads = {'a': jnp.array([6.0, 8.0]), 'b': jnp.array([1.0])}       # ||g_a|| = 10 > 0.3 * 5
+  out, _ = tx.update(grads, tx.init(params), params)
+  np.testing.assert_allclose(out['a'], np.array([6.0, 8.0]) * 1.5 / 10, rtol=1e-6)
+  np.testing.assert_allclose(out['b'], [0.3 * 1e-3], rtol=1e-6)     # limit 0.3 * pmin
+  small = {'a': jnp.array([0.3, 0.4]), 'b': jnp.array([1e-5])}
+  out, _ = tx.update(small, tx.init(params), params)
+  np.testing.assert_allclose(out['a'], small['a'])                  # under the limit: unchanged
+  with pytest.raises(ValueError, match='params'):
+    tx.update(grads, tx.init(params))
+
+
+def test_laprop_two_steps_by_hand():
+  b1, b2, eps = 0.9, 0.999, 1e-20
+  tx = optim.scale_by_laprop(b1, b2, eps)
+  p = jnp.zeros(1)
+  state = tx.init(p)
+  g1, g2 = 2.0, -1.0
+  s1, state = tx.update(jnp.array([g1]), state)
+  nu1 = (1 - b2) * g1 ** 2
+  u1 = g1 / np.sqrt(nu1 / (1 - b2))
+  mu1 = (1 - b1) * u1
+  np.testing.assert_allclose(s1, [mu1 / (1 - b1)], rtol=1e-5)       # = sign(g) on step 1
+  s2, state = tx.update(jnp.array([g2]), state)
+  nu2 = b2 * nu1 + (1 - b2) * g2 ** 2
+  u2 = g2 / np.sqrt(nu2 / (1 - b2 ** 2))
+  mu2 = b1 * mu1 + (1 - b1) * u2
+  np.testing.assert_allclose(s2, [mu2 / (1 - b1 ** 2)], rtol=1e-5)
+
+
+def test_full_optimizer_warmup():
+  tx = optim.make_optimizer(lr=4e-5, warmup=1000, agc=0.3, eps=1e-20, beta1=0.9, beta2=0.999)
+  params = {'w': jnp.ones(3)}
+  state = tx.init(params)
+  upd, state = tx.update({'w': jnp.full(3, 0.01)}, state, params)
+  np.testing.assert_allclose(upd['w'], 0.0)                          # lr(0) = 0
+  upd, state = tx.update({'w': jnp.full(3, 0.01)}, state, params)
+  np.testing.assert_allclose(upd['w'], -4e-5 * 1 / 1000 * 1.0, rtol=1e-4)
