@@ -1,0 +1,194 @@
+"""DreamerV3's recurrent state-space model: block-diagonal GRU core, prior and posterior.
+
+The sequence model is never swapped for a KAN (the paper keeps the GRU in every variant).
+
+State: deter h [B, D] and stoch z one-hot [B, S, C] (S latents of C classes).
+- core(h, z, a): a /= sg(max(1, |a|)); Linear(H) -> RMSNorm -> SiLU of h, of flat z and of a;
+  concat (3H); `blocks` groups each see [their D/blocks slice of h, the 3H vector];
+  block-diagonal Linear to D, RMSNorm, SiLU; block-diagonal Linear to 3D split per group into
+  reset, candidate, update; r = sigmoid(r), c = tanh(r * c), u = sigmoid(u - 1);
+  h' = u * c + (1 - u) * h.
+- prior (img step): `img_layers` x [Linear(H) -> RMSNorm -> SiLU] on h', then Linear(S * C).
+- posterior (obs step): concat(h', embed) -> `obs_layers` x [...] -> Linear(S * C).
+- Categorical latents with `unimix`, sampled straight-through. On is_first, h, z and the
+  previous action are reset to zero.
+
+`observe` and `imagine` scan the steps over time with lax.scan (unroll configurable).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mjx_kandreamer import dists
+from mjx_kandreamer.kan import RMSNorm, dreamer_init
+from mjx_kandreamer.nets import Linear
+
+
+class RSSMState(NamedTuple):
+  deter: jax.Array       # [B, D]
+  stoch: jax.Array       # [B, S, C] one-hot (straight-through)
+
+
+class BlockLinear(nn.Module):
+  """Block-diagonal Linear: x [B, G, I] -> [B, G, O] with a kernel [G, I, O] and bias [G * O]."""
+  features_per_block: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    g, i = x.shape[-2:]
+    kernel = self.param('kernel', dreamer_init((1,)), (g, i, self.features_per_block), jnp.float32)
+    bias = self.param('bias', nn.initializers.zeros, (g * self.features_per_block,), jnp.float32)
+    y = jnp.einsum('...gi,gio->...go', x.astype(self.dtype), kernel.astype(self.dtype))
+    return y + bias.reshape(g, self.features_per_block).astype(self.dtype)
+
+
+class DenseNormAct(nn.Module):
+  """Linear -> RMSNorm -> SiLU, DreamerV3's hidden layer."""
+  units: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    return nn.silu(RMSNorm(dtype=self.dtype, name='norm')(Linear(self.units, self.dtype, name='linear')(x)))
+
+
+class RSSM(nn.Module):
+  deter: int = 2048
+  hidden: int = 256
+  stoch: int = 32
+  classes: int = 16
+  blocks: int = 8
+  img_layers: int = 2
+  obs_layers: int = 1
+  unimix: float = 0.01
+  dtype: Any = jnp.float32
+
+  def setup(self):
+    if self.deter % self.blocks:
+      raise ValueError(f'rssm.deter ({self.deter}) must be divisible by rssm.blocks ({self.blocks})')
+    h, g, d, dt = self.hidden, self.blocks, self.deter, self.dtype
+    self.in_deter = DenseNormAct(h, dt)
+    self.in_stoch = DenseNormAct(h, dt)
+    self.in_action = DenseNormAct(h, dt)
+    self.core_hidden = BlockLinear(d // g, dt)
+    self.core_norm = RMSNorm(dtype=dt)
+    self.core_gates = BlockLinear(3 * d // g, dt)
+    self.prior_layers = [DenseNormAct(h, dt) for _ in range(self.img_layers)]
+    self.prior_out = Linear(self.stoch * self.classes, dt)
+    self.post_layers = [DenseNormAct(h, dt) for _ in range(self.obs_layers)]
+    self.post_out = Linear(self.stoch * self.classes, dt)
+
+  def initial(self, batch: int) -> RSSMState:
+    return RSSMState(jnp.zeros((batch, self.deter), jnp.float32),
+                     jnp.zeros((batch, self.stoch, self.classes), jnp.float32))
+
+  def core(self, deter, stoch, action):
+    g, d = self.blocks, self.deter
+    action = action / jax.lax.stop_gradient(jnp.maximum(1.0, jnp.abs(action)))
+    x = jnp.concatenate([self.in_deter(deter),
+                         self.in_stoch(stoch.reshape(*stoch.shape[:-2], -1)),
+                         self.in_action(action)], -1)
+    x = jnp.broadcast_to(x[..., None, :], (*x.shape[:-1], g, x.shape[-1]))
+    h_blocks = deter.reshape(*deter.shape[:-1], g, d // g).astype(self.dtype)
+    x = self.core_hidden(jnp.concatenate([h_blocks, x.astype(self.dtype)], -1))
+    x = nn.silu(self.core_norm(x.reshape(*x.shape[:-2], d)))
+    gates = self.core_gates(x.reshape(*x.shape[:-1], g, d // g)).astype(jnp.float32)
+    reset, cand, update = jnp.split(gates, 3, axis=-1)        # per group, as the official code
+    flat = lambda t: t.reshape(*t.shape[:-2], d)
+    reset, cand, update = flat(reset), flat(cand), flat(update)
+    reset = jax.nn.sigmoid(reset)
+    cand = jnp.tanh(reset * cand)
+    update = jax.nn.sigmoid(update - 1.0)
+    return update * cand + (1.0 - update) * deter
+
+  def prior_logits(self, deter):
+    x = deter
+    for layer in self.prior_layers:
+      x = layer(x)
+    x = self.prior_out(x)
+    return x.astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch, self.classes)
+
+  def post_logits(self, deter, embed):
+    x = jnp.concatenate([deter.astype(self.dtype), embed.astype(self.dtype)], -1)
+    for layer in self.post_layers:
+      x = layer(x)
+    x = self.post_out(x)
+    return x.astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch, self.classes)
+
+  def probs(self, logits):
+    return dists.unimix_probs(logits, self.unimix)
+
+  def img_step(self, state: RSSMState, action, key):
+    deter = self.core(state.deter, state.stoch, action)
+    logits = self.prior_logits(deter)
+    stoch = dists.straight_through_sample(key, self.probs(logits))
+    return RSSMState(deter, stoch), logits
+
+  def obs_step(self, state: RSSMState, prev_action, embed, is_first, key):
+    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+    state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
+    prev_action = prev_action * keep
+    deter = self.core(state.deter, state.stoch, prev_action)
+    prior = self.prior_logits(deter)
+    post = self.post_logits(deter, embed)
+    stoch = dists.straight_through_sample(key, self.probs(post))
+    return RSSMState(deter, stoch), post, prior
+
+  def __call__(self, state, prev_action, embed, is_first, key):
+    """One observe step (used to initialise all parameters)."""
+    return self.obs_step(state, prev_action, embed, is_first, key)
+
+
+def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first, key,
+            unroll: int = 1):
+  """Posterior rollout over time. Inputs are batch-major [B, T, ...]; returns states [B, T, ...],
+  posterior and prior logits [B, T, S, C], and the last state."""
+  swap = lambda x: jnp.swapaxes(x, 0, 1)
+  keys = jax.random.split(key, prev_actions.shape[1])
+
+  def step(state, inputs):
+    a, e, f, k = inputs
+    state, post, prior = rssm.apply(params, state, a, e, f, k, method=RSSM.obs_step)
+    return state, (state, post, prior)
+
+  last, (states, post, prior) = jax.lax.scan(
+      step, start, (swap(prev_actions), swap(embeds), swap(is_first), keys), unroll=unroll)
+  return jax.tree_util.tree_map(swap, states), swap(post), swap(prior), last
+
+
+def imagine(rssm: RSSM, params, start: RSSMState, policy: Callable, horizon: int, key,
+            unroll: int = 1):
+  """Prior rollout: a_t = policy(state_t, key); returns states [H + 1, B, ...] (start first)
+  and actions [H + 1, B, A] (the last action is the policy's at the final state)."""
+  def step(carry, k):
+    state = carry
+    k_act, k_img = jax.random.split(k)
+    action = policy(state, k_act)
+    nxt, _ = rssm.apply(params, state, action, k_img, method=RSSM.img_step)
+    return nxt, (state, action)
+
+  keys = jax.random.split(key, horizon + 1)
+  last, (states, actions) = jax.lax.scan(step, start, keys[:-1], length=horizon, unroll=unroll)
+  final_action = policy(last, keys[-1])
+  states = jax.tree_util.tree_map(lambda s, l: jnp.concatenate([s, l[None]], 0), states, last)
+  actions = jnp.concatenate([actions, final_action[None]], 0)
+  return states, actions
+
+
+def kl_losses(post_logits, prior_logits, unimix: float = 0.01, free_nats: float = 1.0):
+  """DreamerV3's dynamics and representation losses per (b, t), KL summed over the latents.
+
+  dyn = max(free, KL[sg(post) || prior]); rep = max(free, KL[post || sg(prior)]).
+  """
+  post = dists.unimix_probs(post_logits, unimix)
+  prior = dists.unimix_probs(prior_logits, unimix)
+  sg = jax.lax.stop_gradient
+  dyn = jnp.sum(dists.categorical_kl(sg(post), prior), -1)
+  rep = jnp.sum(dists.categorical_kl(post, sg(prior)), -1)
+  return jnp.maximum(free_nats, dyn), jnp.maximum(free_nats, rep)
