@@ -83,6 +83,12 @@ class KANStack(nn.Module):
     return x
 
 
+def _conv(features, kernel, dtype, name):
+  """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters."""
+  return nn.Conv(features, (kernel, kernel), padding='SAME', dtype=dtype, param_dtype=jnp.float32,
+                 kernel_init=dreamer_init((0, 1, 2)), name=name)
+
+
 def _image_in(image):
   return image.astype(jnp.float32) / 255.0 - 0.5
 
@@ -100,9 +106,7 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = nn.Conv(self.depth * m, (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
-                  param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)),
-                  name=f'conv{i}')(x)
+      x = _conv(self.depth * m, self.kernel, self.dtype, f'conv{i}')(x)
       x = nn.max_pool(x, (2, 2), (2, 2))
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
@@ -127,12 +131,10 @@ class ConvDecoder(nn.Module):
     x = nn.silu(RMSNorm(dtype=self.dtype, name='norm_in')(x))
     for i, c in enumerate(chans[1:]):
       x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-      x = nn.Conv(c, (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
-                  param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)), name=f'conv{i}')(x)
+      x = _conv(c, self.kernel, self.dtype, f'conv{i}')(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    x = nn.Conv(self.image_shape[-1], (self.kernel, self.kernel), padding='SAME', dtype=self.dtype,
-                param_dtype=jnp.float32, kernel_init=dreamer_init((0, 1, 2)), name='out')(x)
+    x = _conv(self.image_shape[-1], self.kernel, self.dtype, 'out')(x)
     return jax.nn.sigmoid(x.astype(jnp.float32)).reshape(*lead, *self.image_shape)
 
 
