@@ -19,7 +19,8 @@ def make(name: str, **options):
   """Builds the environment `name` (walker_walk, walker_stand, walker_run).
 
   Options (keyword only): action_repeat=2, image_size=64, camera='side', shadows=True,
-  reflection=True, supersample=1, solver_iterations=None, ls_iterations=None.
+  reflection=True, supersample=1, solver_iterations=10, ls_iterations=10 (None: the model's
+  own, MuJoCo's 100 and 50).
   """
   if name not in _TASKS:
     raise ValueError(f'unknown environment {name!r}; known: {", ".join(names())}')
