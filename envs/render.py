@@ -293,24 +293,31 @@ def _pixel_rays(scene: Scene, size: int, supersample: int):
   return _normalize(d.reshape(-1, 3)), n
 
 
+def _camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
+  """Primary ray origins and unit directions [P, 3] in the world, and the tracked COM."""
+  com = subtree_com[scene.track_body]
+  dirs_cam, _ = _pixel_rays(scene, size, supersample)
+  rd = dirs_cam @ scene.cam_mat.T
+  return jnp.broadcast_to(com + scene.cam_offset, rd.shape), rd, com
+
+
+def _capsule_segments(scene: Scene, geom_xpos, geom_xmat):
+  """End points a, b [G, 3] of every drawn capsule's segment."""
+  centre = geom_xpos[scene.capsule_ids]
+  half = scene.capsule_half[:, None] * geom_xmat[scene.capsule_ids][:, :, 2]
+  return centre - half, centre + half
+
+
 def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
   """Renders one frame, uint8 [size, size, 3], from MJX pose data of one world.
 
   geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3], subtree_com [nbody, 3] (as in mjx.Data).
   """
   size, ss = options.image_size, options.supersample
-  com = subtree_com[scene.track_body]
-  eye = com + scene.cam_offset
+  ro, rd, com = _camera_rays(scene, size, ss, subtree_com)
   light_pos = com + scene.light_offset
-  dirs_cam, n = _pixel_rays(scene, size, ss)
-  rd = dirs_cam @ scene.cam_mat.T
-  ro = jnp.broadcast_to(eye, rd.shape)
   head_dir = scene.cam_mat[:, 2]                     # towards the viewer: light along the view
-
-  centre = geom_xpos[scene.capsule_ids]
-  axis = geom_xmat[scene.capsule_ids][:, :, 2]
-  a = centre - scene.capsule_half[:, None] * axis
-  b = centre + scene.capsule_half[:, None] * axis
+  a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
   radius = scene.capsule_radius
 
   def occluded(points):
@@ -364,12 +371,7 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
 def silhouette(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
   """Boolean [size, size]: which pixel centres see a capsule first (the walker's mask)."""
   size = options.image_size
-  com = subtree_com[scene.track_body]
-  dirs_cam, _ = _pixel_rays(scene, size, 1)
-  rd = dirs_cam @ scene.cam_mat.T
-  ro = jnp.broadcast_to(com + scene.cam_offset, rd.shape)
-  centre = geom_xpos[scene.capsule_ids]
-  axis = geom_xmat[scene.capsule_ids][:, :, 2]
-  half = scene.capsule_half[:, None] * axis
-  t, _ = _first_capsule(ro, rd, centre - half, centre + half, scene.capsule_radius)
+  ro, rd, _ = _camera_rays(scene, size, 1, subtree_com)
+  a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
+  t, _ = _first_capsule(ro, rd, a, b, scene.capsule_radius)
   return (t < _FAR).reshape(size, size)
