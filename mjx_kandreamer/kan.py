@@ -5,8 +5,13 @@ over inputs: y_o = sum_i phi_oi(x_i).
 
 - KAN:     phi(x) = w_b * silu(x) + w_s * sum_j c_j B_j(x), cubic B-splines (k = 3) on a fixed
            uniform grid of G = 8 intervals over [-5, 5]; w_b trainable per edge, initialised
-           N(0, (0.5/sqrt(in))^2); w_s = 1/sqrt(in) fixed; coefficients [in, out, G + k]
+           N(0, (0.5/sqrt(in))^2); w_s = 1/sqrt(in); coefficients [in, out, G + k]
            contracted with the basis by one einsum.
+           `spline_scale`: 'fixed' (default) keeps w_s a constant; 'per_edge' makes it a
+           trainable [in, out] tensor initialised at 1/sqrt(in) (efficient-kan's standalone
+           spline scaler). The paper's Table A1 totals imply 13 trainable values per edge, i.e.
+           'per_edge' (configs/kan_*.toml derive it); the text says w_s is "fixed at a value
+           scaled by 1/sqrt(D_in)", which 'fixed' follows.
 - FastKAN: phi(x) = w_b * b(x) + w_s * sum_k c_k exp(-((x - mu_k)/h)^2), G = 8 fixed centres
            on [-2, 2], h = (hi - lo)/(G - 1); w_b = w_s = 1, the base branch is an ordinary
            Linear of silu(x) (DreamerV3's init, with bias), the RBF features [N, D, G] are
@@ -16,8 +21,8 @@ over inputs: y_o = sum_i phi_oi(x_i).
            on the [-2, 2] grid whatever their scale; the base branch sees the raw input, as in
            the reference fast-kan (which uses LayerNorm there).
 
-Grids, centres and w_s are constants, not parameters. Bases are computed in float32 whatever
-the input dtype (a bf16 basis is off by ~1e-2) and cast to the compute dtype just before the
+Grids and centres are constants, not parameters (w_s too, unless spline_scale='per_edge').
+Bases are computed in float32 whatever the input dtype (a bf16 basis is off by ~1e-2) and cast to the compute dtype just before the
 contraction. Any leading batch dimensions are accepted.
 """
 
@@ -33,6 +38,7 @@ import numpy as np
 # The paper's values (Section 4.4); configs/ repeat them per module.
 KAN_GRID, KAN_ORDER, KAN_RANGE = 8, 3, (-5.0, 5.0)
 FASTKAN_GRID, FASTKAN_RANGE = 8, (-2.0, 2.0)
+SPLINE_SCALES = ('fixed', 'per_edge')
 
 
 def bspline_basis(x, lo: float, hi: float, grid_size: int, order: int) -> jax.Array:
@@ -108,10 +114,13 @@ class KAN(nn.Module):
   order: int = KAN_ORDER
   grid_range: tuple = KAN_RANGE
   coef_init_scale: float = 0.1
+  spline_scale: str = 'fixed'       # 'fixed' | 'per_edge' (see the module docstring)
   dtype: Any = jnp.float32          # compute dtype; parameters stay float32
 
   @nn.compact
   def __call__(self, x):
+    if self.spline_scale not in SPLINE_SCALES:
+      raise ValueError(f'KAN spline_scale must be one of {SPLINE_SCALES}, got {self.spline_scale!r}')
     x, lead = _flatten(x)
     d_in, nb = x.shape[-1], self.grid_size + self.order
     base_std = 0.5 / np.sqrt(d_in)
@@ -120,7 +129,11 @@ class KAN(nn.Module):
     # Small noise on the coefficients (pykan / efficient-kan fit c to noise of scale ~0.1/G).
     coef = self.param('spline_coef', nn.initializers.normal(self.coef_init_scale / self.grid_size),
                       (d_in, self.features, nb), jnp.float32)
-    w_s = 1.0 / np.sqrt(d_in)                          # fixed, not a parameter
+    w_s = 1.0 / np.sqrt(d_in)
+    if self.spline_scale == 'per_edge':
+      scale = self.param('spline_scale', nn.initializers.constant(w_s), (d_in, self.features),
+                         jnp.float32)
+      coef, w_s = coef * scale[..., None], 1.0          # folded into the coefficients: one einsum
     basis = bspline_basis(x, *self.grid_range, self.grid_size, self.order).astype(self.dtype)
     base = nn.silu(x.astype(self.dtype)) @ w_b.astype(self.dtype)
     spline = jnp.einsum('nib,iob->no', basis, coef.astype(self.dtype))
@@ -151,9 +164,11 @@ class FastKAN(nn.Module):
     return (base + rbf).reshape(*lead, self.features)
 
 
-def kan_param_count(d_in: int, d_out: int, grid_size: int = KAN_GRID, order: int = KAN_ORDER) -> int:
-  """Closed form: spline coefficients + base weights."""
-  return d_in * d_out * (grid_size + order) + d_in * d_out
+def kan_param_count(d_in: int, d_out: int, grid_size: int = KAN_GRID, order: int = KAN_ORDER,
+                    spline_scale: str = 'fixed') -> int:
+  """Closed form: spline coefficients + base weights (+ one spline scale per edge)."""
+  per_edge = grid_size + order + 1 + (spline_scale == 'per_edge')
+  return d_in * d_out * per_edge
 
 
 def fastkan_param_count(d_in: int, d_out: int, grid_size: int = FASTKAN_GRID,

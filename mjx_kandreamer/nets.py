@@ -64,8 +64,10 @@ class KANStack(nn.Module):
   depth: int
   kind: str = 'kan'
   grid_size: int | None = None      # None: the layer's default (the paper's values, kan.py)
-  order: int | None = None
+  order: int | None = None          # KAN only
   grid_range: Sequence[float] | None = None
+  spline_scale: str | None = None   # KAN only: 'fixed' | 'per_edge'
+  input_norm: bool | None = None    # FastKAN only
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -74,12 +76,14 @@ class KANStack(nn.Module):
           if v is not None}
     if 'grid_range' in kw:
       kw['grid_range'] = tuple(kw['grid_range'])
+    if self.kind == 'kan':
+      kw.update({k: v for k, v in (('order', self.order), ('spline_scale', self.spline_scale))
+                 if v is not None})
+    elif self.input_norm is not None:
+      kw['input_norm'] = self.input_norm
+    layer = KAN if self.kind == 'kan' else FastKAN
     for i in range(self.depth):
-      if self.kind == 'kan':
-        order = {} if self.order is None else {'order': self.order}
-        x = KAN(self.width, **kw, **order, dtype=self.dtype, name=f'kan{i}')(x)
-      else:
-        x = FastKAN(self.width, **kw, dtype=self.dtype, name=f'fastkan{i}')(x)
+      x = layer(self.width, **kw, dtype=self.dtype, name=f'{self.kind}{i}')(x)
     return x
 
 
@@ -113,21 +117,44 @@ class ConvEncoder(nn.Module):
 
 
 class ConvDecoder(nn.Module):
-  """Features -> (4, 4, C) -> nearest-2x upsample + Conv 5x5 stages -> 3 channels -> sigmoid."""
+  """DreamerV3's CNN decoder of feat = concat(deter, flat stoch).
+
+  The (4, 4, C) seed image is the sum of a block-linear map of deter (`blocks` groups, each
+  filling C / blocks channels) and Linear(stoch_units) -> RMSNorm -> SiLU -> Linear of the
+  stoch part; then RMSNorm -> SiLU, stages of nearest-2x upsample + Conv 5x5 + RMSNorm + SiLU,
+  a last upsample and Conv 5x5 to 3 channels, sigmoid.
+  """
+  deter: int
   image_shape: Sequence[int] = (64, 64, 3)
   depth: int = 16
   mults: Sequence[int] = (2, 3, 4, 4)
   kernel: int = 5
+  stoch_units: int = 512
+  blocks: int = 8
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, feat):
+    from mjx_kandreamer.rssm import BlockLinear      # rssm imports this module
     lead = feat.shape[:-1]
+    feat = feat.reshape(-1, feat.shape[-1])
+    deter, stoch = feat[:, :self.deter], feat[:, self.deter:]
     stages = len(self.mults)
     side = self.image_shape[0] // 2 ** stages
     chans = [self.depth * m for m in reversed(self.mults)]
-    x = Linear(side * side * chans[0], self.dtype, name='project')(feat.reshape(-1, feat.shape[-1]))
-    x = x.reshape(-1, side, side, chans[0])
+    g = self.blocks
+    if self.deter % g or chans[0] % g:
+      raise ValueError(f'decoder: deter ({self.deter}) and channels ({chans[0]}) must be '
+                       f'divisible by blocks ({g})')
+    x0 = BlockLinear(side * side * chans[0] // g, self.dtype, name='deter_proj')(
+        deter.reshape(-1, g, self.deter // g))
+    # (g h w c) -> h w (g c): each group owns C / g channels of every pixel.
+    x0 = x0.reshape(-1, g, side, side, chans[0] // g).transpose(0, 2, 3, 1, 4)
+    x0 = x0.reshape(-1, side, side, chans[0])
+    x1 = Linear(self.stoch_units, self.dtype, name='stoch_hidden')(stoch)
+    x1 = nn.silu(RMSNorm(dtype=self.dtype, name='stoch_norm')(x1))
+    x1 = Linear(side * side * chans[0], self.dtype, name='stoch_proj')(x1)
+    x = x0 + x1.reshape(-1, side, side, chans[0])
     x = nn.silu(RMSNorm(dtype=self.dtype, name='norm_in')(x))
     for i, c in enumerate(chans[1:]):
       x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
@@ -155,7 +182,11 @@ class KANEncoder(nn.Module):
 
 
 class KANDecoder(nn.Module):
-  """Features -> KAN / FastKAN hidden layers -> one KAN layer to 12288 -> image, sigmoid."""
+  """Features -> `depth` KAN / FastKAN layers -> Linear to 12288 -> image, sigmoid.
+
+  The flat output is a Linear map of the KAN features: with a KAN layer there the paper's
+  KAN-Vis / FKAN-Vis totals are exceeded by ~1.2M (derivation in configs/kan_vis.toml).
+  """
   width: int
   depth: int
   kind: str = 'kan'
@@ -165,12 +196,9 @@ class KANDecoder(nn.Module):
 
   @nn.compact
   def __call__(self, feat):
-    kw = self.layer_kwargs or {}
-    x = feat
-    if self.depth > 1:
-      x = KANStack(self.width, self.depth - 1, self.kind, dtype=self.dtype, **kw, name='stack')(x)
-    x = KANStack(int(np.prod(self.image_shape)), 1, self.kind, dtype=self.dtype, **kw,
-                 name='out')(x)
+    x = KANStack(self.width, self.depth, self.kind, dtype=self.dtype,
+                 **(self.layer_kwargs or {}), name='stack')(feat)
+    x = Linear(int(np.prod(self.image_shape)), self.dtype, name='out')(x)
     x = jax.nn.sigmoid(x.astype(jnp.float32))
     return x.reshape(*feat.shape[:-1], *self.image_shape)
 
@@ -186,13 +214,18 @@ def _check(module, kind, width, depth, allowed):
 
 def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
                   *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
-                  image_shape: Sequence[int] = (64, 64, 3), grid_size: int | None = None,
+                  cnn_kernel: int = 5, image_shape: Sequence[int] = (64, 64, 3),
+                  deter: int | None = None, decoder_stoch_units: int = 512,
+                  decoder_blocks: int = 8, grid_size: int | None = None,
                   order: int | None = None, grid_range: Sequence[float] | None = None,
+                  spline_scale: str | None = None, input_norm: bool | None = None,
                   dtype: Any = jnp.float32) -> nn.Module:
   """The backbone of DreamerV3 module `module` ('reward', ..., 'decoder') of kind `kind`.
 
-  `width` / `depth` size MLP and KAN stacks; `cnn_depth` / `cnn_mults` size the CNNs; `grid_size`,
-  `order` and `grid_range` override the KAN / FastKAN defaults (8, 3, [-5, 5] / 8, [-2, 2]).
+  `width` / `depth` size MLP and KAN stacks; `cnn_*` size the CNNs; the CNN decoder also needs
+  `deter` (the size of the deter part of its input) and its stoch projection width.
+  `grid_size`, `order`, `grid_range`, `spline_scale` and `input_norm` override the KAN /
+  FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True).
   """
   if module == 'sequence':
     raise ValueError('sequence: the GRU sequence model is never swapped (rssm.py builds it)')
@@ -210,18 +243,24 @@ def make_backbone(module: str, kind: str, width: int | None = None, depth: int |
   if kind in ('kan', 'fastkan'):
     if grid_size is not None:
       kw['grid_size'] = grid_size
-    if kind == 'kan' and order is not None:
-      kw['order'] = order
     if grid_range is not None:
       kw['grid_range'] = tuple(grid_range)
+    if kind == 'kan':
+      kw.update({k: v for k, v in (('order', order), ('spline_scale', spline_scale))
+                 if v is not None})
+    elif input_norm is not None:
+      kw['input_norm'] = input_norm
   if kind == 'mlp':
     return MLP(width, depth, dtype=dtype, name=module)
   if module in VECTOR_MODULES:
     return KANStack(width, depth, kind, dtype=dtype, **kw, name=module)
   if module == 'encoder':
     if kind == 'cnn':
-      return ConvEncoder(cnn_depth, tuple(cnn_mults), dtype=dtype, name=module)
+      return ConvEncoder(cnn_depth, tuple(cnn_mults), cnn_kernel, dtype=dtype, name=module)
     return KANEncoder(width, depth, kind, kw, dtype=dtype, name=module)
   if kind == 'cnn':
-    return ConvDecoder(tuple(image_shape), cnn_depth, tuple(cnn_mults), dtype=dtype, name=module)
+    if deter is None:
+      raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
+    return ConvDecoder(deter, tuple(image_shape), cnn_depth, tuple(cnn_mults), cnn_kernel,
+                       decoder_stoch_units, decoder_blocks, dtype=dtype, name=module)
   return KANDecoder(width, depth, kind, tuple(image_shape), kw, dtype=dtype, name=module)

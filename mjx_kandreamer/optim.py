@@ -65,8 +65,8 @@ def scale_by_laprop(b1: float = 0.9, b2: float = 0.999, eps: float = 1e-20) -> o
 
 
 def make_optimizer(lr: float, warmup: int, agc: float, eps: float, beta1: float,
-                   beta2: float) -> optax.GradientTransformation:
+                   beta2: float, pmin: float = 1e-3) -> optax.GradientTransformation:
   """AGC -> LaProp -> -lr(t); every value from the config (configs/)."""
   schedule = optax.linear_schedule(0.0, lr, warmup) if warmup > 0 else lr
-  return optax.chain(adaptive_grad_clip(agc), scale_by_laprop(beta1, beta2, eps),
+  return optax.chain(adaptive_grad_clip(agc, pmin), scale_by_laprop(beta1, beta2, eps),
                      optax.scale_by_learning_rate(schedule))

@@ -37,10 +37,25 @@ def test_cnn_encoder_and_decoder_shapes_and_counts():
   c = [8, 12, 16, 16]
   convs = 25 * 3 * c[0] + c[0] + sum(25 * a * b + b for a, b in zip(c[:-1], c[1:]))
   assert count(p) == convs + sum(c)     # + RMSNorm scales
-  dec = nets.make_backbone('decoder', 'cnn', cnn_depth=4)
-  q = dec.init(jax.random.PRNGKey(0), jnp.ones((3, 30)))
-  out = dec.apply(q, jnp.ones((3, 30)))
-  assert out.shape == (3, 64, 64, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+  deter, stoch, units, g = 16, 14, 6, 4
+  dec = nets.make_backbone('decoder', 'cnn', cnn_depth=4, deter=deter, decoder_stoch_units=units,
+                           decoder_blocks=g)
+  q = dec.init(jax.random.PRNGKey(0), jnp.ones((3, deter + stoch)))
+  out = dec.apply(q, jnp.ones((2, 3, deter + stoch)))
+  assert out.shape == (2, 3, 64, 64, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+  seed = 4 * 4 * c[-1]
+  lin = lambda i, o: i * o + o
+  expected = (g * (deter // g) * (seed // g) + seed           # block-linear of deter
+              + lin(stoch, units) + units + lin(units, seed)  # stoch MLP (+ norm scale)
+              + c[-1]                                          # seed norm
+              + sum(25 * a * b + b + b for a, b in zip(c[::-1][:-1], c[::-1][1:]))
+              + 25 * c[0] * 3 + 3)
+  assert count(q) == expected
+
+
+def test_cnn_decoder_needs_deter():
+  with pytest.raises(ValueError, match='decoder.*deter'):
+    nets.make_backbone('decoder', 'cnn')
 
 
 @pytest.mark.parametrize('kind', ['kan', 'fastkan'])
@@ -55,13 +70,25 @@ def test_kan_image_modules_flatten_and_reshape(kind):
   feat = jnp.ones((2, 3, 10))
   q = dec.init(jax.random.PRNGKey(0), feat)
   assert dec.apply(q, feat).shape == (2, 3, 64, 64, 3)
-  assert count(q) == per_layer(10, 4) + per_layer(4, 64 * 64 * 3)
+  flat = 64 * 64 * 3
+  assert count(q) == per_layer(10, 4) + per_layer(4, 4) + 4 * flat + flat   # + Linear out
 
 
 def test_grid_overrides_reach_the_layers():
   net = nets.make_backbone('reward', 'kan', width=3, depth=1, grid_size=5, order=2)
   p = net.init(jax.random.PRNGKey(0), jnp.ones((1, 4)))
   assert count(p) == kan.kan_param_count(4, 3, 5, 2)
+
+
+def test_per_edge_spline_scale_is_trainable_and_counted():
+  net = nets.make_backbone('actor', 'kan', width=3, depth=1, spline_scale='per_edge')
+  x = jnp.linspace(-3, 3, 8).reshape(2, 4)
+  p = net.init(jax.random.PRNGKey(0), x)
+  assert count(p) == kan.kan_param_count(4, 3, spline_scale='per_edge') == 4 * 3 * 13
+  fixed = nets.make_backbone('actor', 'kan', width=3, depth=1)
+  q = {'params': {'kan0': {k: v for k, v in p['params']['kan0'].items() if k != 'spline_scale'}}}
+  # At init the per-edge scale equals the fixed w_s, so both layers compute the same function.
+  np.testing.assert_allclose(net.apply(p, x), fixed.apply(q, x), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize('args,match', [

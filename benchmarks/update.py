@@ -1,0 +1,139 @@
+"""Milliseconds per full DreamerV3 update (world model + imagination + actor + critic + optimizer).
+
+python benchmarks/update.py --configs baseline fkan_pred --out bench_update.jsonl
+python benchmarks/update.py --configs baseline --set train.imagine_unroll=1   # a lever
+
+Each config runs in its own process (so peak device memory is per config), at the config's
+real sizes (B=16, T=64 + 1 context step, horizon 15 for the paper's values). The batch is
+random uint8 frames and random actions/rewards (never zeros), with the replay-context latents
+drawn at random too. Reported: compile seconds; median ms of a synchronised single update
+(`single_ms`); ms per update when `--queue` updates are dispatched back to back and synchronised
+once (`queued_ms`, what a training loop sees); ms per update inside one jitted lax.scan over
+`--queue` updates (`scan_ms`, the fused loop's form); peak device memory.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def fake_batch(cfg, key):
+  import jax
+  import jax.numpy as jnp
+  t = cfg.train
+  b, n = t.batch_size, t.batch_length + t.replay_context
+  m = cfg.model
+  ks = jax.random.split(key, 5)
+  size = cfg.env.image_size
+  first = jnp.zeros((b, n), bool).at[:, 0].set(True)
+  return dict(
+      image=jax.random.randint(ks[0], (b, n, size, size, 3), 0, 256).astype(jnp.uint8),
+      action=jax.random.uniform(ks[1], (b, n, 6), minval=-1, maxval=1),
+      reward=jax.random.uniform(ks[2], (b, n)),
+      is_first=first, is_last=jnp.zeros((b, n), bool), is_terminal=jnp.zeros((b, n), bool),
+      deter=jnp.tanh(jax.random.normal(ks[3], (b, n, m.deter))),
+      stoch=jax.nn.one_hot(jax.random.randint(ks[4], (b, n, m.stoch), 0, m.classes), m.classes))
+
+
+def run_one(name, overrides, repeats, queue, scan):
+  import jax
+  from benchmarks.common import device_name
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config
+  cfg = config.load(name, overrides)
+  agent = agent_lib.Agent(cfg, 6)
+  state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+  batch = fake_batch(cfg, jax.random.PRNGKey(1))
+  update = jax.jit(agent.update, donate_argnums=0)
+  t0 = time.perf_counter()
+  compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()
+  compile_s = time.perf_counter() - t0
+  keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
+  for i in range(3):
+    state, metrics, _ = compiled(state, batch, keys[i])
+  jax.block_until_ready(state)
+  finite = bool(metrics['opt/finite'])
+  times = []
+  for i in range(repeats):
+    t0 = time.perf_counter()
+    state, metrics, _ = compiled(state, batch, keys[3 + i])
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  for i in range(queue):
+    state, metrics, _ = compiled(state, batch, keys[3 + repeats + i])
+  jax.block_until_ready(state)
+  queued = (time.perf_counter() - t0) / queue
+  record = dict(config=name, overrides=list(overrides), device=device_name(),
+                jax=jax.__version__, compile_s=round(compile_s, 1),
+                single_ms=round(1e3 * statistics.median(times), 2),
+                single_min_ms=round(1e3 * min(times), 2), queued_ms=round(1e3 * queued, 2),
+                repeats=repeats, queue=queue, finite=finite,
+                batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
+                horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
+  if scan:
+    def many(state, keys):
+      def body(s, k):
+        s, m, _ = agent.update(s, batch, k)
+        return s, m['loss/total']
+      return jax.lax.scan(body, state, keys)
+    many = jax.jit(many, donate_argnums=0)
+    scan_keys = jax.random.split(jax.random.PRNGKey(4), queue)
+    c = many.lower(state, scan_keys).compile()
+    state, _ = c(state, scan_keys)
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    state, _ = c(state, scan_keys)
+    jax.block_until_ready(state)
+    record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
+  stats = jax.devices()[0].memory_stats() or {}
+  if 'peak_bytes_in_use' in stats:
+    record['peak_gib'] = round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
+  return record
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--configs', nargs='+', default=['baseline'])
+  p.add_argument('--set', dest='overrides', action='append', default=[])
+  p.add_argument('--repeats', type=int, default=30)
+  p.add_argument('--queue', type=int, default=30)
+  p.add_argument('--scan', action='store_true', help='also time a lax.scan over --queue updates')
+  p.add_argument('--out', default=None)
+  p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
+  args = p.parse_args(argv)
+  if args.child:
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.queue, args.scan)))
+    return
+  from benchmarks.common import commit, write_jsonl
+  rows = []
+  for name in args.configs:
+    cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
+           '--repeats', str(args.repeats), '--queue', str(args.queue)]
+    cmd += sum((['--set', o] for o in args.overrides), []) + (['--scan'] if args.scan else [])
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
+    if out.returncode or not lines:
+      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
+      continue
+    rec = json.loads(lines[-1])
+    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
+               command='python benchmarks/update.py ' + ' '.join(sys.argv[1:]))
+    write_jsonl(args.out, rec)
+    rows.append(rec)
+    print(json.dumps(rec), flush=True)
+  print(f'\n{"config":<10} {"compile s":>9} {"single ms":>9} {"queued ms":>9} {"scan ms":>8} {"peak GiB":>8}')
+  for r in rows:
+    print(f'{r["config"]:<10} {r["compile_s"]:>9} {r["single_ms"]:>9} {r["queued_ms"]:>9} '
+          f'{r.get("scan_ms", "-"):>8} {r.get("peak_gib", "-"):>8}')
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,325 @@
+"""The DreamerV3 agent: world-model loss, imagination, actor-critic losses, policy, one update.
+
+Everything is a pure function of pytrees, so `update` jit-compiles, scans and vmaps:
+- `AgentState`: params of every module (one dict), the slow critic, optimizer state, the
+  return-normalisation EMAs and the update counter.
+- `Agent.update(state, batch, key)` -> (state, metrics, latents): world model on the replayed
+  sequences (posterior scan, image / reward / continue / KL losses), imagination of
+  `imag_horizon` steps from every posterior state, REINFORCE actor and two-hot critic with the
+  slow-critic regulariser, the replay value loss (gradients into the world model), one optimizer
+  step over all modules (AGC -> LaProp), then the slow-critic EMA. `latents` are the fresh
+  posterior states for the replay's write-back.
+- `Agent.policy(params, carry, image, is_first, key)` -> (action, carry) for acting.
+
+Batches are batch-major dicts of [B, K + T, ...] arrays, K = train.replay_context: image uint8,
+action (the action taken at that step), reward (received on arriving at that step), is_first,
+is_last, is_terminal, and the stored latent deter [.., D] / stoch [.., S, C]. The latent of step
+K - 1 seeds the posterior scan; losses cover the last T steps (DreamerV3's replay context).
+
+Formulas (../shared/spec/DREAMERV3.md): lambda return R_t = r_{t+1} + c_{t+1} ((1 - lam) v_{t+1}
++ lam R_{t+1}), R_H = v_H; weights cumprod(c); advantage (R - v) / max(limit, EMA P95 - EMA P5).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mjx_kandreamer import dists, heads, optim
+from mjx_kandreamer import rssm as rssm_lib
+from mjx_kandreamer.config import Config
+from mjx_kandreamer.nets import make_backbone
+
+sg = jax.lax.stop_gradient
+MODULES = ('encoder', 'rssm', 'decoder', 'reward', 'continue', 'actor', 'critic')
+
+
+class RetNorm(NamedTuple):
+  lo: jax.Array
+  hi: jax.Array
+
+
+class AgentState(NamedTuple):
+  params: dict
+  slow_critic: Any
+  opt_state: Any
+  retnorm: RetNorm
+  updates: jax.Array
+
+
+class PolicyCarry(NamedTuple):
+  latent: rssm_lib.RSSMState
+  prev_action: jax.Array
+
+
+def lambda_return(reward, cont, value, lam: float):
+  """R_t = r_{t+1} + c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}), R_H = v_H.
+
+  Inputs [N, H + 1] (index 0 is the start state); returns [N, H] for t = 0 .. H - 1.
+  """
+  def step(nxt, inputs):
+    r, c, v = inputs
+    ret = r + c * ((1.0 - lam) * v + lam * nxt)
+    return ret, ret
+  xs = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[:, 1:], 0, 1)[::-1], (reward, cont, value))
+  _, rets = jax.lax.scan(step, value[:, -1], xs)
+  return jnp.swapaxes(rets[::-1], 0, 1)
+
+
+def replay_return(reward, is_last, is_terminal, boot, disc: float, lam: float):
+  """DreamerV3's return on replayed steps, bootstrapped from imagined returns `boot`.
+
+  live_t = (1 - term_t) disc, cont_t = (1 - last_t) lam,
+  R_t = r_{t+1} + live_{t+1} ((1 - cont_{t+1}) boot_{t+1} + cont_{t+1} R_{t+1}), R_{T-1} = boot_{T-1}.
+  Inputs [N, T]; returns [N, T - 1].
+  """
+  live = (1.0 - is_terminal.astype(jnp.float32)[:, 1:]) * disc
+  cont = (1.0 - is_last.astype(jnp.float32)[:, 1:]) * lam
+
+  def step(nxt, inputs):
+    r, l, c, b = inputs
+    ret = r + l * ((1.0 - c) * b + c * nxt)
+    return ret, ret
+  xs = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1)[::-1],
+                              (reward[:, 1:], live, cont, boot[:, 1:]))
+  _, rets = jax.lax.scan(step, boot[:, -1], xs)
+  return jnp.swapaxes(rets[::-1], 0, 1)
+
+
+def update_retnorm(norm: RetNorm, returns, decay: float, low: float, high: float) -> RetNorm:
+  """EMA (from 0, no debiasing) of the low / high percentiles of all returns."""
+  flat = sg(returns).reshape(-1).astype(jnp.float32)
+  lo, hi = jnp.percentile(flat, jnp.array([low, high]))
+  return RetNorm(decay * norm.lo + (1 - decay) * lo, decay * norm.hi + (1 - decay) * hi)
+
+
+def retnorm_scale(norm: RetNorm, limit: float):
+  return jnp.maximum(limit, norm.hi - norm.lo)
+
+
+def _feat(state: rssm_lib.RSSMState):
+  stoch = state.stoch.reshape(*state.stoch.shape[:-2], -1)
+  return jnp.concatenate([state.deter.astype(stoch.dtype), stoch], -1)
+
+
+def _mean_tree(tree):
+  return jax.tree_util.tree_map(jnp.mean, tree)
+
+
+class Agent:
+  """Builds every module from the config; holds no state (AgentState does)."""
+
+  def __init__(self, cfg: Config, action_size: int):
+    self.cfg = cfg
+    m = cfg.model
+    self.action_size = action_size
+    self.image_shape = (cfg.env.image_size, cfg.env.image_size, 3)
+    self.dtype = jnp.bfloat16 if m.compute_dtype == 'bfloat16' else jnp.float32
+    self.feat_size = m.deter + m.stoch * m.classes
+    self.bins = dists.twohot_bins(m.twohot_bins, -m.twohot_range, m.twohot_range)
+    self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
+                              m.obs_layers, m.unimix, dtype=self.dtype)
+    self.encoder = make_backbone('encoder', **self._backbone_kwargs('encoder'))
+    self.decoder = make_backbone('decoder', **self._backbone_kwargs('decoder'))
+    outs = {'reward': (m.twohot_bins, 0.0), 'continue': (1, 1.0),
+            'actor': (2 * action_size, m.actor_out_scale), 'critic': (m.twohot_bins, 0.0)}
+    self.heads = {}
+    for name, (n_out, scale) in outs.items():
+      kw = self._backbone_kwargs(name)
+      self.heads[name] = heads.Head(name, kw.pop('kind'), kw.pop('width'), kw.pop('depth'),
+                                    n_out, scale, kw, self.dtype)
+    o = cfg.optim
+    self.optimizer = optim.make_optimizer(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2,
+                                          pmin=o.agc_pmin)
+
+  def _module_cfg(self, name):
+    return getattr(self.cfg.model, 'continue_' if name == 'continue' else name)
+
+  def _backbone_kwargs(self, name) -> dict:
+    m, mod = self.cfg.model, self._module_cfg(name)
+    kw = dict(kind=mod.kind, width=mod.width or None, depth=mod.depth or None)
+    if mod.kind == 'kan':
+      kw.update(grid_size=m.kan.grid_size, order=m.kan.order, grid_range=m.kan.grid_range,
+                spline_scale=m.kan.spline_scale)
+    elif mod.kind == 'fastkan':
+      kw.update(grid_size=m.fastkan.grid_size, grid_range=m.fastkan.grid_range,
+                input_norm=m.fastkan.input_norm)
+    if name in ('encoder', 'decoder'):
+      if mod.kind == 'cnn':
+        kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel)
+      if name == 'decoder':
+        kw['image_shape'] = self.image_shape
+        if mod.kind == 'cnn':
+          kw.update(deter=m.deter, decoder_stoch_units=m.cnn.decoder_stoch_units,
+                    decoder_blocks=m.cnn.decoder_blocks)
+      kw['dtype'] = self.dtype
+    return kw
+
+  # ---------------------------------------------------------------- parameters and state
+
+  def init_params(self, key) -> dict:
+    m = self.cfg.model
+    keys = dict(zip(MODULES, jax.random.split(key, len(MODULES))))
+    image = jnp.zeros((1, *self.image_shape), jnp.uint8)
+    p = {'encoder': self.encoder.init(keys['encoder'], image)['params']}
+    embed = self.encoder.apply({'params': p['encoder']}, image)
+    state = self.rssm.initial(1)
+    p['rssm'] = self.rssm.init(keys['rssm'], state, jnp.zeros((1, self.action_size)), embed,
+                               jnp.ones((1,), bool), keys['rssm'])['params']
+    feat = jnp.zeros((1, self.feat_size), jnp.float32)
+    p['decoder'] = self.decoder.init(keys['decoder'], feat)['params']
+    for name, head in self.heads.items():
+      p[name] = head.init(keys[name], feat)['params']
+    del m
+    return p
+
+  def init_state(self, key) -> AgentState:
+    params = self.init_params(key)
+    return AgentState(params, jax.tree_util.tree_map(jnp.copy, params['critic']),
+                      self.optimizer.init(params), RetNorm(jnp.zeros(()), jnp.zeros(())),
+                      jnp.zeros((), jnp.int32))
+
+  def param_counts(self, params) -> dict:
+    count = lambda t: int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(t)))
+    return {name: count(params[name]) for name in MODULES}
+
+  def initial_carry(self, batch: int) -> PolicyCarry:
+    return PolicyCarry(self.rssm.initial(batch), jnp.zeros((batch, self.action_size), jnp.float32))
+
+  # ---------------------------------------------------------------- acting
+
+  def _actor(self, actor_params, feat):
+    m = self.cfg.model
+    raw = self.heads['actor'].apply({'params': actor_params}, feat)
+    return heads.actor_dist(raw, m.actor_min_std, m.actor_max_std)
+
+  def policy(self, params, carry: PolicyCarry, image, is_first, key, sample: bool = True):
+    """One acting step for N environments: image [N, H, W, 3] uint8, is_first [N]."""
+    k_obs, k_act = jax.random.split(key)
+    embed = self.encoder.apply({'params': params['encoder']}, image)
+    latent, _, _ = self.rssm.apply({'params': params['rssm']}, carry.latent, carry.prev_action,
+                                   embed, is_first, k_obs, method=rssm_lib.RSSM.obs_step)
+    dist = self._actor(params['actor'], _feat(latent))
+    action = dist.sample(k_act) if sample else dist.mean
+    return action, PolicyCarry(latent, action)
+
+  # ---------------------------------------------------------------- losses
+
+  def _split_context(self, batch):
+    k = self.cfg.train.replay_context
+    rest = {key: v[:, k:] for key, v in batch.items()}
+    if k == 0:
+      b = batch['action'].shape[0]
+      start = self.rssm.initial(b)
+      prev = jnp.concatenate([jnp.zeros_like(batch['action'][:, :1]), batch['action'][:, :-1]], 1)
+    else:
+      start = rssm_lib.RSSMState(batch['deter'][:, k - 1].astype(jnp.float32),
+                                 batch['stoch'][:, k - 1].astype(jnp.float32))
+      prev = batch['action'][:, k - 1:-1]
+    return start, prev, rest
+
+  def loss(self, params, slow_critic, retnorm: RetNorm, batch, key):
+    cfg, m, ac, sc = self.cfg, self.cfg.model, self.cfg.ac, self.cfg.loss
+    k_obs, k_img = jax.random.split(key)
+    start, prev_actions, obs = self._split_context(batch)
+    b, t = obs['is_first'].shape
+    apply = lambda name, x, p=None: self.heads[name].apply({'params': params[name] if p is None else p}, x)
+
+    # World model.
+    embed = self.encoder.apply({'params': params['encoder']}, obs['image'])
+    states, post, prior, _ = rssm_lib.observe(
+        self.rssm, {'params': params['rssm']}, start, prev_actions, embed, obs['is_first'], k_obs,
+        unroll=cfg.train.observe_unroll)
+    feat = _feat(states)
+    recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
+    target = obs['image'].astype(jnp.float32) / 255.0
+    losses = {'image': jnp.sum(jnp.square(recon - target), (-3, -2, -1))}
+    losses['reward'] = -heads.twohot(apply('reward', feat), self.bins).log_prob(obs['reward'])
+    cont_target = (1.0 - obs['is_terminal'].astype(jnp.float32)) * (1.0 - 1.0 / ac.discount_horizon)
+    losses['continue'] = heads.bernoulli_nll(apply('continue', feat)[..., 0], cont_target)
+    losses['dyn'], losses['rep'] = rssm_lib.kl_losses(post, prior, m.unimix, sc.free_nats)
+
+    # Imagination from every posterior state; the rollout itself carries no gradient.
+    frozen = sg(params)
+    n = b * t
+    starts = jax.tree_util.tree_map(lambda x: sg(x).reshape(n, *x.shape[2:]), states)
+
+    def policy_fn(state, k):
+      return self._actor(frozen['actor'], _feat(state)).sample(k)
+
+    img_states, img_actions = rssm_lib.imagine(
+        self.rssm, {'params': frozen['rssm']}, starts, policy_fn, ac.imag_horizon, k_img,
+        unroll=cfg.train.imagine_unroll)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)                     # -> [N, H + 1, ...]
+    img_feat = sg(_feat(jax.tree_util.tree_map(swap, img_states)))
+    img_actions = sg(swap(img_actions))
+    img_reward = heads.twohot(apply('reward', img_feat, frozen['reward']), self.bins).mean()
+    img_cont = jax.nn.sigmoid(apply('continue', img_feat, frozen['continue'])[..., 0])
+    critic = heads.twohot(apply('critic', img_feat), self.bins)
+    slow = heads.twohot(apply('critic', img_feat, slow_critic), self.bins)
+    value = critic.mean()
+    ret = lambda_return(img_reward, img_cont, value, ac.return_lambda)       # [N, H]
+    weight = sg(jnp.cumprod(img_cont, 1))[:, :-1]
+
+    retnorm = update_retnorm(retnorm, ret, ac.retnorm_decay, ac.retnorm_low, ac.retnorm_high)
+    scale = retnorm_scale(retnorm, ac.retnorm_limit)
+    adv = sg((ret - value[:, :-1]) / scale)
+    policy = self._actor(params['actor'], img_feat)
+    logpi = policy.log_prob(img_actions)[:, :-1]
+    entropy = policy.entropy()[:, :-1]
+    losses['policy'] = -weight * (logpi * adv + ac.actor_entropy * entropy)
+    value_nll = -critic.log_prob(sg(jnp.pad(ret, ((0, 0), (0, 1)))))
+    slow_nll = -critic.log_prob(sg(slow.mean()))
+    losses['value'] = weight * (value_nll + ac.slow_reg * slow_nll)[:, :-1]
+
+    # Replay value loss: returns of the real sequence, bootstrapped from the imagined R_0;
+    # its gradient reaches the world model through feat.
+    boot = sg(ret[:, 0]).reshape(b, t)
+    rep_critic = heads.twohot(apply('critic', feat), self.bins)
+    rep_slow = heads.twohot(apply('critic', sg(feat), slow_critic), self.bins)
+    rep_ret = replay_return(obs['reward'], obs['is_last'], obs['is_terminal'], boot,
+                            1.0 - 1.0 / ac.discount_horizon, ac.return_lambda)
+    rep_weight = 1.0 - obs['is_last'].astype(jnp.float32)[:, :-1]
+    rep_nll = -rep_critic.log_prob(sg(jnp.pad(rep_ret, ((0, 0), (0, 1)))))
+    rep_slow_nll = -rep_critic.log_prob(sg(rep_slow.mean()))
+    losses['repval'] = rep_weight * (rep_nll + ac.slow_reg * rep_slow_nll)[:, :-1]
+
+    scales = {'image': sc.image, 'reward': sc.reward, 'continue': sc.continue_, 'dyn': sc.dyn,
+              'rep': sc.rep, 'policy': sc.policy, 'value': sc.value, 'repval': sc.repval}
+    means = _mean_tree(losses)
+    total = sum(scales[k] * means[k] for k in scales)
+    metrics = {f'loss/{k}': v for k, v in means.items()}
+    metrics.update({
+        'loss/total': total,
+        'ac/retnorm_scale': scale, 'ac/retnorm_lo': retnorm.lo, 'ac/retnorm_hi': retnorm.hi,
+        'ac/policy_entropy': jnp.mean(entropy), 'ac/return': jnp.mean(ret),
+        'ac/value': jnp.mean(value), 'ac/adv_abs': jnp.mean(jnp.abs(adv)),
+        'wm/post_entropy': jnp.mean(jnp.sum(dists.categorical_entropy(
+            dists.unimix_probs(post, m.unimix)), -1)),
+        'wm/reward_pred': jnp.mean(heads.twohot(apply('reward', sg(feat), frozen['reward']),
+                                                self.bins).mean()),
+    })
+    latents = jax.tree_util.tree_map(sg, states)
+    return total, (metrics, retnorm, latents)
+
+  # ---------------------------------------------------------------- one update
+
+  def update(self, state: AgentState, batch, key):
+    """One optimizer step on `batch`; returns (state, metrics, latents [B, T, ...])."""
+    grad_fn = jax.grad(self.loss, has_aux=True)
+    grads, (metrics, retnorm, latents) = grad_fn(state.params, state.slow_critic, state.retnorm,
+                                                 batch, key)
+    updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ac = self.cfg.ac
+    mix = jnp.where(state.updates % ac.slow_critic_every == 0, ac.slow_critic_rate, 0.0)
+    slow = jax.tree_util.tree_map(lambda s, p: (1 - mix) * s + mix * p, state.slow_critic,
+                                  params['critic'])
+    grad_norm = optax.global_norm(grads)
+    metrics = dict(metrics, **{'opt/grad_norm': grad_norm,
+                               'opt/finite': jnp.isfinite(grad_norm) & jnp.isfinite(metrics['loss/total'])})
+    return AgentState(params, slow, opt_state, retnorm, state.updates + 1), metrics, latents

@@ -1,0 +1,63 @@
+"""DreamerV3's output heads on feat = concat(deter, flat stoch), each a swappable backbone
+(nets.make_backbone) followed by a Linear output layer computed in float32.
+
+- reward and critic: 255 logits of a symexp two-hot distribution, output layer zero-initialised
+  (so both predict exactly 0 at init);
+- continue: one Bernoulli logit;
+- actor: bounded normal, mean = tanh(.), std = (max - min) sigmoid(. + 2) + min, output layer
+  initialised at `out_scale` of DreamerV3's init.
+The output layer stays Linear for KAN backbones too: the paper swaps the MLP, and Table A1's
+totals count a Linear output (configs/kan_pred.toml).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from mjx_kandreamer import dists
+from mjx_kandreamer.kan import dreamer_init
+from mjx_kandreamer.nets import Linear, make_backbone
+
+
+def _scaled_init(scale: float):
+  if scale == 0.0:
+    return nn.initializers.zeros
+  base = dreamer_init()
+  return lambda key, shape, dtype=jnp.float32: scale * base(key, shape, dtype)
+
+
+class Head(nn.Module):
+  """backbone(feat) -> Linear(outputs) in float32; returns raw outputs [..., outputs]."""
+  module: str                    # reward | continue | actor | critic
+  kind: str
+  width: int
+  depth: int
+  outputs: int
+  out_scale: float = 1.0         # 0: zero-initialised output layer
+  layer_kwargs: Any = None       # grid / order / range / spline_scale / input_norm
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, feat):
+    x = make_backbone(self.module, self.kind, self.width, self.depth, dtype=self.dtype,
+                      **(self.layer_kwargs or {}))(feat)
+    return Linear(self.outputs, jnp.float32, kernel_init=_scaled_init(self.out_scale),
+                  name='out')(x.astype(jnp.float32))
+
+
+def twohot(logits, bins) -> dists.TwoHot:
+  return dists.TwoHot(logits, bins)
+
+
+def actor_dist(raw, min_std: float, max_std: float) -> dists.BoundedNormal:
+  mean_raw, std_raw = jnp.split(raw, 2, axis=-1)
+  return dists.BoundedNormal(mean_raw, std_raw, min_std, max_std)
+
+
+def bernoulli_nll(logit, target):
+  """-[t log sigmoid(l) + (1 - t) log sigmoid(-l)] for soft targets t in [0, 1]."""
+  logit = jnp.asarray(logit, jnp.float32)
+  return -(target * nn.log_sigmoid(logit) + (1.0 - target) * nn.log_sigmoid(-logit))

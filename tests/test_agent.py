@@ -1,0 +1,173 @@
+"""The agent: returns and normalisation by hand, heads at init, one full update, learning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_kandreamer import agent as agent_lib
+from mjx_kandreamer import config, heads
+
+VARIANTS = ('baseline', 'kan_vis', 'fkan_vis', 'kan_pred', 'fkan_pred', 'kan_ac', 'fkan_ac')
+MODULES = ('encoder', 'decoder', 'reward', 'continue', 'actor', 'critic')
+
+
+def test_lambda_return_by_hand():
+  # H = 2, lam = 0.5: R_2 = v_2 = 20; R_1 = 2 + 1 (0.5 * 20 + 0.5 * 20) = 22;
+  # R_0 = 1 + 0.5 (0.5 * 10 + 0.5 * 22) = 9.
+  r = jnp.array([[0.0, 1.0, 2.0]])
+  c = jnp.array([[1.0, 0.5, 1.0]])
+  v = jnp.array([[0.0, 10.0, 20.0]])
+  np.testing.assert_allclose(agent_lib.lambda_return(r, c, v, 0.5), [[9.0, 22.0]], rtol=1e-6)
+
+
+def test_replay_return_by_hand():
+  # live = (1 - term[1:]) 0.9 = [0.9, 0], cont = (1 - last[1:]) 0.5 = [0.5, 0.5];
+  # R_2 = boot_2 = 8; R_1 = 2 + 0 = 2; R_0 = 1 + 0.9 (0.5 * 4 + 0.5 * 2) = 3.7.
+  r = jnp.array([[0.0, 1.0, 2.0]])
+  term = jnp.array([[False, False, True]])
+  last = jnp.zeros((1, 3), bool)
+  boot = jnp.array([[5.0, 4.0, 8.0]])
+  out = agent_lib.replay_return(r, last, term, boot, 0.9, 0.5)
+  np.testing.assert_allclose(out, [[3.7, 2.0]], rtol=1e-6)
+  # is_last cuts the lambda chain: R_0 = 1 + 0.9 (1 * 4 + 0 * R_1) = 4.6.
+  out = agent_lib.replay_return(r, jnp.array([[False, True, False]]), term, boot, 0.9, 0.5)
+  np.testing.assert_allclose(out[0, 0], 4.6, rtol=1e-6)
+
+
+def test_return_normalisation_by_hand():
+  ret = jnp.arange(101.0)                      # P5 = 5, P95 = 95
+  norm = agent_lib.RetNorm(jnp.zeros(()), jnp.zeros(()))
+  norm = agent_lib.update_retnorm(norm, ret, 0.99, 5.0, 95.0)
+  np.testing.assert_allclose([norm.lo, norm.hi], [0.05, 0.95], rtol=1e-6)
+  assert float(agent_lib.retnorm_scale(norm, 1.0)) == 1.0          # the limit holds
+  norm = agent_lib.update_retnorm(norm, ret, 0.99, 5.0, 95.0)
+  np.testing.assert_allclose([norm.lo, norm.hi], [0.0995, 1.8905], rtol=1e-5)
+  np.testing.assert_allclose(agent_lib.retnorm_scale(norm, 1.0), 1.791, rtol=1e-5)
+
+
+def test_bernoulli_nll_by_hand():
+  np.testing.assert_allclose(heads.bernoulli_nll(0.0, 0.5), np.log(2.0), rtol=1e-6)
+  np.testing.assert_allclose(heads.bernoulli_nll(2.0, 1.0), np.log1p(np.exp(-2.0)), rtol=1e-6)
+
+
+def _smoke(variant='baseline', *extra):
+  """The smoke sizes with `variant`'s module kinds and widths."""
+  overrides = list(extra)
+  if variant != 'baseline':
+    cfg = config.load(variant)
+    for name in MODULES:
+      mod = getattr(cfg.model, 'continue_' if name == 'continue' else name)
+      overrides += [f'model.{name}.kind={mod.kind}', f'model.{name}.width={mod.width}',
+                    f'model.{name}.depth={mod.depth}']
+  return config.load('smoke', overrides)
+
+
+def _batch(cfg, frames, b=None, t=None):
+  b = b or cfg.train.batch_size
+  t = (t or cfg.train.batch_length) + cfg.train.replay_context
+  m = cfg.model
+  batch = {k: jnp.asarray(v[:b, :t]) for k, v in frames.items()}
+  batch['reward'] = batch['reward'].astype(jnp.float32)
+  batch['deter'] = jnp.zeros((b, t, m.deter))
+  batch['stoch'] = jnp.zeros((b, t, m.stoch, m.classes))
+  return batch
+
+
+@pytest.fixture(scope='module')
+def smoke_agent():
+  cfg = _smoke()
+  agent = agent_lib.Agent(cfg, 6)
+  return cfg, agent, jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+
+
+def test_heads_predict_zero_at_init(smoke_agent):
+  cfg, agent, state = smoke_agent
+  feat = jax.random.normal(jax.random.PRNGKey(1), (5, agent.feat_size))
+  for name in ('reward', 'critic'):
+    logits = agent.heads[name].apply({'params': state.params[name]}, feat)
+    assert logits.shape == (5, cfg.model.twohot_bins)
+    assert np.all(np.asarray(heads.twohot(logits, agent.bins).mean()) == 0.0)
+  raw = agent.heads['actor'].apply({'params': state.params['actor']}, feat)
+  dist = heads.actor_dist(raw, cfg.model.actor_min_std, cfg.model.actor_max_std)
+  assert np.abs(np.asarray(dist.mean)).max() < 0.05            # output layer at 0.01 scale
+  # Slow critic starts as a copy of the critic.
+  for a, b in zip(jax.tree_util.tree_leaves(state.slow_critic),
+                  jax.tree_util.tree_leaves(state.params['critic'])):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_policy_acts_and_resets(smoke_agent):
+  cfg, agent, state = smoke_agent
+  carry = agent.initial_carry(3)
+  image = jnp.zeros((3, 64, 64, 3), jnp.uint8)
+  first = jnp.array([True, True, True])
+  action, carry = jax.jit(agent.policy)(state.params, carry, image, first, jax.random.PRNGKey(2))
+  assert action.shape == (3, 6) and carry.latent.deter.shape == (3, cfg.model.deter)
+  np.testing.assert_array_equal(carry.prev_action, action)
+  assert np.isfinite(np.asarray(action)).all()
+
+
+def test_update_counts_and_moves_slow_critic(smoke_agent, walker_frames):
+  cfg, agent, state = smoke_agent
+  batch = _batch(cfg, walker_frames)
+  update = jax.jit(agent.update)
+  s1, m1, latents = update(state, batch, jax.random.PRNGKey(3))
+  assert int(s1.updates) == 1 and bool(m1['opt/finite'])
+  b, t = cfg.train.batch_size, cfg.train.batch_length
+  assert latents.deter.shape == (b, t, cfg.model.deter)
+  assert latents.stoch.shape == (b, t, cfg.model.stoch, cfg.model.classes)
+  expected_terms = {'image', 'reward', 'continue', 'dyn', 'rep', 'policy', 'value', 'repval'}
+  assert expected_terms <= {k.split('/')[1] for k in m1 if k.startswith('loss/')}
+  scales = {'image': 1, 'reward': 1, 'continue': 1, 'dyn': 1, 'rep': 0.1, 'policy': 1,
+            'value': 1, 'repval': 0.3}
+  np.testing.assert_allclose(sum(s * m1[f'loss/{k}'] for k, s in scales.items()),
+                             m1['loss/total'], rtol=1e-5)
+  s2, _, _ = update(s1, batch, jax.random.PRNGKey(4))
+  rate = cfg.ac.slow_critic_rate
+  for slow1, slow2, online in zip(*(jax.tree_util.tree_leaves(x) for x in
+                                    (s1.slow_critic, s2.slow_critic, s2.params['critic']))):
+    np.testing.assert_allclose(slow2, (1 - rate) * slow1 + rate * online, rtol=1e-5, atol=1e-7)
+
+
+def test_world_model_learns_a_fixed_batch(walker_frames):
+  """On one batch of real walker frames the smoke world model's total and image losses fall
+  by at least half within 200 updates."""
+  cfg = _smoke()
+  agent = agent_lib.Agent(cfg, 6)
+  state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+  batch = _batch(cfg, walker_frames)
+  update = jax.jit(agent.update)
+  total, image = [], []
+  # A Python loop of jitted updates: on XLA:CPU a lax.scan over whole updates runs ~15x
+  # slower per update than separate calls (measured: 8 s vs 0.5 s at these sizes).
+  for key in jax.random.split(jax.random.PRNGKey(5), 200):
+    state, metrics, _ = update(state, batch, key)
+    total.append(metrics['loss/total'])
+    image.append(metrics['loss/image'])
+  total, image = np.asarray(total), np.asarray(image)
+  assert np.isfinite(total).all()
+  assert total[-10:].mean() <= 0.5 * total[0], (total[0], total[-10:])
+  assert image[-10:].mean() <= 0.5 * image[0], (image[0], image[-10:])
+
+
+@pytest.mark.parametrize('variant', VARIANTS)
+def test_every_variant_runs_one_update(variant, walker_frames):
+  cfg = _smoke(variant, 'train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3')
+  agent = agent_lib.Agent(cfg, 6)
+  state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+  _, metrics, _ = jax.jit(agent.update)(state, _batch(cfg, walker_frames), jax.random.PRNGKey(1))
+  assert bool(metrics['opt/finite']), {k: float(v) for k, v in metrics.items()}
+
+
+@pytest.mark.parametrize('variant', VARIANTS)
+def test_paper_parameter_counts(variant):
+  """Baseline within 0.5% of the official 10,494,158; variants within 1% of Table A1."""
+  target = {'baseline': 10_494_158, 'kan_vis': 10.40e6, 'fkan_vis': 10.51e6, 'kan_pred': 10.45e6,
+            'fkan_pred': 10.51e6, 'kan_ac': 10.48e6, 'fkan_ac': 10.47e6}[variant]
+  agent = agent_lib.Agent(config.load(variant), 6)
+  counts = agent.param_counts(jax.eval_shape(agent.init_params, jax.random.PRNGKey(0)))
+  total = sum(counts.values())
+  assert abs(total - target) / target <= (0.005 if variant == 'baseline' else 0.01), total
+  if variant == 'baseline':
+    assert total == 10_494_158
