@@ -146,6 +146,18 @@ class TrainConfig:
   num_envs: int
   observe_unroll: int          # lax.scan unroll of the posterior scan
   imagine_unroll: int
+  fuse_updates: bool           # updates inside the jitted loop (GPU); false: host-driven (CPU)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+  steps: int                   # env frames (agent steps x action repeat) to train for
+  seed: int
+  log_every: int               # env frames between metric lines (one jitted call each)
+  eval_every: int              # env frames between evaluations (0: never)
+  eval_episodes: int
+  checkpoint_every: int        # env frames between checkpoints
+  keep_checkpoints: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +170,7 @@ class Config:
   ac: ActorCriticConfig
   optim: OptimConfig
   train: TrainConfig
+  run: RunConfig
 
 
 CHOICES = {
@@ -299,6 +312,11 @@ def _check_modules(cfg: Config):
   for k in ('batch_size', 'batch_length', 'num_envs', 'replay_capacity'):
     if getattr(cfg.train, k) < 1:
       raise ConfigError(f'train.{k}: must be >= 1')
+  for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
+    if getattr(cfg.run, k) < 1:
+      raise ConfigError(f'run.{k}: must be >= 1')
+  if cfg.run.eval_every < 0:
+    raise ConfigError('run.eval_every: must be >= 0')
 
 
 def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:

@@ -8,6 +8,8 @@ import pytest
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # Tests run on the CPU (CI has no GPU); keep XLA from grabbing every core for compilation.
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
+# Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution.
+os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0')
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 

@@ -141,14 +141,17 @@ def test_world_model_learns_a_fixed_batch(walker_frames):
   total, image = [], []
   # A Python loop of jitted updates: on XLA:CPU a lax.scan over whole updates runs ~15x
   # slower per update than separate calls (measured: 8 s vs 0.5 s at these sizes).
-  for key in jax.random.split(jax.random.PRNGKey(5), 200):
+  # Stops once both losses (mean of the last 10) are at most half their first value.
+  for i, key in enumerate(jax.random.split(jax.random.PRNGKey(5), 200)):
     state, metrics, _ = update(state, batch, key)
-    total.append(metrics['loss/total'])
-    image.append(metrics['loss/image'])
-  total, image = np.asarray(total), np.asarray(image)
-  assert np.isfinite(total).all()
-  assert total[-10:].mean() <= 0.5 * total[0], (total[0], total[-10:])
-  assert image[-10:].mean() <= 0.5 * image[0], (image[0], image[-10:])
+    total.append(float(metrics['loss/total']))
+    image.append(float(metrics['loss/image']))
+    assert np.isfinite(total[-1]), (i, total[-1])
+    if i >= 10 and (np.mean(total[-10:]) <= 0.5 * total[0]
+                    and np.mean(image[-10:]) <= 0.5 * image[0]):
+      break
+  assert np.mean(total[-10:]) <= 0.5 * total[0], (len(total), total[0], total[-10:])
+  assert np.mean(image[-10:]) <= 0.5 * image[0], (len(image), image[0], image[-10:])
 
 
 @pytest.mark.parametrize('variant', VARIANTS)

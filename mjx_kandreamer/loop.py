@@ -1,0 +1,196 @@
+"""The fused training loop: collect, replay, learn, in one jitted program over one state pytree.
+
+`TrainState` holds everything a run needs (agent params and optimizer state, replay, the
+vmapped environment states, the policy's recurrent carry, RNG, counters), so checkpointing
+saves it whole. `make_train_step(...)(state)` runs `iterations` loop iterations under lax.scan;
+each iteration
+  1. acts in all `num_envs` environments with the policy (sampled, as DreamerV3),
+  2. writes the step (observation, action, reward, flags, latent) into the replay,
+  3. steps the environments (vmap),
+  4. runs the updates the train ratio asks for (replayed steps per agent step): the credit
+     grows by train_ratio * num_envs / (B * T) per iteration once the replay holds B * T
+     steps; each update samples B windows, trains, and writes the fresh latents back.
+With `fused=False` (train.fuse_updates = false) step 4 only adds to the credit and the host
+runs the due updates afterwards, one jitted `update_step` each: XLA:CPU runs convolution
+gradients ~15x slower inside a loop body than as a top-level program (measured: 3.07 s vs
+0.20 s for the smoke encoder's gradient), so the CPU smoke config uses this form.
+An update whose loss or gradient is not finite is not applied; `state.nonfinite` says so and
+the host stops the run without saving it. The host receives only metric sums.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mjx_kandreamer import replay as replay_lib
+from mjx_kandreamer.agent import Agent, AgentState, PolicyCarry
+
+
+class TrainState(NamedTuple):
+  agent: AgentState
+  replay: replay_lib.Replay
+  env_state: Any              # brax State batched over environments
+  carry: PolicyCarry
+  rng: jax.Array
+  credit: jax.Array           # pending updates (float)
+  agent_steps: jax.Array      # over all environments
+  nonfinite: jax.Array        # a skipped non-finite update happened
+
+
+def updates_per_iteration(cfg) -> float:
+  t = cfg.train
+  return t.train_ratio * t.num_envs / (t.batch_size * t.batch_length)
+
+
+def replay_capacity(cfg, total_agent_steps: int) -> int:
+  """Steps per environment: the config's capacity, or the whole run where that is smaller
+  (a FIFO that never evicts before the run ends needs no more)."""
+  t = cfg.train
+  steps = min(t.replay_capacity, max(total_agent_steps, t.num_envs * (t.batch_length + t.replay_context)))
+  return -(-steps // t.num_envs)
+
+
+def init_state(agent: Agent, env, cfg, capacity: int, key) -> TrainState:
+  t, m = cfg.train, cfg.model
+  k_agent, k_env, k_run = jax.random.split(key, 3)
+  agent_state = agent.init_state(k_agent)
+  replay = replay_lib.create(t.num_envs, capacity, cfg.env.image_size, env.action_size,
+                             m.deter, m.stoch)
+  env_state = jax.vmap(env.reset)(jax.random.split(k_env, t.num_envs))
+  return TrainState(agent_state, replay, env_state, agent.initial_carry(t.num_envs), k_run,
+                    jnp.ones((), jnp.float32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+
+
+METRIC_KEYS = ('loss/total', 'loss/image', 'loss/reward', 'loss/continue', 'loss/dyn',
+               'loss/rep', 'loss/policy', 'loss/value', 'loss/repval', 'ac/retnorm_scale',
+               'ac/policy_entropy', 'ac/return', 'ac/value', 'opt/grad_norm', 'wm/post_entropy')
+
+
+def zero_sums():
+  sums = {k: jnp.zeros((), jnp.float32) for k in METRIC_KEYS}
+  sums.update({'updates': jnp.zeros((), jnp.int32), 'episodes': jnp.zeros((), jnp.int32),
+               'episode_return_sum': jnp.zeros((), jnp.float32),
+               'episode_return_max': jnp.full((), -jnp.inf, jnp.float32)})
+  return sums
+
+
+def _make_one_update(agent: Agent, cfg):
+  t = cfg.train
+  length = t.batch_length + t.replay_context
+  classes = cfg.model.classes
+
+  def one_update(carry):
+    agent_state, replay, key, sums, nonfinite = carry
+    key, k_sample, k_update = jax.random.split(key, 3)
+    env_idx, idx = replay_lib.sample_indices(replay, k_sample, t.batch_size, length)
+    batch = replay_lib.gather(replay, env_idx, idx, classes)
+    new_state, metrics, latents = agent.update(agent_state, batch, k_update)
+    ok = metrics['opt/finite']
+    agent_state = jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new_state, agent_state)
+    replay = jax.lax.cond(ok, lambda r: replay_lib.write_latents(r, env_idx, idx, latents.deter,
+                                                                 latents.stoch),
+                          lambda r: r, replay)
+    sums = dict(sums)
+    for k in METRIC_KEYS:
+      sums[k] = sums[k] + jnp.where(ok, metrics[k], 0.0)
+    sums['updates'] = sums['updates'] + ok.astype(jnp.int32)
+    return agent_state, replay, key, sums, nonfinite | ~ok
+
+  return one_update
+
+
+def make_update_step(agent: Agent, cfg):
+  """(state, sums) -> (state, sums): one update outside the fused loop (fused=False)."""
+  one_update = _make_one_update(agent, cfg)
+
+  def update_step(state: TrainState, sums):
+    rng, key = jax.random.split(state.rng)
+    agent_state, replay, _, sums, nonfinite = one_update(
+        (state.agent, state.replay, key, sums, state.nonfinite))
+    return state._replace(agent=agent_state, replay=replay, rng=rng, nonfinite=nonfinite,
+                          credit=state.credit - 1.0), sums
+
+  return update_step
+
+
+def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True):
+  """state -> (state, metric sums) over `iterations` loop iterations (jit it)."""
+  t = cfg.train
+  length = t.batch_length + t.replay_context
+  min_steps = t.batch_size * t.batch_length
+  per_iter = updates_per_iteration(cfg)
+  step_env = jax.vmap(env.step)
+  one_update = _make_one_update(agent, cfg)
+
+  def iteration(carry, _):
+    state, sums = carry
+    rng, k_pol, k_upd = jax.random.split(state.rng, 3)
+    env_state = state.env_state
+    info = env_state.info
+    action, policy_carry = agent.policy(state.agent.params, state.carry, env_state.obs,
+                                        info['is_first'], k_pol)
+    replay = replay_lib.add(state.replay, dict(
+        image=env_state.obs, action=action, reward=env_state.reward, is_first=info['is_first'],
+        is_last=info['is_last'], is_terminal=info['is_terminal'],
+        deter=policy_carry.latent.deter, stoch=policy_carry.latent.stoch))
+    finished = info['is_last']
+    sums = dict(sums)
+    sums['episodes'] = sums['episodes'] + jnp.sum(finished.astype(jnp.int32))
+    sums['episode_return_sum'] = sums['episode_return_sum'] + jnp.sum(
+        jnp.where(finished, info['episode_return'], 0.0))
+    sums['episode_return_max'] = jnp.maximum(sums['episode_return_max'], jnp.max(
+        jnp.where(finished, info['episode_return'], -jnp.inf)))
+    env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0))
+
+    is_ready = replay_lib.ready(replay, length, min_steps)
+    credit = state.credit + jnp.where(is_ready, per_iter, 0.0)
+    agent_state, nonfinite = state.agent, state.nonfinite
+    if fused:
+      todo = jnp.where(is_ready, jnp.floor(credit), 0.0).astype(jnp.int32)
+      agent_state, replay, _, sums, nonfinite = jax.lax.fori_loop(
+          0, todo, lambda i, c: one_update(c), (agent_state, replay, k_upd, sums, nonfinite))
+      credit = credit - todo.astype(jnp.float32)
+    state = TrainState(agent_state, replay, env_state, policy_carry, rng, credit,
+                       state.agent_steps + t.num_envs, nonfinite)
+    return (state, sums), None
+
+  def train_step(state: TrainState):
+    (state, sums), _ = jax.lax.scan(iteration, (state, zero_sums()), None, length=iterations)
+    return state, sums
+
+  return train_step
+
+
+def due_updates(state: TrainState, cfg) -> int:
+  """Updates the host owes after a `fused=False` train step."""
+  t = cfg.train
+  ready = bool(replay_lib.ready(state.replay, t.batch_length + t.replay_context,
+                                t.batch_size * t.batch_length))
+  return int(state.credit) if ready else 0
+
+
+def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
+  """(params, key) -> (episode returns [num_envs], frames [steps, H, W, 3] of env 0 or None):
+  one full episode per environment with the sampled policy, on separate environments."""
+  steps = env.agent_steps_per_episode
+
+  def evaluate(params, key):
+    k_reset, k_run = jax.random.split(key)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+
+    def body(carry, k):
+      env_state, policy_carry, returns = carry
+      action, policy_carry = agent.policy(params, policy_carry, env_state.obs,
+                                          env_state.info['is_first'], k)
+      frame = env_state.obs[0] if record_video else None
+      env_state = jax.vmap(env.step)(env_state, jnp.clip(action, -1.0, 1.0))
+      return (env_state, policy_carry, returns + env_state.reward), frame
+
+    init = (env_state, agent.initial_carry(num_envs), jnp.zeros((num_envs,), jnp.float32))
+    (_, _, returns), frames = jax.lax.scan(body, init, jax.random.split(k_run, steps))
+    return returns, frames
+
+  return evaluate
