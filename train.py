@@ -90,7 +90,16 @@ def train(cfg, logdir: str, resume: bool) -> int:
   iters_per_call = max(1, cfg.run.log_every // frames_per_iter)
   env = make_env(cfg)
   agent = Agent(cfg, env.action_size)
-  capacity = loop.replay_capacity(cfg, total_iters * cfg.train.num_envs)
+  # The replay's size is fixed when a run starts (run_state.json), so a resumed run with more
+  # --steps keeps the buffer its checkpoints hold.
+  run_state = os.path.join(logdir, 'run_state.json')
+  if resume and os.path.exists(run_state):
+    with open(run_state) as f:
+      capacity = json.load(f)['replay_capacity_per_env']
+  else:
+    capacity = loop.replay_capacity(cfg, total_iters * cfg.train.num_envs)
+    with open(run_state, 'w') as f:
+      json.dump({'replay_capacity_per_env': capacity}, f)
   mem = replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size, env.action_size,
                       cfg.model.deter, cfg.model.stoch, jax.numpy.bfloat16)
   print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '

@@ -312,6 +312,11 @@ def _check_modules(cfg: Config):
   for k in ('batch_size', 'batch_length', 'num_envs', 'replay_capacity'):
     if getattr(cfg.train, k) < 1:
       raise ConfigError(f'train.{k}: must be >= 1')
+  window = cfg.train.batch_length + cfg.train.replay_context
+  if cfg.train.replay_capacity // cfg.train.num_envs < window:
+    raise ConfigError(f'train.replay_capacity ({cfg.train.replay_capacity}) / train.num_envs '
+                      f'({cfg.train.num_envs}) must hold one window of batch_length + '
+                      f'replay_context = {window} steps')
   for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
     if getattr(cfg.run, k) < 1:
       raise ConfigError(f'run.{k}: must be >= 1')

@@ -1,0 +1,65 @@
+"""Device replay: ring order, valid windows only, latent write-back, readiness."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_kandreamer import replay as replay_lib
+
+E, C, A, D, S, K = 2, 6, 2, 3, 4, 5
+
+
+def _step(t):
+  """Step t of both envs, its values derived from t so windows can be checked."""
+  return dict(image=jnp.full((E, 8, 8, 3), t, jnp.uint8), action=jnp.full((E, A), float(t)),
+              reward=jnp.full((E,), float(t)), is_first=jnp.full((E,), t % 4 == 0),
+              is_last=jnp.zeros((E,), bool), is_terminal=jnp.zeros((E,), bool),
+              deter=jnp.full((E, D), float(t)),
+              stoch=jax.nn.one_hot(jnp.full((E, S), t % K), K))
+
+
+def _filled(n):
+  r = replay_lib.create(E, C, 8, A, D, S, jnp.float32)
+  for t in range(n):
+    r = replay_lib.add(r, _step(t))
+  return r
+
+
+def test_ring_overwrites_oldest_and_windows_are_contiguous():
+  r = _filled(9)                                   # steps 3..8 remain
+  assert int(r.count) == 9
+  assert sorted(np.asarray(r.reward[0]).tolist()) == [3, 4, 5, 6, 7, 8]
+  env, idx = replay_lib.sample_indices(r, jax.random.PRNGKey(0), 256, 4)
+  batch = replay_lib.gather(r, env, idx, K)
+  rewards = np.asarray(batch['reward'])
+  assert rewards.min() >= 3 and rewards.max() <= 8
+  np.testing.assert_array_equal(np.diff(rewards, axis=1), 1)   # consecutive, never across the head
+  assert set(rewards[:, 0].tolist()) == {3, 4, 5}                # every valid start is drawn
+  assert batch['stoch'].shape == (256, 4, S, K)
+  np.testing.assert_array_equal(np.argmax(batch['stoch'], -1), (rewards[..., None] % K).repeat(S, -1))
+  assert batch['image'].dtype == jnp.uint8
+
+
+def test_ready_needs_a_window_and_min_steps():
+  assert not bool(replay_lib.ready(_filled(3), 4, 1))
+  assert bool(replay_lib.ready(_filled(4), 4, 8))
+  assert not bool(replay_lib.ready(_filled(4), 4, 9))
+
+
+def test_write_latents_updates_only_the_trained_steps():
+  r = _filled(6)
+  env = jnp.array([1])
+  idx = jnp.array([[1, 2, 3, 4]])
+  deter = jnp.full((1, 3, D), -7.0)
+  stoch = jax.nn.one_hot(jnp.full((1, 3, S), 2), K)
+  r2 = replay_lib.write_latents(r, env, idx, deter, stoch)
+  got = np.asarray(r2.deter[1, :, 0])
+  np.testing.assert_array_equal(got, [0, 1, -7, -7, -7, 5])       # the context step keeps its own
+  np.testing.assert_array_equal(np.asarray(r2.deter[0]), np.asarray(r.deter[0]))
+  assert np.all(np.asarray(r2.stoch[1, 2:5]) == 2)
+
+
+def test_memory_estimate_matches_the_arrays():
+  r = replay_lib.create(E, C, 8, A, D, S, jnp.bfloat16)
+  actual = sum(x.nbytes for x in jax.tree_util.tree_leaves(r)) - r.count.nbytes
+  assert replay_lib.nbytes(E, C, 8, A, D, S, jnp.bfloat16) == actual

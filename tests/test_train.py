@@ -1,0 +1,83 @@
+"""train.py end to end on the CPU with the smoke config: metrics, checkpoints, resume, the
+non-finite guard and the bad-input errors."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import train
+
+# 10 iterations of 4 envs x action repeat 2 per call; training starts in the second call.
+TINY = ['--config', 'smoke', '--set', 'run.log_every=80', '--set', 'run.eval_every=0',
+        '--set', 'run.checkpoint_every=80', '--set', 'train.replay_capacity=80']
+
+
+def _metrics(logdir):
+  with open(os.path.join(logdir, 'metrics.jsonl')) as f:
+    return [json.loads(line) for line in f]
+
+
+@pytest.fixture(scope='module')
+def full_run(tmp_path_factory):
+  logdir = str(tmp_path_factory.mktemp('full'))
+  assert train.main(TINY + ['--steps', '240', '--logdir', logdir]) == 0
+  return logdir
+
+
+def test_metrics_config_and_checkpoints(full_run):
+  rows = _metrics(full_run)
+  assert [r['env_frames'] for r in rows] == [80, 160, 240]
+  assert rows[-1]['perf/updates'] > 0 and np.isfinite(rows[-1]['loss/total'])
+  for key in ('loss/image', 'loss/policy', 'loss/value', 'loss/repval', 'ac/retnorm_scale',
+              'ac/policy_entropy', 'perf/fps_policy', 'perf/fps_train', 'params/total'):
+    assert key in rows[-1], key
+  with open(os.path.join(full_run, 'config.json')) as f:
+    assert json.load(f)['run']['log_every'] == 80
+  assert sorted(os.listdir(os.path.join(full_run, 'checkpoints'))) == ['160', '240']  # keep 2
+
+
+def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
+  logdir = str(tmp_path / 'resumed')
+  assert train.main(TINY + ['--steps', '160', '--logdir', logdir]) == 0
+  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume']) == 0
+  a, b = _metrics(full_run)[-1], _metrics(logdir)[-1]
+  assert b['env_frames'] == 240
+  for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
+    np.testing.assert_allclose(b[key], a[key], rtol=1e-4, err_msg=key)
+
+
+def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
+  logdir = str(tmp_path / 'nan')
+  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--set', 'loss.image=nan']) == 3
+  assert 'non-finite' in capsys.readouterr().err
+  # The first call (no updates yet) was checkpointed; nothing after the bad update was.
+  assert os.listdir(os.path.join(logdir, 'checkpoints')) == ['80']
+
+
+def test_bad_input_fails_before_building(tmp_path, capsys):
+  assert train.main(['--config', 'smoke', '--set', 'train.batch_sise=3', '--dry-run']) == 2
+  assert "'train.batch_sise'" in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--set', 'train.replay_capacity=10', '--dry-run']) == 2
+  assert 'train.replay_capacity' in capsys.readouterr().err
+  assert train.main(['--config', 'nonexistent', '--dry-run']) == 2
+  assert 'known: baseline' in capsys.readouterr().err
+  blocker = tmp_path / 'file'
+  blocker.write_text('x')
+  with pytest.raises(SystemExit, match='not a directory'):
+    train.main(['--config', 'smoke', '--logdir', str(blocker)])
+  with pytest.raises(SystemExit, match='no checkpoint'):
+    train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'empty'), '--resume'])
+
+
+def test_existing_run_needs_resume(full_run):
+  with pytest.raises(SystemExit, match='--resume'):
+    train.main(TINY + ['--logdir', full_run])
+
+
+def test_dry_run_prints_the_json_line(capsys):
+  assert train.main(['--config', 'fkan_pred', '--dry-run']) == 0
+  line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert line['config'] == 'fkan_pred' and line['total'] == sum(line['modules'].values())
+  assert line['total'] == 10_512_138
