@@ -162,7 +162,6 @@ class Agent:
   # ---------------------------------------------------------------- parameters and state
 
   def init_params(self, key) -> dict:
-    m = self.cfg.model
     keys = dict(zip(MODULES, jax.random.split(key, len(MODULES))))
     image = jnp.zeros((1, *self.image_shape), jnp.uint8)
     p = {'encoder': self.encoder.init(keys['encoder'], image)['params']}
@@ -174,7 +173,6 @@ class Agent:
     p['decoder'] = self.decoder.init(keys['decoder'], feat)['params']
     for name, head in self.heads.items():
       p[name] = head.init(keys[name], feat)['params']
-    del m
     return p
 
   def init_state(self, key) -> AgentState:
@@ -238,7 +236,8 @@ class Agent:
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     target = obs['image'].astype(jnp.float32) / 255.0
     losses = {'image': jnp.sum(jnp.square(recon - target), (-3, -2, -1))}
-    losses['reward'] = -heads.twohot(apply('reward', feat), self.bins).log_prob(obs['reward'])
+    reward_dist = dists.TwoHot(apply('reward', feat), self.bins)
+    losses['reward'] = -reward_dist.log_prob(obs['reward'])
     cont_target = (1.0 - obs['is_terminal'].astype(jnp.float32)) * (1.0 - 1.0 / ac.discount_horizon)
     losses['continue'] = heads.bernoulli_nll(apply('continue', feat)[..., 0], cont_target)
     losses['dyn'], losses['rep'] = rssm_lib.kl_losses(post, prior, m.unimix, sc.free_nats)
@@ -257,10 +256,10 @@ class Agent:
     swap = lambda x: jnp.swapaxes(x, 0, 1)                     # -> [N, H + 1, ...]
     img_feat = sg(_feat(jax.tree_util.tree_map(swap, img_states)))
     img_actions = sg(swap(img_actions))
-    img_reward = heads.twohot(apply('reward', img_feat, frozen['reward']), self.bins).mean()
+    img_reward = dists.TwoHot(apply('reward', img_feat, frozen['reward']), self.bins).mean()
     img_cont = jax.nn.sigmoid(apply('continue', img_feat, frozen['continue'])[..., 0])
-    critic = heads.twohot(apply('critic', img_feat), self.bins)
-    slow = heads.twohot(apply('critic', img_feat, slow_critic), self.bins)
+    critic = dists.TwoHot(apply('critic', img_feat), self.bins)
+    slow = dists.TwoHot(apply('critic', img_feat, slow_critic), self.bins)
     value = critic.mean()
     ret = lambda_return(img_reward, img_cont, value, ac.return_lambda)       # [N, H]
     weight = sg(jnp.cumprod(img_cont, 1))[:, :-1]
@@ -279,8 +278,8 @@ class Agent:
     # Replay value loss: returns of the real sequence, bootstrapped from the imagined R_0;
     # its gradient reaches the world model through feat.
     boot = sg(ret[:, 0]).reshape(b, t)
-    rep_critic = heads.twohot(apply('critic', feat), self.bins)
-    rep_slow = heads.twohot(apply('critic', sg(feat), slow_critic), self.bins)
+    rep_critic = dists.TwoHot(apply('critic', feat), self.bins)
+    rep_slow = dists.TwoHot(apply('critic', sg(feat), slow_critic), self.bins)
     rep_ret = replay_return(obs['reward'], obs['is_last'], obs['is_terminal'], boot,
                             1.0 - 1.0 / ac.discount_horizon, ac.return_lambda)
     rep_weight = 1.0 - obs['is_last'].astype(jnp.float32)[:, :-1]
@@ -300,8 +299,7 @@ class Agent:
         'ac/value': jnp.mean(value), 'ac/adv_abs': jnp.mean(jnp.abs(adv)),
         'wm/post_entropy': jnp.mean(jnp.sum(dists.categorical_entropy(
             dists.unimix_probs(post, m.unimix)), -1)),
-        'wm/reward_pred': jnp.mean(heads.twohot(apply('reward', sg(feat), frozen['reward']),
-                                                self.bins).mean()),
+        'wm/reward_pred': jnp.mean(sg(reward_dist.mean())),
     })
     latents = jax.tree_util.tree_map(sg, states)
     return total, (metrics, retnorm, latents)

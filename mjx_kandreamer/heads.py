@@ -48,10 +48,6 @@ class Head(nn.Module):
                   name='out')(x.astype(jnp.float32))
 
 
-def twohot(logits, bins) -> dists.TwoHot:
-  return dists.TwoHot(logits, bins)
-
-
 def actor_dist(raw, min_std: float, max_std: float) -> dists.BoundedNormal:
   mean_raw, std_raw = jnp.split(raw, 2, axis=-1)
   return dists.BoundedNormal(mean_raw, std_raw, min_std, max_std)

@@ -45,11 +45,17 @@ def updates_per_iteration(cfg) -> float:
   return t.train_ratio * t.num_envs / (t.batch_size * t.batch_length)
 
 
+def _window(cfg) -> tuple[int, int]:
+  """(sequence length K + T, replayed steps needed before training starts: B * T)."""
+  t = cfg.train
+  return t.batch_length + t.replay_context, t.batch_size * t.batch_length
+
+
 def replay_capacity(cfg, total_agent_steps: int) -> int:
   """Steps per environment: the config's capacity, or the whole run where that is smaller
   (a FIFO that never evicts before the run ends needs no more)."""
   t = cfg.train
-  steps = min(t.replay_capacity, max(total_agent_steps, t.num_envs * (t.batch_length + t.replay_context)))
+  steps = min(t.replay_capacity, max(total_agent_steps, t.num_envs * _window(cfg)[0]))
   return -(-steps // t.num_envs)
 
 
@@ -79,7 +85,7 @@ def zero_sums():
 
 def _make_one_update(agent: Agent, cfg):
   t = cfg.train
-  length = t.batch_length + t.replay_context
+  length, _ = _window(cfg)
   classes = cfg.model.classes
 
   def one_update(carry):
@@ -119,8 +125,7 @@ def make_update_step(agent: Agent, cfg):
 def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True):
   """state -> (state, metric sums) over `iterations` loop iterations (jit it)."""
   t = cfg.train
-  length = t.batch_length + t.replay_context
-  min_steps = t.batch_size * t.batch_length
+  length, min_steps = _window(cfg)
   per_iter = updates_per_iteration(cfg)
   step_env = jax.vmap(env.step)
   one_update = _make_one_update(agent, cfg)
@@ -166,9 +171,7 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True)
 
 def due_updates(state: TrainState, cfg) -> int:
   """Updates the host owes after a `fused=False` train step."""
-  t = cfg.train
-  ready = bool(replay_lib.ready(state.replay, t.batch_length + t.replay_context,
-                                t.batch_size * t.batch_length))
+  ready = bool(replay_lib.ready(state.replay, *_window(cfg)))
   return int(state.credit) if ready else 0
 
 

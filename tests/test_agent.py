@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mjx_kandreamer import agent as agent_lib
-from mjx_kandreamer import config, heads
+from mjx_kandreamer import config, dists, heads
 
 VARIANTS = ('baseline', 'kan_vis', 'fkan_vis', 'kan_pred', 'fkan_pred', 'kan_ac', 'fkan_ac')
 MODULES = ('encoder', 'decoder', 'reward', 'continue', 'actor', 'critic')
@@ -87,7 +87,7 @@ def test_heads_predict_zero_at_init(smoke_agent):
   for name in ('reward', 'critic'):
     logits = agent.heads[name].apply({'params': state.params[name]}, feat)
     assert logits.shape == (5, cfg.model.twohot_bins)
-    assert np.all(np.asarray(heads.twohot(logits, agent.bins).mean()) == 0.0)
+    assert np.all(np.asarray(dists.TwoHot(logits, agent.bins).mean()) == 0.0)
   raw = agent.heads['actor'].apply({'params': state.params['actor']}, feat)
   dist = heads.actor_dist(raw, cfg.model.actor_min_std, cfg.model.actor_max_std)
   assert np.abs(np.asarray(dist.mean)).max() < 0.05            # output layer at 0.01 scale

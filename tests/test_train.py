@@ -26,6 +26,8 @@ def full_run(tmp_path_factory):
   return logdir
 
 
+# The tests sharing `full_run` stay on one xdist worker (--dist loadgroup), so it runs once.
+@pytest.mark.xdist_group('full_run')
 def test_metrics_config_and_checkpoints(full_run):
   rows = _metrics(full_run)
   assert [r['env_frames'] for r in rows] == [80, 160, 240]
@@ -38,6 +40,7 @@ def test_metrics_config_and_checkpoints(full_run):
   assert sorted(os.listdir(os.path.join(full_run, 'checkpoints'))) == ['160', '240']  # keep 2
 
 
+@pytest.mark.xdist_group('full_run')
 def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
   logdir = str(tmp_path / 'resumed')
   assert train.main(TINY + ['--steps', '160', '--logdir', logdir]) == 0
@@ -71,6 +74,7 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
     train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'empty'), '--resume'])
 
 
+@pytest.mark.xdist_group('full_run')
 def test_existing_run_needs_resume(full_run):
   with pytest.raises(SystemExit, match='--resume'):
     train.main(TINY + ['--logdir', full_run])
