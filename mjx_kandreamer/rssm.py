@@ -88,12 +88,19 @@ class RSSM(nn.Module):
     return RSSMState(jnp.zeros((batch, self.deter), jnp.float32),
                      jnp.zeros((batch, self.stoch, self.classes), jnp.float32))
 
-  def core(self, deter, stoch, action):
-    g, d = self.blocks, self.deter
+  def action_features(self, action):
+    """The action's input layer; `observe` applies it to all steps at once, outside the scan."""
     action = action / jax.lax.stop_gradient(jnp.maximum(1.0, jnp.abs(action)))
+    return self.in_action(action)
+
+  def core(self, deter, stoch, action):
+    return self.core_from_features(deter, stoch, self.action_features(action))
+
+  def core_from_features(self, deter, stoch, action_feat):
+    g, d = self.blocks, self.deter
     x = jnp.concatenate([self.in_deter(deter),
                          self.in_stoch(stoch.reshape(*stoch.shape[:-2], -1)),
-                         self.in_action(action)], -1)
+                         action_feat], -1)
     x = jnp.broadcast_to(x[..., None, :], (*x.shape[:-1], g, x.shape[-1]))
     h_blocks = deter.reshape(*deter.shape[:-1], g, d // g).astype(self.dtype)
     x = self.core_hidden(jnp.concatenate([h_blocks, x.astype(self.dtype)], -1))
@@ -132,13 +139,19 @@ class RSSM(nn.Module):
 
   def obs_step(self, state: RSSMState, prev_action, embed, is_first, key):
     keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+    state, post = self.post_step(state, self.action_features(prev_action * keep), embed,
+                                 is_first, key)
+    return state, post, self.prior_logits(state.deter)
+
+  def post_step(self, state: RSSMState, action_feat, embed, is_first, key):
+    """The sequential part of a posterior step: reset on is_first, GRU, posterior, sample.
+    action_feat = action_features(prev_action * (1 - is_first))."""
+    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
     state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
-    prev_action = prev_action * keep
-    deter = self.core(state.deter, state.stoch, prev_action)
-    prior = self.prior_logits(deter)
+    deter = self.core_from_features(state.deter, state.stoch, action_feat)
     post = self.post_logits(deter, embed)
     stoch = dists.straight_through_sample(key, self.probs(post))
-    return RSSMState(deter, stoch), post, prior
+    return RSSMState(deter, stoch), post
 
   def __call__(self, state, prev_action, embed, is_first, key):
     """One observe step (used to initialise all parameters)."""
@@ -148,18 +161,26 @@ class RSSM(nn.Module):
 def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first, key,
             unroll: int = 1):
   """Posterior rollout over time. Inputs are batch-major [B, T, ...]; returns states [B, T, ...],
-  posterior and prior logits [B, T, S, C], and the last state."""
+  posterior and prior logits [B, T, S, C], and the last state.
+
+  Equal to scanning `obs_step`, but what does not feed the recurrence (the action's input
+  layer, the prior head) runs once over all B x T steps outside the scan: fewer, larger
+  kernels in the sequential part, forward and backward."""
   swap = lambda x: jnp.swapaxes(x, 0, 1)
   keys = jax.random.split(key, prev_actions.shape[1])
+  keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+  action_feat = rssm.apply(params, prev_actions * keep, method=RSSM.action_features)
 
   def step(state, inputs):
     a, e, f, k = inputs
-    state, post, prior = rssm.apply(params, state, a, e, f, k, method=RSSM.obs_step)
-    return state, (state, post, prior)
+    state, post = rssm.apply(params, state, a, e, f, k, method=RSSM.post_step)
+    return state, (state, post)
 
-  last, (states, post, prior) = jax.lax.scan(
-      step, start, (swap(prev_actions), swap(embeds), swap(is_first), keys), unroll=unroll)
-  return jax.tree_util.tree_map(swap, states), swap(post), swap(prior), last
+  last, (states, post) = jax.lax.scan(
+      step, start, (swap(action_feat), swap(embeds), swap(is_first), keys), unroll=unroll)
+  states = jax.tree_util.tree_map(swap, states)
+  prior = rssm.apply(params, states.deter, method=RSSM.prior_logits)
+  return states, swap(post), prior, last
 
 
 def imagine(rssm: RSSM, params, start: RSSMState, policy: Callable, horizon: int, key,

@@ -54,16 +54,20 @@ def test_observe_scan_equals_stepwise_loop(model):
   k = jax.random.PRNGKey(3)
   acts = jax.random.normal(k, (b, t, A))
   embs = jax.random.normal(jax.random.PRNGKey(4), (b, t, E))
-  first = jnp.zeros((b, t), bool).at[:, 0].set(True)
+  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[1, 3].set(True)   # a reset mid-sequence
   start = rssm_lib.RSSMState(jnp.zeros((b, D)), jnp.zeros((b, S, C)))
+  # observe hoists the action layer and the prior head out of the scan: same values as obs_step.
   states, post, prior, last = rssm_lib.observe(net, params, start, acts, embs, first, k, unroll=2)
   assert states.deter.shape == (b, t, D) and post.shape == (b, t, S, C)
   keys = jax.random.split(k, t)
   state = start
   for i in range(t):
-    state, _, _ = net.apply(params, state, acts[:, i], embs[:, i], first[:, i], keys[i],
-                            method=net.obs_step)
+    state, post_i, prior_i = net.apply(params, state, acts[:, i], embs[:, i], first[:, i], keys[i],
+                                       method=net.obs_step)
     np.testing.assert_allclose(states.deter[:, i], state.deter, atol=1e-5)
+    np.testing.assert_allclose(states.stoch[:, i], state.stoch, atol=1e-6)
+    np.testing.assert_allclose(post[:, i], post_i, atol=1e-5)
+    np.testing.assert_allclose(prior[:, i], prior_i, atol=1e-5)
   np.testing.assert_allclose(last.deter, state.deter, atol=1e-5)
 
 

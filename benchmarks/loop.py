@@ -1,0 +1,131 @@
+"""Throughput of the fused training loop: collect + replay + learn, as train.py runs it.
+
+python benchmarks/loop.py --configs baseline fkan_pred --out bench_loop.jsonl
+python benchmarks/loop.py --configs smoke --iterations 8 --calls 2      # CPU
+
+Per config (own process): builds the agent, environments and replay as train.py does, jits
+`make_train_step` over `--iterations` loop iterations, runs calls until the replay is ready
+and one full call has trained, then times `--calls` calls (each synchronised). Reported:
+FPS(Pol.) (env frames per second: agent steps x action repeat), FPS(Trn.) (replayed steps per
+second: updates x B x T), updates per second, ms per call, and the environment's share,
+from a separately jitted scan of the same number of vmapped env steps (policy excluded).
+"""
+
+import argparse
+import datetime
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def run_one(name, overrides, iterations, calls):
+  import jax
+  import jax.numpy as jnp
+  from benchmarks.common import device_name
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config, loop
+  from train import make_env
+  cfg = config.load(name, overrides)
+  t = cfg.train
+  env = make_env(cfg)
+  agent = agent_lib.Agent(cfg, env.action_size)
+  length, min_steps = loop._window(cfg)
+  warm_calls = math.ceil(max(length, min_steps / t.num_envs) / iterations) + 1
+  total = (warm_calls + calls) * iterations * t.num_envs
+  capacity = loop.replay_capacity(cfg, total)
+  state = jax.jit(lambda k: loop.init_state(agent, env, cfg, capacity, k))(jax.random.PRNGKey(0))
+  fused = t.fuse_updates
+  step = jax.jit(loop.make_train_step(agent, env, cfg, iterations, fused), donate_argnums=0)
+  update_step = None if fused else jax.jit(loop.make_update_step(agent, cfg), donate_argnums=0)
+
+  def call(state):
+    state, sums = step(state)
+    if not fused:
+      for _ in range(loop.due_updates(state, cfg)):
+        state, sums = update_step(state, sums)
+    return state, jax.device_get(sums)
+
+  t0 = time.perf_counter()
+  compiled = step.lower(state).compile()
+  compile_s = time.perf_counter() - t0
+  step = compiled
+  for _ in range(warm_calls):
+    state, sums = call(state)
+  times, updates = [], []
+  for _ in range(calls):
+    t0 = time.perf_counter()
+    state, sums = call(state)
+    times.append(time.perf_counter() - t0)
+    updates.append(int(sums['updates']))
+  if bool(state.nonfinite):
+    raise SystemExit('non-finite update during the benchmark')
+
+  def env_only(s, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (t.num_envs, env.action_size), minval=-1, maxval=1)
+      s = jax.vmap(env.step)(s, a)
+      return s, s.obs[:, 0, 0, 0].sum()
+    return jax.lax.scan(body, s, jax.random.split(key, iterations))
+  env_fn = jax.jit(env_only)
+  env_times = []
+  for i in range(max(3, calls) + 1):
+    t0 = time.perf_counter()
+    jax.block_until_ready(env_fn(state.env_state, jax.random.PRNGKey(i)))
+    env_times.append(time.perf_counter() - t0)
+  env_s = statistics.median(env_times[1:])
+
+  med = statistics.median(times)
+  n_up = statistics.median(updates)
+  frames = iterations * t.num_envs * cfg.env.action_repeat
+  record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
+                num_envs=t.num_envs, iterations=iterations, calls=calls, fused=fused,
+                train_ratio=t.train_ratio, compile_s=round(compile_s, 1),
+                call_s=round(med, 3), updates_per_call=n_up,
+                fps_policy=round(frames / med, 1),
+                fps_train=round(n_up * t.batch_size * t.batch_length / med, 1),
+                updates_per_s=round(n_up / med, 2),
+                env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
+                ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
+  stats = jax.devices()[0].memory_stats() or {}
+  if 'peak_bytes_in_use' in stats:
+    record['peak_gib'] = round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
+  return record
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--configs', nargs='+', default=['baseline'])
+  p.add_argument('--set', dest='overrides', action='append', default=[])
+  p.add_argument('--iterations', type=int, default=32, help='loop iterations per jitted call')
+  p.add_argument('--calls', type=int, default=3, help='timed calls')
+  p.add_argument('--out', default=None)
+  p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
+  args = p.parse_args(argv)
+  if args.child:
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls)))
+    return
+  from benchmarks.common import commit, write_jsonl
+  for name in args.configs:
+    cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
+           '--iterations', str(args.iterations), '--calls', str(args.calls)]
+    cmd += sum((['--set', o] for o in args.overrides), [])
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
+    if out.returncode or not lines:
+      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
+      continue
+    rec = json.loads(lines[-1])
+    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
+               command='python benchmarks/loop.py ' + ' '.join(sys.argv[1:]))
+    write_jsonl(args.out, rec)
+    print(json.dumps(rec), flush=True)
+
+
+if __name__ == '__main__':
+  main()
