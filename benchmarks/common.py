@@ -19,11 +19,15 @@ def device_name() -> str:
 
 
 def commit() -> str:
+  """BENCH_COMMIT when set (the device machine's copy of the tree may carry a stale .git),
+  else the checkout's HEAD."""
+  if os.environ.get('BENCH_COMMIT'):
+    return os.environ['BENCH_COMMIT']
   try:
     return subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True,
                           text=True, check=True, cwd=os.path.dirname(__file__)).stdout.strip()
-  except Exception:  # not a checkout (the device machine gets a copy of the tree)
-    return os.environ.get('BENCH_COMMIT', 'unknown')
+  except Exception:  # not a checkout
+    return 'unknown'
 
 
 def time_fn(fn, *args, warmup=2, repeats=10):
