@@ -56,6 +56,20 @@ def dry_run(cfg) -> dict:
   return line
 
 
+def write_videos(logdir: str, frames: int, eval_frames, true, model):
+  """videos/eval_FRAMES.gif (env 0's eval episode) and videos/openloop_FRAMES.gif. A failed
+  write warns and training goes on: a video is never worth the run."""
+  from mjx_kandreamer import video
+  path = os.path.join(logdir, 'videos')
+  try:
+    os.makedirs(path, exist_ok=True)
+    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), eval_frames)
+    video.write_gif(os.path.join(path, f'openloop_{frames:09d}.gif'),
+                    video.openloop_grid(true, model), fps=10)
+  except OSError as e:
+    print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
+
+
 def _prepare_logdir(path: str, resume: bool):
   """Creates the logdir and proves it writable, before anything is compiled."""
   if os.path.exists(path) and not os.path.isdir(path):
@@ -128,7 +142,9 @@ def train(cfg, logdir: str, resume: bool) -> int:
   train_step = jax.jit(loop.make_train_step(agent, env, cfg, iters_per_call, fused),
                        donate_argnums=0)
   update_step = None if fused else jax.jit(loop.make_update_step(agent, cfg), donate_argnums=0)
-  evaluate = jax.jit(loop.make_evaluate(agent, env, cfg.run.eval_episodes)) if cfg.run.eval_every else None
+  evaluate = (jax.jit(loop.make_evaluate(agent, env, cfg.run.eval_episodes, record_video=True))
+              if cfg.run.eval_every else None)
+  openloop = jax.jit(loop.make_openloop(agent, cfg)) if cfg.run.video_every else None
   log = logger.Logger(logdir, cfg.run.steps)
 
   stop = {'signal': None}
@@ -179,9 +195,13 @@ def train(cfg, logdir: str, resume: bool) -> int:
         metrics['perf/device_peak_gib'] = stats['peak_bytes_in_use'] / 2**30
       due = lambda every: every and frames // every > (frames - iters_per_call * frames_per_iter) // every
       if evaluate is not None and (due(cfg.run.eval_every) or host['iterations'] >= total_iters):
-        returns, _ = evaluate(state.agent.params, jax.random.fold_in(k_eval, host['evals']))
+        k = jax.random.fold_in(k_eval, host['evals'])
+        returns, frames_eval = evaluate(state.agent.params, k)
         host['evals'] += 1
         metrics['eval/return'] = float(np.mean(np.asarray(returns)))
+        if openloop is not None and host['evals'] % cfg.run.video_every == 0:
+          true, model = openloop(state.agent.params, state.replay, jax.random.fold_in(k, 1))
+          write_videos(logdir, frames, np.asarray(frames_eval), np.asarray(true), np.asarray(model))
       log.write(frames, metrics)
       log.progress(frames, ret, fps)
       if due(cfg.run.checkpoint_every) or host['iterations'] >= total_iters or stop['signal']:

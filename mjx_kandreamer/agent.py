@@ -205,6 +205,34 @@ class Agent:
     action = dist.sample(k_act) if sample else dist.mean
     return action, PolicyCarry(latent, action)
 
+  def openloop(self, params, batch, key, context: int):
+    """DreamerV3's open-loop report: the posterior over the first `context` steps, then the
+    prior driven by the replayed actions alone. Returns (true, model) uint8 [B, T, H, W, 3],
+    where `model` is the reconstruction for t < context and the imagined frame after."""
+    start, prev, obs = self._split_context(batch)
+    t = obs['is_first'].shape[1]
+    if not 0 < context < t:
+      raise ValueError(f'openloop: context {context} must be in 1..{t - 1} (the batch has {t} steps)')
+    k_obs, k_img = jax.random.split(key)
+    embed = self.encoder.apply({'params': params['encoder']}, obs['image'][:, :context])
+    states, _, _, last = rssm_lib.observe(
+        self.rssm, {'params': params['rssm']}, start, prev[:, :context], embed,
+        obs['is_first'][:, :context], k_obs)
+
+    def step(state, inputs):
+      action, k = inputs
+      nxt, _ = self.rssm.apply({'params': params['rssm']}, state, action, k,
+                               method=rssm_lib.RSSM.img_step)
+      return nxt, nxt
+
+    keys = jax.random.split(k_img, t - context)
+    _, imagined = jax.lax.scan(step, last, (jnp.swapaxes(prev[:, context:], 0, 1), keys))
+    imagined = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), imagined)
+    feat = jnp.concatenate([_feat(states), _feat(imagined)], 1)
+    recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
+    model = jnp.round(jnp.clip(recon.astype(jnp.float32), 0.0, 1.0) * 255).astype(jnp.uint8)
+    return obs['image'], model
+
   # ---------------------------------------------------------------- losses
 
   def _split_context(self, batch):

@@ -156,6 +156,8 @@ class RunConfig:
   log_every: int               # env frames between metric lines (one jitted call each)
   eval_every: int              # env frames between evaluations (0: never)
   eval_episodes: int
+  video_every: int             # evaluations between eval + open-loop videos (0: never)
+  openloop_context: int        # posterior steps before the open-loop prediction
   checkpoint_every: int        # env frames between checkpoints
   keep_checkpoints: int
 
@@ -320,8 +322,12 @@ def _check_modules(cfg: Config):
   for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
     if getattr(cfg.run, k) < 1:
       raise ConfigError(f'run.{k}: must be >= 1')
-  if cfg.run.eval_every < 0:
-    raise ConfigError('run.eval_every: must be >= 0')
+  for k in ('eval_every', 'video_every'):
+    if getattr(cfg.run, k) < 0:
+      raise ConfigError(f'run.{k}: must be >= 0')
+  if not 0 < cfg.run.openloop_context < cfg.train.batch_length:
+    raise ConfigError(f'run.openloop_context ({cfg.run.openloop_context}) must be in '
+                      f'1..train.batch_length - 1 ({cfg.train.batch_length - 1})')
 
 
 def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:

@@ -197,3 +197,19 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
     return returns, frames
 
   return evaluate
+
+
+def make_openloop(agent: Agent, cfg, sequences: int = 4):
+  """(params, replay, key) -> (true, model) uint8 [n, T, H, W, 3]: Agent.openloop on `n` windows
+  drawn from the replay (n = min(sequences, batch_size))."""
+  length, _ = _window(cfg)
+  n = min(sequences, cfg.train.batch_size)
+
+  def openloop(params, replay, key):
+    k_sample, k_model = jax.random.split(key)
+    env_idx, idx = replay_lib.sample_indices(replay, k_sample, n, length)
+    batch = replay_lib.gather(replay, env_idx, idx, cfg.model.classes)
+    return agent.openloop(params, batch, k_model, cfg.run.openloop_context)
+
+  return openloop
+
