@@ -1,0 +1,117 @@
+"""Reading finished or running training logdirs: metrics.jsonl series, smoothing, summaries.
+
+A run is a folder holding metrics.jsonl (train.py writes one per seed). Its config name comes
+from the config.json beside it or in a parent folder (`--seeds` puts the seeds in subfolders).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import warnings
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class Run:
+  path: str
+  config: str                 # config name, e.g. baseline
+  seed: int | None
+  rows: list[dict]
+
+  @property
+  def label(self) -> str:
+    return self.config if self.seed is None else f'{self.config} (seed {self.seed})'
+
+
+def _read_metrics(path: str) -> list[dict]:
+  rows = []
+  with open(path) as f:
+    lines = f.read().split('\n')
+  for i, line in enumerate(lines):
+    if not line.strip():
+      continue
+    try:
+      rows.append(json.loads(line))
+    except json.JSONDecodeError:
+      if i >= len(lines) - 2:   # a run cut off mid-write leaves a partial last line
+        warnings.warn(f'{path}:{i + 1}: partial last line skipped')
+        continue
+      raise ValueError(f'{path}:{i + 1}: not a JSON line') from None
+  return rows
+
+
+def _find_config(folder: str, stop: str) -> dict:
+  folder, stop = os.path.abspath(folder), os.path.abspath(stop)
+  while True:
+    path = os.path.join(folder, 'config.json')
+    if os.path.isfile(path):
+      with open(path) as f:
+        return json.load(f)
+    if folder == stop or os.path.dirname(folder) == folder:
+      return {}
+    folder = os.path.dirname(folder)
+
+
+def find_runs(paths) -> list[Run]:
+  """Every run under each of `paths` (a run folder or a folder of runs), sorted by path."""
+  runs = []
+  for top in paths:
+    if not os.path.isdir(top):
+      raise FileNotFoundError(f'{top}: no such logdir')
+    found = sorted(root for root, _, files in os.walk(top) if 'metrics.jsonl' in files)
+    if not found:
+      raise FileNotFoundError(f'{top}: no metrics.jsonl in it or below it')
+    for folder in found:
+      cfg = _find_config(folder, os.path.dirname(os.path.abspath(top)))
+      name = cfg.get('name') or os.path.basename(os.path.abspath(top))
+      seed = cfg.get('run', {}).get('seed')
+      runs.append(Run(folder, name, seed, _read_metrics(os.path.join(folder, 'metrics.jsonl'))))
+  return runs
+
+
+def series(run: Run, key: str):
+  """(env frames, hours of training, values) of the rows where `key` has a number."""
+  rows = [r for r in run.rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+  frames = np.array([r['env_frames'] for r in rows], np.float64)
+  hours = np.array([r.get('perf/wall_s', np.nan) for r in rows], np.float64) / 3600.0
+  return frames, hours, np.array([r[key] for r in rows], np.float64)
+
+
+def return_key(run: Run) -> str:
+  """eval/return where the run evaluated, else the training episodes' return."""
+  return 'eval/return' if any(r.get('eval/return') is not None for r in run.rows) else 'train/return'
+
+
+def smooth(values, weight: float = 0.8) -> np.ndarray:
+  """TensorBoard's debiased exponential moving average."""
+  if not 0.0 <= weight < 1.0:
+    raise ValueError(f'smoothing weight {weight} must be in [0, 1)')
+  out, last = np.empty(len(values)), 0.0
+  for i, v in enumerate(values):
+    last = weight * last + (1.0 - weight) * v
+    out[i] = last / (1.0 - weight ** (i + 1))
+  return out
+
+
+def summary(run: Run, threshold: float = 900.0) -> dict:
+  """The paper's Table 1 columns for one run: final score (the last return), env frames and
+  training hours at which the return first reaches `threshold`, median FPS(Pol.) and FPS(Trn.),
+  trainable parameters."""
+  key = return_key(run)
+  frames, hours, values = series(run, key)
+  hit = np.nonzero(values >= threshold)[0]
+  median = lambda k: float(np.median(series(run, k)[2])) if len(series(run, k)[2]) else None
+  params = series(run, 'params/total')[2]
+  return {
+      'run': run.label, 'return_key': key,
+      'final_score': float(values[-1]) if len(values) else None,
+      'final_frames': int(frames[-1]) if len(frames) else None,
+      'frames_to_threshold': int(frames[hit[0]]) if len(hit) else None,
+      'hours_to_threshold': float(hours[hit[0]]) if len(hit) else None,
+      'fps_policy': median('perf/fps_policy'), 'fps_train': median('perf/fps_train'),
+      'params': int(params[-1]) if len(params) else None,
+  }

@@ -1,0 +1,110 @@
+"""Figures and the summary table of one or more training runs (the paper's Table 1, Figs. 1-4).
+
+  python report.py runs/baseline-seed0 runs/fkan_pred-seed0 --out docs/figures
+  python report.py runs/ --threshold 900 --smoothing 0.8
+
+Each argument is a run folder (with metrics.jsonl) or a folder of runs. Writes into --out:
+return_vs_frames.png, return_vs_hours.png (hours of training calls, evaluation excluded),
+losses.png (image, reward, continue, policy and value losses) and table.md; prints the table.
+Curves: the raw trace faint, its debiased exponential moving average (--smoothing) bold; runs
+of one config share a colour. Needs matplotlib (`pip install -e '.[plot]'`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+LOSSES = ('loss/image', 'loss/reward', 'loss/continue', 'loss/policy', 'loss/value')
+
+
+def _colours(runs):
+  import matplotlib.pyplot as plt
+  cycle = plt.rcParams['axes.prop_cycle'].by_key()['color']
+  names = list(dict.fromkeys(r.config for r in runs))
+  return {n: cycle[i % len(cycle)] for i, n in enumerate(names)}
+
+
+def _curves(ax, runs, key_of, x_index, smoothing, colours):
+  from mjx_kandreamer import runs as runs_lib
+  labelled = set()
+  for run in runs:
+    data = runs_lib.series(run, key_of(run))
+    x, y = data[x_index], data[2]
+    if not len(y):
+      continue
+    c = colours[run.config]
+    ax.plot(x, y, color=c, alpha=0.25, linewidth=0.8)
+    ax.plot(x, runs_lib.smooth(y, smoothing), color=c, linewidth=1.8,
+            label=None if run.config in labelled else run.config)
+    labelled.add(run.config)
+  if labelled:
+    ax.legend(fontsize=8)
+  ax.grid(alpha=0.3)
+
+
+def table(summaries) -> str:
+  fmt = lambda v, f: '-' if v is None else format(v, f)
+  lines = ['| run | final score | at env frames | frames to threshold | hours to threshold | '
+           'FPS(Pol.) | FPS(Trn.) | parameters |', '| --- ' * 8 + '|']
+  for s in summaries:
+    lines.append(f'| {s["run"]} | {fmt(s["final_score"], ".1f")} | {fmt(s["final_frames"], ",")} | '
+                 f'{fmt(s["frames_to_threshold"], ",")} | {fmt(s["hours_to_threshold"], ".2f")} | '
+                 f'{fmt(s["fps_policy"], ".1f")} | {fmt(s["fps_train"], ",.0f")} | '
+                 f'{fmt(s["params"], ",")} |')
+  return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('logdirs', nargs='+')
+  p.add_argument('--out', default='report')
+  p.add_argument('--smoothing', type=float, default=0.8)
+  p.add_argument('--threshold', type=float, default=900.0, help='return for "frames/hours to"')
+  args = p.parse_args(argv)
+  from mjx_kandreamer import runs as runs_lib
+  try:
+    runs = runs_lib.find_runs(args.logdirs)
+    runs_lib.smooth([], args.smoothing)
+  except (FileNotFoundError, ValueError) as e:
+    print(f'report.py: {e}', file=sys.stderr)
+    return 2
+  try:
+    import matplotlib
+  except ImportError:
+    print("report.py: matplotlib is not installed: pip install -e '.[plot]'", file=sys.stderr)
+    return 2
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+  os.makedirs(args.out, exist_ok=True)
+  colours = _colours(runs)
+  ret = runs_lib.return_key
+  for x_index, name, xlabel in ((0, 'return_vs_frames', 'env frames'),
+                                (1, 'return_vs_hours', 'hours (training)')):
+    fig, ax = plt.subplots(figsize=(6, 4))
+    _curves(ax, runs, ret, x_index, args.smoothing, colours)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel('episode return (eval where logged)')
+    ax.set_title('walker_walk')
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, f'{name}.png'), dpi=120)
+    plt.close(fig)
+  fig, axes = plt.subplots(1, len(LOSSES), figsize=(4 * len(LOSSES), 3.2))
+  for ax, key in zip(axes, LOSSES):
+    _curves(ax, runs, lambda run, key=key: key, 0, args.smoothing, colours)
+    ax.set_title(key.split('/')[1])
+    ax.set_xlabel('env frames')
+  fig.tight_layout()
+  fig.savefig(os.path.join(args.out, 'losses.png'), dpi=110)
+  plt.close(fig)
+  text = table([runs_lib.summary(r, args.threshold) for r in runs])
+  with open(os.path.join(args.out, 'table.md'), 'w') as f:
+    f.write(f'Return threshold {args.threshold:g}; hours count training calls only.\n\n{text}\n')
+  print(text)
+  print(f'\nwrote {args.out}/return_vs_frames.png, return_vs_hours.png, losses.png, table.md')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

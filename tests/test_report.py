@@ -1,0 +1,73 @@
+"""report.py and mjx_kandreamer.runs on hand-written logdirs."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import report
+from mjx_kandreamer import runs as runs_lib
+
+
+def _write_run(folder, name, seed, returns, wall_step_s=360.0, partial_tail=False):
+  os.makedirs(folder, exist_ok=True)
+  with open(os.path.join(folder, 'config.json'), 'w') as f:
+    json.dump({'name': name, 'run': {'seed': seed}}, f)
+  with open(os.path.join(folder, 'metrics.jsonl'), 'w') as f:
+    for i, ret in enumerate(returns):
+      f.write(json.dumps({'env_frames': 1000 * (i + 1), 'perf/wall_s': wall_step_s * (i + 1),
+                          'eval/return': ret, 'train/return': ret / 2, 'loss/image': 10.0 - i,
+                          'loss/reward': 1.0, 'loss/continue': 0.1, 'loss/policy': -0.5,
+                          'loss/value': 2.0, 'perf/fps_policy': 100.0 + i,
+                          'perf/fps_train': 25600.0, 'params/total': 10_494_158}) + '\n')
+    if partial_tail:
+      f.write('{"env_frames": 99')
+
+
+def test_smooth_is_tensorboards_debiased_ema():
+  np.testing.assert_allclose(runs_lib.smooth([2.0, 2.0, 2.0]), [2.0, 2.0, 2.0])
+  # By hand: s1 = 0.2*1 / 0.2 = 1; s2 = (0.8*0.2 + 0.2*3) / (1 - 0.64) = 0.76 / 0.36.
+  np.testing.assert_allclose(runs_lib.smooth([1.0, 3.0], 0.8), [1.0, 0.76 / 0.36])
+  with pytest.raises(ValueError, match='smoothing'):
+    runs_lib.smooth([1.0], 1.0)
+
+
+def test_summary_columns(tmp_path):
+  _write_run(tmp_path / 'a', 'baseline', 0, [100, 500, 905, 880], partial_tail=True)
+  with pytest.warns(UserWarning, match='partial last line'):
+    (run,) = runs_lib.find_runs([str(tmp_path / 'a')])
+  s = runs_lib.summary(run, 900)
+  assert s['run'] == 'baseline (seed 0)' and s['return_key'] == 'eval/return'
+  assert s['final_score'] == 880 and s['final_frames'] == 4000
+  assert s['frames_to_threshold'] == 3000 and s['hours_to_threshold'] == pytest.approx(0.3)
+  assert s['fps_policy'] == pytest.approx(101.5) and s['params'] == 10_494_158
+  assert runs_lib.summary(run, 1000)['frames_to_threshold'] is None
+
+
+def test_report_writes_figures_and_table(tmp_path, capsys):
+  _write_run(tmp_path / 'runs' / 'b0', 'baseline', 0, [100, 400, 700])
+  _write_run(tmp_path / 'runs' / 'b1', 'baseline', 1, [150, 450, 650])
+  _write_run(tmp_path / 'runs' / 'f0', 'fkan_pred', 0, [120, 300, 920])
+  out = tmp_path / 'figs'
+  assert report.main([str(tmp_path / 'runs'), '--out', str(out)]) == 0
+  for name in ('return_vs_frames.png', 'return_vs_hours.png', 'losses.png'):
+    with open(out / name, 'rb') as f:
+      assert f.read(8) == b'\x89PNG\r\n\x1a\n'
+  table = (out / 'table.md').read_text()
+  assert '| fkan_pred (seed 0) | 920.0 | 3,000 | 3,000 | 0.30 |' in table
+  assert '| baseline (seed 1) | 650.0 | 3,000 | - | - |' in table
+  assert 'fkan_pred (seed 0)' in capsys.readouterr().out
+
+
+def test_report_names_a_bad_logdir(tmp_path, capsys):
+  assert report.main([str(tmp_path / 'missing')]) == 2
+  assert 'missing: no such logdir' in capsys.readouterr().err
+  (tmp_path / 'empty').mkdir()
+  assert report.main([str(tmp_path / 'empty')]) == 2
+  assert 'no metrics.jsonl' in capsys.readouterr().err
+  _write_run(tmp_path / 'bad', 'baseline', 0, [1, 2])
+  with open(tmp_path / 'bad' / 'metrics.jsonl', 'a') as f:
+    f.write('garbage\n{"env_frames": 5}\n')
+  assert report.main([str(tmp_path / 'bad')]) == 2
+  assert 'metrics.jsonl:3: not a JSON line' in capsys.readouterr().err
