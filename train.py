@@ -27,6 +27,9 @@ def parse_args(argv=None):
   p.add_argument('--steps', type=int, default=None, help='env frames (overrides run.steps)')
   p.add_argument('--seed', type=int, default=None, help='overrides run.seed')
   p.add_argument('--resume', action='store_true', help='continue the run in --logdir')
+  p.add_argument('--seeds', type=int, default=None, metavar='K',
+                 help='train K independent agents (seeds run.seed .. run.seed + K - 1) in one '
+                      'program; each logs to LOGDIR/seedN')
   p.add_argument('--dry-run', action='store_true', help='build the agent, print parameter counts')
   return p.parse_args(argv)
 
@@ -90,7 +93,27 @@ def _prepare_logdir(path: str, resume: bool):
     raise SystemExit(f'train.py: --logdir {path} is not writable: {e}') from None
 
 
-def train(cfg, logdir: str, resume: bool) -> int:
+def _run_state(logdir: str, resume: bool, fresh: dict, seeds) -> dict:
+  """The run's fixed facts (replay capacity, seed count), written when it starts and read back
+  on --resume, so a resumed run keeps the buffer and the state shape its checkpoints hold."""
+  path = os.path.join(logdir, 'run_state.json')
+  if resume and os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    saved.setdefault('seeds', 1)
+    if seeds is not None and seeds != saved['seeds']:
+      raise SystemExit(f'train.py: --seeds {seeds}: the run in {logdir} was started with '
+                       f'--seeds {saved["seeds"]}')
+    return saved
+  fresh = dict(fresh, seeds=seeds or 1)
+  with open(path, 'w') as f:
+    json.dump(fresh, f)
+  return fresh
+
+
+def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
+  """Trains `seeds` independent agents (seeds run.seed, run.seed + 1, ...) in one program:
+  with several, the state gets a leading seed axis (vmap) and each seed logs to seedN/."""
   import jax
   import numpy as np
   from mjx_kandreamer import checkpoint, config, logger, loop, replay
@@ -104,31 +127,32 @@ def train(cfg, logdir: str, resume: bool) -> int:
   iters_per_call = max(1, cfg.run.log_every // frames_per_iter)
   env = make_env(cfg)
   agent = Agent(cfg, env.action_size)
-  # The replay's size is fixed when a run starts (run_state.json), so a resumed run with more
-  # --steps keeps the buffer its checkpoints hold.
-  run_state = os.path.join(logdir, 'run_state.json')
-  if resume and os.path.exists(run_state):
-    with open(run_state) as f:
-      capacity = json.load(f)['replay_capacity_per_env']
-  else:
-    capacity = loop.replay_capacity(cfg, total_iters * cfg.train.num_envs)
-    with open(run_state, 'w') as f:
-      json.dump({'replay_capacity_per_env': capacity}, f)
-  mem = replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size, env.action_size,
-                      cfg.model.deter, cfg.model.stoch, jax.numpy.bfloat16)
+  facts = _run_state(logdir, resume, {'replay_capacity_per_env': loop.replay_capacity(
+      cfg, total_iters * cfg.train.num_envs)}, seeds)
+  capacity, n_seeds = facts['replay_capacity_per_env'], facts['seeds']
+  seed_ids = [cfg.run.seed + i for i in range(n_seeds)]
+  mem = n_seeds * replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
+                                env.action_size, cfg.model.deter, cfg.model.stoch,
+                                jax.numpy.bfloat16)
   print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
-        f'{capacity:,} steps x {cfg.train.num_envs} envs = {mem / 2**30:.2f} GiB', flush=True)
+        f'{capacity:,} steps x {cfg.train.num_envs} envs' + (f' x {n_seeds} seeds' if n_seeds > 1 else '')
+        + f' = {mem / 2**30:.2f} GiB', flush=True)
   limit = (device.memory_stats() or {}).get('bytes_limit')
   if limit and mem > 0.8 * limit:
     raise SystemExit(f'train.py: the replay needs {mem / 2**30:.1f} GiB but the device has '
-                     f'{limit / 2**30:.1f} GiB: lower train.replay_capacity or train.num_envs')
+                     f'{limit / 2**30:.1f} GiB: lower train.replay_capacity, train.num_envs '
+                     'or --seeds')
   if device.platform == 'cpu':
     print('train.py: no GPU found, training on the CPU (only the smoke config is practical '
           'here; the time estimate follows after the first interval)', flush=True)
 
-  key = jax.random.PRNGKey(cfg.run.seed)
-  k_init, k_eval = jax.random.split(key)
-  state = jax.jit(lambda k: loop.init_state(agent, env, cfg, capacity, k))(k_init)
+  # One seed: the plain program (what the benchmarks measure). Several: the same functions
+  # vmapped over a leading seed axis of the state, the keys and the results.
+  batched = (lambda f: jax.vmap(f)) if n_seeds > 1 else (lambda f: f)
+  per_seed = (lambda x: list(np.asarray(x))) if n_seeds > 1 else (lambda x: [np.asarray(x)])
+  keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s)))(np.array(seed_ids))
+  k_init, k_eval = (keys[:, 0], keys[:, 1]) if n_seeds > 1 else (keys[0, 0], keys[0, 1])
+  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(k_init)
   ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
   host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
   if resume:
@@ -137,15 +161,22 @@ def train(cfg, logdir: str, resume: bool) -> int:
       raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir}')
     state, host, step = restored
     print(f'resumed from checkpoint at {step:,} env frames', flush=True)
-  counts = agent.param_counts(state.agent.params)
+  first = (lambda t: jax.tree_util.tree_map(lambda x: x[0], t)) if n_seeds > 1 else (lambda t: t)
+  counts = agent.param_counts(first(state.agent.params))
   fused = cfg.train.fuse_updates
-  train_step = jax.jit(loop.make_train_step(agent, env, cfg, iters_per_call, fused),
+  train_step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iters_per_call, fused)),
                        donate_argnums=0)
-  update_step = None if fused else jax.jit(loop.make_update_step(agent, cfg), donate_argnums=0)
-  evaluate = (jax.jit(loop.make_evaluate(agent, env, cfg.run.eval_episodes, record_video=True))
+  update_step = (None if fused else
+                 jax.jit(batched(loop.make_update_step(agent, cfg)), donate_argnums=0))
+  evaluate = (jax.jit(batched(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
+                                                 record_video=True)))
               if cfg.run.eval_every else None)
-  openloop = jax.jit(loop.make_openloop(agent, cfg)) if cfg.run.video_every else None
-  log = logger.Logger(logdir, cfg.run.steps)
+  openloop = jax.jit(batched(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
+  if n_seeds == 1:
+    logs = [logger.Logger(logdir, cfg.run.steps, seed=seed_ids[0])]
+  else:
+    logs = [logger.Logger(os.path.join(logdir, f'seed{s}'), cfg.run.steps, seed=s)
+            for s in seed_ids]
 
   stop = {'signal': None}
   def on_signal(signum, frame):
@@ -166,44 +197,59 @@ def train(cfg, logdir: str, resume: bool) -> int:
           state, sums = update_step(state, sums)
       sums = jax.device_get(sums)
       dt = time.time() - t0
-      if bool(state.nonfinite):
-        print(f'\ntrain.py: a non-finite loss or gradient at about '
-              f'{(host["iterations"] + iters_per_call) * frames_per_iter:,} env frames; stopping. '
-              f'The last good checkpoint is kept ({ckpt.steps()[-1:] or "none yet"}).',
+      bad = [s for s, flag in zip(seed_ids, per_seed(state.nonfinite)) if flag]
+      if bad:
+        print(f'\ntrain.py: a non-finite loss or gradient (seed {", ".join(map(str, bad))}) at '
+              f'about {(host["iterations"] + iters_per_call) * frames_per_iter:,} env frames; '
+              f'stopping. The last good checkpoint is kept ({ckpt.steps()[-1:] or "none yet"}).',
               file=sys.stderr)
         status = 3
         break
       host['iterations'] += iters_per_call
       host['wall_s'] += dt
       frames = host['iterations'] * frames_per_iter
-      n_up = int(sums['updates'])
-      metrics = {k: float(sums[k]) / n_up for k in loop.METRIC_KEYS} if n_up else {}
-      episodes = int(sums['episodes'])
-      ret = float(sums['episode_return_sum']) / episodes if episodes else None
       fps = iters_per_call * frames_per_iter / dt
-      metrics.update({
-          'train/episodes': episodes, 'train/return': ret,
-          'train/return_max': float(sums['episode_return_max']) if episodes else None,
-          'perf/fps_policy': fps,
-          'perf/fps_train': n_up * cfg.train.batch_size * cfg.train.batch_length / dt,
-          'perf/updates_per_s': n_up / dt, 'perf/updates': n_up, 'perf/wall_s': host['wall_s'],
-          'params/total': sum(counts.values()),
-          **{f'params/{k}': v for k, v in counts.items()},
-      })
       stats = jax.devices()[0].memory_stats() or {}
-      if 'peak_bytes_in_use' in stats:
-        metrics['perf/device_peak_gib'] = stats['peak_bytes_in_use'] / 2**30
       due = lambda every: every and frames // every > (frames - iters_per_call * frames_per_iter) // every
+      eval_returns = video_due = None
       if evaluate is not None and (due(cfg.run.eval_every) or host['iterations'] >= total_iters):
-        k = jax.random.fold_in(k_eval, host['evals'])
+        k = jax.vmap(jax.random.fold_in, (0, None))(k_eval, host['evals']) if n_seeds > 1 else \
+            jax.random.fold_in(k_eval, host['evals'])
         returns, frames_eval = evaluate(state.agent.params, k)
         host['evals'] += 1
-        metrics['eval/return'] = float(np.mean(np.asarray(returns)))
+        eval_returns = per_seed(returns)
         if openloop is not None and host['evals'] % cfg.run.video_every == 0:
-          true, model = openloop(state.agent.params, state.replay, jax.random.fold_in(k, 1))
-          write_videos(logdir, frames, np.asarray(frames_eval), np.asarray(true), np.asarray(model))
-      log.write(frames, metrics)
-      log.progress(frames, ret, fps)
+          k_video = jax.vmap(jax.random.fold_in, (0, None))(k, 1) if n_seeds > 1 else \
+              jax.random.fold_in(k, 1)
+          true, model = openloop(state.agent.params, state.replay, k_video)
+          video_due = (per_seed(frames_eval), per_seed(true), per_seed(model))
+      seed_sums = [{k: v[i] for k, v in sums.items()} for i in range(n_seeds)] if n_seeds > 1 \
+          else [sums]
+      rets = []
+      for i, (log, s_sums) in enumerate(zip(logs, seed_sums)):
+        n_up = int(s_sums['updates'])
+        metrics = {k: float(s_sums[k]) / n_up for k in loop.METRIC_KEYS} if n_up else {}
+        episodes = int(s_sums['episodes'])
+        ret = float(s_sums['episode_return_sum']) / episodes if episodes else None
+        rets.append(ret)
+        metrics.update({
+            'train/episodes': episodes, 'train/return': ret,
+            'train/return_max': float(s_sums['episode_return_max']) if episodes else None,
+            'perf/fps_policy': fps,
+            'perf/fps_train': n_up * cfg.train.batch_size * cfg.train.batch_length / dt,
+            'perf/updates_per_s': n_up / dt, 'perf/updates': n_up, 'perf/wall_s': host['wall_s'],
+            'params/total': sum(counts.values()),
+            **{f'params/{k}': v for k, v in counts.items()},
+        })
+        if 'peak_bytes_in_use' in stats:
+          metrics['perf/device_peak_gib'] = stats['peak_bytes_in_use'] / 2**30
+        if eval_returns is not None:
+          metrics['eval/return'] = float(np.mean(eval_returns[i]))
+        log.write(frames, metrics)
+        if video_due is not None:
+          write_videos(log.logdir, frames, *(v[i] for v in video_due))
+      known = [r for r in rets if r is not None]
+      logs[0].progress(frames, sum(known) / len(known) if known else None, fps)
       if due(cfg.run.checkpoint_every) or host['iterations'] >= total_iters or stop['signal']:
         save()
       if stop['signal']:
@@ -214,7 +260,8 @@ def train(cfg, logdir: str, resume: bool) -> int:
   finally:
     for s, h in old.items():
       signal.signal(s, h)
-    log.close()
+    for log in logs:
+      log.close()
     ckpt.close()
   return status
 
@@ -236,8 +283,11 @@ def main(argv=None):
     dry_run(cfg)
     return 0
   logdir = args.logdir or os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
+  if args.seeds is not None and args.seeds < 1:
+    print(f'train.py: --seeds {args.seeds}: must be >= 1', file=sys.stderr)
+    return 2
   _prepare_logdir(logdir, args.resume)
-  return train(cfg, logdir, args.resume)
+  return train(cfg, logdir, args.resume, args.seeds)
 
 
 if __name__ == '__main__':

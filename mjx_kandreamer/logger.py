@@ -13,8 +13,12 @@ import warnings
 
 class Logger:
 
-  def __init__(self, logdir: str, total_frames: int):
+  def __init__(self, logdir: str, total_frames: int, seed: int | None = None):
+    os.makedirs(logdir, exist_ok=True)
+    self.logdir = logdir
+    self.seed = seed
     self.path = os.path.join(logdir, 'metrics.jsonl')
+    self.shown = False
     self.total = total_frames
     self.start = time.time()
     try:
@@ -30,7 +34,8 @@ class Logger:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
              for k, v in clean.items()}
     with open(self.path, 'a') as f:
-      f.write(json.dumps({'env_frames': frames, **clean}) + '\n')
+      seed = {} if self.seed is None else {'seed': self.seed}
+      f.write(json.dumps({'env_frames': frames, **seed, **clean}) + '\n')
     if self.tb is not None:
       for k, v in clean.items():
         if isinstance(v, float):
@@ -38,6 +43,7 @@ class Logger:
       self.tb.flush()
 
   def progress(self, frames: int, ret, fps: float):
+    self.shown = True
     done = min(1.0, frames / self.total)
     elapsed = time.time() - self.start
     eta = (self.total - frames) / fps if fps > 0 else float('inf')
@@ -49,6 +55,7 @@ class Logger:
     sys.stderr.flush()
 
   def close(self):
-    sys.stderr.write('\n')
+    if self.shown:
+      sys.stderr.write('\n')
     if self.tb is not None:
       self.tb.close()

@@ -170,9 +170,12 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True)
 
 
 def due_updates(state: TrainState, cfg) -> int:
-  """Updates the host owes after a `fused=False` train step."""
-  ready = bool(replay_lib.ready(state.replay, *_window(cfg)))
-  return int(state.credit) if ready else 0
+  """Updates the host owes after a `fused=False` train step. With a leading seed axis (train.py
+  --seeds) every seed follows the same schedule, so the first seed's count serves all."""
+  ready = lambda r: replay_lib.ready(r, *_window(cfg))
+  if state.credit.ndim:
+    return int(state.credit[0]) if bool(jax.vmap(ready)(state.replay).all()) else 0
+  return int(state.credit) if bool(ready(state.replay)) else 0
 
 
 def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):

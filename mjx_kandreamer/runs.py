@@ -68,8 +68,9 @@ def find_runs(paths) -> list[Run]:
     for folder in found:
       cfg = _find_config(folder, os.path.dirname(os.path.abspath(top)))
       name = cfg.get('name') or os.path.basename(os.path.abspath(top))
-      seed = cfg.get('run', {}).get('seed')
-      runs.append(Run(folder, name, seed, _read_metrics(os.path.join(folder, 'metrics.jsonl'))))
+      rows = _read_metrics(os.path.join(folder, 'metrics.jsonl'))
+      seed = rows[0].get('seed') if rows and 'seed' in rows[0] else cfg.get('run', {}).get('seed')
+      runs.append(Run(folder, name, seed, rows))
   return runs
 
 

@@ -51,6 +51,23 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
     np.testing.assert_allclose(b[key], a[key], rtol=1e-4, err_msg=key)
 
 
+@pytest.mark.xdist_group('full_run')
+def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsys):
+  logdir = str(tmp_path / 'seeds')
+  assert train.main(TINY + ['--steps', '160', '--logdir', logdir, '--seeds', '2']) == 0
+  single = _metrics(full_run)
+  seed0, seed1 = _metrics(os.path.join(logdir, 'seed0')), _metrics(os.path.join(logdir, 'seed1'))
+  assert [r['seed'] for r in seed0] == [0, 0] and [r['seed'] for r in seed1] == [1, 1]
+  # Seed 0 of the vmapped program is the single-seed run; seed 1 is another agent.
+  for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
+    np.testing.assert_allclose(seed0[1][key], single[1][key], rtol=1e-3, atol=1e-5, err_msg=key)
+  assert abs(seed1[1]['loss/total'] - seed0[1]['loss/total']) > 1e-3 * abs(seed0[1]['loss/total'])
+  assert seed0[1]['params/total'] == single[1]['params/total']       # counted once, not per seed
+  # A resume must keep the seed count its checkpoints hold.
+  with pytest.raises(SystemExit, match='started with --seeds 2'):
+    train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3'])
+
+
 def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
   logdir = str(tmp_path / 'nan')
   assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--set', 'loss.image=nan']) == 3
