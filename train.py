@@ -59,6 +59,43 @@ def dry_run(cfg) -> dict:
   return line
 
 
+def cpu_estimate(cfg, agent, seeds: int = 1) -> str:
+  """A lower bound on the run's time here: the updates' FLOPs (XLA's cost analysis of one
+  update, no compilation) over this CPU's measured float32 matmul rate. Environment stepping
+  and the policy come on top; the progress bar's ETA is the measured figure."""
+  import jax
+  import jax.numpy as jnp
+  from mjx_kandreamer import loop
+  t, e = cfg.train, cfg.env
+  b, n = t.batch_size, t.batch_length + t.replay_context
+  m = cfg.model
+  batch = {'image': jax.ShapeDtypeStruct((b, n, e.image_size, e.image_size, 3), jnp.uint8),
+           'action': jax.ShapeDtypeStruct((b, n, agent.action_size), jnp.float32),
+           'reward': jax.ShapeDtypeStruct((b, n), jnp.float32),
+           'deter': jax.ShapeDtypeStruct((b, n, m.deter), jnp.float32),
+           'stoch': jax.ShapeDtypeStruct((b, n, m.stoch, m.classes), jnp.float32),
+           **{k: jax.ShapeDtypeStruct((b, n), jnp.bool_) for k in ('is_first', 'is_last', 'is_terminal')}}
+  state = jax.eval_shape(agent.init_state, jax.random.PRNGKey(0))
+  cost = jax.jit(agent.update).lower(state, batch, jax.random.PRNGKey(0)).cost_analysis() or {}
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else {}
+  flops = float(cost.get('flops', 0.0))
+  x = jnp.ones((1024, 1024), jnp.float32)
+  mm = jax.jit(lambda a: a @ a)
+  mm(x).block_until_ready()
+  t0 = time.perf_counter()
+  for _ in range(5):
+    mm(x).block_until_ready()
+  rate = 5 * 2 * 1024 ** 3 / (time.perf_counter() - t0)
+  iters = -(-cfg.run.steps // (t.num_envs * e.action_repeat))
+  updates = iters * loop.updates_per_iteration(cfg) * seeds
+  seconds = updates * flops / rate
+  span = f'{seconds / 3600:,.1f} h' if seconds >= 3600 else f'{seconds / 60:.1f} min'
+  return (f'Estimate: {updates:,.0f} updates x {flops / 1e9:,.1f} GFLOP (XLA cost analysis) at '
+          f'this CPU\'s {rate / 1e9:,.0f} GFLOP/s matmul rate: at least {span} of updates '
+          'alone (a lower bound; the progress bar gives the measured ETA).')
+
+
 def write_videos(logdir: str, frames: int, eval_frames, true, model):
   """videos/eval_FRAMES.gif (env 0's eval episode) and videos/openloop_FRAMES.gif. A failed
   write warns and training goes on: a video is never worth the run."""
@@ -116,7 +153,7 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   with several, the state gets a leading seed axis (vmap) and each seed logs to seedN/."""
   import jax
   import numpy as np
-  from mjx_kandreamer import checkpoint, config, logger, loop, replay
+  from mjx_kandreamer import checkpoint, config, logger, loop, parallel, replay
   from mjx_kandreamer.agent import Agent
 
   with open(os.path.join(logdir, 'config.json'), 'w') as f:
@@ -131,20 +168,31 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
       cfg, total_iters * cfg.train.num_envs)}, seeds)
   capacity, n_seeds = facts['replay_capacity_per_env'], facts['seeds']
   seed_ids = [cfg.run.seed + i for i in range(n_seeds)]
+  n_dev = jax.device_count()
+  try:
+    parallel.check_divisible(cfg, n_dev, n_seeds)
+  except ValueError as e:
+    raise SystemExit(f'train.py: {e}') from None
+  mesh = parallel.make_mesh() if n_dev > 1 else None
   mem = n_seeds * replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
                                 env.action_size, cfg.model.deter, cfg.model.stoch,
                                 jax.numpy.bfloat16)
   print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
         f'{capacity:,} steps x {cfg.train.num_envs} envs' + (f' x {n_seeds} seeds' if n_seeds > 1 else '')
         + f' = {mem / 2**30:.2f} GiB', flush=True)
+  if mesh is not None:
+    split = 'seeds' if n_seeds > 1 else 'environments and batch'
+    print(f'data-parallel over {n_dev} devices ({split} split); replay per device '
+          f'{mem / n_dev / 2**30:.2f} GiB', flush=True)
+    mem /= n_dev
   limit = (device.memory_stats() or {}).get('bytes_limit')
   if limit and mem > 0.8 * limit:
     raise SystemExit(f'train.py: the replay needs {mem / 2**30:.1f} GiB but the device has '
                      f'{limit / 2**30:.1f} GiB: lower train.replay_capacity, train.num_envs '
                      'or --seeds')
   if device.platform == 'cpu':
-    print('train.py: no GPU found, training on the CPU (only the smoke config is practical '
-          'here; the time estimate follows after the first interval)', flush=True)
+    print('train.py: no GPU found, training on the CPU. ' + cpu_estimate(cfg, agent, n_seeds),
+          flush=True)
 
   # One seed: the plain program (what the benchmarks measure). Several: the same functions
   # vmapped over a leading seed axis of the state, the keys and the results.
@@ -152,7 +200,18 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   per_seed = (lambda x: list(np.asarray(x))) if n_seeds > 1 else (lambda x: [np.asarray(x)])
   keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s)))(np.array(seed_ids))
   k_init, k_eval = (keys[:, 0], keys[:, 1]) if n_seeds > 1 else (keys[0, 0], keys[0, 1])
-  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(k_init)
+  init = batched(lambda k: loop.init_state(agent, env, cfg, capacity, k))
+  if mesh is None:
+    shardings = constrain = None
+    state = jax.jit(init)(k_init)
+  else:
+    shardings = parallel.state_shardings(jax.eval_shape(init, k_init), mesh,
+                                         cfg.train.num_envs, n_seeds)
+    constrain = parallel.batch_constraint(mesh) if n_seeds == 1 else None
+    state = jax.jit(init, out_shardings=shardings)(k_init)
+  # With a mesh the state keeps its sharding across calls; the metric sums come back whole.
+  place = {} if mesh is None else dict(in_shardings=(shardings,),
+                                       out_shardings=(shardings, parallel.replicated(mesh)))
   ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
   host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
   if resume:
@@ -160,14 +219,19 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
     if restored is None:
       raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir}')
     state, host, step = restored
+    if mesh is not None:
+      state = jax.device_put(state, shardings)
     print(f'resumed from checkpoint at {step:,} env frames', flush=True)
   first = (lambda t: jax.tree_util.tree_map(lambda x: x[0], t)) if n_seeds > 1 else (lambda t: t)
   counts = agent.param_counts(first(state.agent.params))
   fused = cfg.train.fuse_updates
-  train_step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iters_per_call, fused)),
-                       donate_argnums=0)
-  update_step = (None if fused else
-                 jax.jit(batched(loop.make_update_step(agent, cfg)), donate_argnums=0))
+  train_step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iters_per_call, fused,
+                                                    constrain)), donate_argnums=0, **place)
+  update_place = {} if mesh is None else dict(
+      in_shardings=(shardings, parallel.replicated(mesh)),
+      out_shardings=(shardings, parallel.replicated(mesh)))
+  update_step = (None if fused else jax.jit(batched(loop.make_update_step(agent, cfg, constrain)),
+                                            donate_argnums=0, **update_place))
   evaluate = (jax.jit(batched(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
                                                  record_video=True)))
               if cfg.run.eval_every else None)

@@ -83,7 +83,8 @@ def zero_sums():
   return sums
 
 
-def _make_one_update(agent: Agent, cfg):
+def _make_one_update(agent: Agent, cfg, constrain=None):
+  """`constrain` (parallel.batch_constraint) splits the sampled batch over the devices."""
   t = cfg.train
   length, _ = _window(cfg)
   classes = cfg.model.classes
@@ -93,6 +94,8 @@ def _make_one_update(agent: Agent, cfg):
     key, k_sample, k_update = jax.random.split(key, 3)
     env_idx, idx = replay_lib.sample_indices(replay, k_sample, t.batch_size, length)
     batch = replay_lib.gather(replay, env_idx, idx, classes)
+    if constrain is not None:
+      batch = constrain(batch)
     new_state, metrics, latents = agent.update(agent_state, batch, k_update)
     ok = metrics['opt/finite']
     agent_state = jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new_state, agent_state)
@@ -108,9 +111,9 @@ def _make_one_update(agent: Agent, cfg):
   return one_update
 
 
-def make_update_step(agent: Agent, cfg):
+def make_update_step(agent: Agent, cfg, constrain=None):
   """(state, sums) -> (state, sums): one update outside the fused loop (fused=False)."""
-  one_update = _make_one_update(agent, cfg)
+  one_update = _make_one_update(agent, cfg, constrain)
 
   def update_step(state: TrainState, sums):
     rng, key = jax.random.split(state.rng)
@@ -122,13 +125,14 @@ def make_update_step(agent: Agent, cfg):
   return update_step
 
 
-def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True):
+def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
+                    constrain=None):
   """state -> (state, metric sums) over `iterations` loop iterations (jit it)."""
   t = cfg.train
   length, min_steps = _window(cfg)
   per_iter = updates_per_iteration(cfg)
   step_env = jax.vmap(env.step)
-  one_update = _make_one_update(agent, cfg)
+  one_update = _make_one_update(agent, cfg, constrain)
 
   def iteration(carry, _):
     state, sums = carry

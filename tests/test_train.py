@@ -1,13 +1,17 @@
-"""train.py end to end on the CPU with the smoke config: metrics, checkpoints, resume, the
-non-finite guard and the bad-input errors."""
+"""train.py end to end on the CPU with the smoke config: metrics, checkpoints, resume, --seeds,
+two devices against one, the non-finite guard and the bad-input errors."""
 
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # 10 iterations of 4 envs x action repeat 2 per call; training starts in the second call.
 TINY = ['--config', 'smoke', '--set', 'run.log_every=80', '--set', 'run.eval_every=0',
@@ -68,6 +72,21 @@ def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsy
     train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3'])
 
 
+@pytest.mark.xdist_group('full_run')
+def test_two_devices_match_one(full_run, tmp_path):
+  logdir = str(tmp_path / 'two')
+  env = dict(os.environ, JAX_PLATFORMS='cpu', PYTHONPATH=ROOT,
+             XLA_FLAGS='--xla_backend_optimization_level=0 --xla_force_host_platform_device_count=2')
+  out = subprocess.run([sys.executable, os.path.join(ROOT, 'train.py'), *TINY, '--steps', '160',
+                        '--logdir', logdir], capture_output=True, text=True, env=env, timeout=1200)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert 'data-parallel over 2 devices (environments and batch split)' in out.stdout
+  single, two = _metrics(full_run), _metrics(logdir)
+  assert [r['env_frames'] for r in two] == [80, 160] and two[1]['perf/updates'] > 0
+  for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
+    np.testing.assert_allclose(two[1][key], single[1][key], rtol=1e-3, atol=1e-5, err_msg=key)
+
+
 def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
   logdir = str(tmp_path / 'nan')
   assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--set', 'loss.image=nan']) == 3
@@ -102,3 +121,13 @@ def test_dry_run_prints_the_json_line(capsys):
   line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   assert line['config'] == 'fkan_pred' and line['total'] == sum(line['modules'].values())
   assert line['total'] == 10_512_138
+
+
+def test_cpu_estimate_counts_the_runs_updates():
+  from mjx_kandreamer import config
+  from mjx_kandreamer.agent import Agent
+  cfg = config.load('smoke')                    # 1200 frames / (4 envs x 2) x 2 updates each
+  text = train.cpu_estimate(cfg, Agent(cfg, 6), seeds=2)
+  assert text.startswith('Estimate: 600 updates x ') and 'lower bound' in text
+  gflop = float(text.split(' x ')[1].split(' GFLOP')[0])
+  assert gflop > 0.1
