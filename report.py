@@ -44,15 +44,40 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours):
   ax.grid(alpha=0.3)
 
 
-def table(summaries) -> str:
-  fmt = lambda v, f: '-' if v is None else format(v, f)
-  lines = ['| run | final score | at env frames | frames to threshold | hours to threshold | '
-           'FPS(Pol.) | FPS(Trn.) | parameters |', '| --- ' * 8 + '|']
-  for s in summaries:
-    lines.append(f'| {s["run"]} | {fmt(s["final_score"], ".1f")} | {fmt(s["final_frames"], ",")} | '
-                 f'{fmt(s["frames_to_threshold"], ",")} | {fmt(s["hours_to_threshold"], ".2f")} | '
-                 f'{fmt(s["fps_policy"], ".1f")} | {fmt(s["fps_train"], ",.0f")} | '
-                 f'{fmt(s["params"], ",")} |')
+def _fmt(v, f):
+  return '-' if v is None else format(v, f)
+
+
+def table(summaries, outcomes=None) -> str:
+  """One row per run; `outcomes` (a list beside summaries) adds sweep.py's outcome column."""
+  head = ('| run | final score | at env frames | frames to threshold | hours to threshold | '
+          'FPS(Pol.) | FPS(Trn.) | parameters |')
+  cols = 8
+  if outcomes is not None:
+    head, cols = head + ' outcome |', 9
+  lines = [head, '| --- ' * cols + '|']
+  for i, s in enumerate(summaries):
+    line = (f'| {s["run"]} | {_fmt(s["final_score"], ".1f")} | {_fmt(s["final_frames"], ",")} | '
+            f'{_fmt(s["frames_to_threshold"], ",")} | {_fmt(s["hours_to_threshold"], ".2f")} | '
+            f'{_fmt(s["fps_policy"], ".1f")} | {_fmt(s["fps_train"], ",.0f")} | '
+            f'{_fmt(s["params"], ",")} |')
+    if outcomes is not None:
+      line += f' {outcomes[i] or "-"} |'
+    lines.append(line)
+  return '\n'.join(lines)
+
+
+def config_table(groups) -> str:
+  """Table 1's form: one row per config, mean +- std over its seeds."""
+  lines = ['| config | seeds | final score (mean +- std) | seeds reaching threshold | '
+           'frames to threshold (mean) | hours to threshold (mean) | FPS(Pol.) | FPS(Trn.) | '
+           'parameters |', '| --- ' * 9 + '|']
+  for g in groups:
+    score = '-' if g['final_mean'] is None else f'{g["final_mean"]:.1f} +- {g["final_std"]:.1f}'
+    lines.append(f'| {g["config"]} | {g["seeds"]} | {score} | {g["reached"]}/{g["seeds"]} | '
+                 f'{_fmt(g["frames_to_threshold"], ",.0f")} | {_fmt(g["hours_to_threshold"], ".2f")} | '
+                 f'{_fmt(g["fps_policy"], ".1f")} | {_fmt(g["fps_train"], ",.0f")} | '
+                 f'{_fmt(g["params"], ",")} |')
   return '\n'.join(lines)
 
 
@@ -98,7 +123,14 @@ def main(argv=None) -> int:
   fig.tight_layout()
   fig.savefig(os.path.join(args.out, 'losses.png'), dpi=110)
   plt.close(fig)
-  text = table([runs_lib.summary(r, args.threshold) for r in runs])
+  summaries = [runs_lib.summary(r, args.threshold) for r in runs]
+  swept = runs_lib.sweep_outcomes(args.logdirs)
+  outcomes = None
+  if swept:                       # a --seeds program's seedN folders share their parent's entry
+    outcomes = [swept.get(os.path.abspath(r.path)) or swept.get(os.path.abspath(
+        os.path.dirname(r.path))) for r in runs]
+  text = (config_table(runs_lib.by_config(zip(runs, summaries))) + '\n\n' +
+          table(summaries, outcomes))
   with open(os.path.join(args.out, 'table.md'), 'w') as f:
     f.write(f'Return threshold {args.threshold:g}; hours count training calls only.\n\n{text}\n')
   print(text)

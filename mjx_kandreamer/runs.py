@@ -116,3 +116,39 @@ def summary(run: Run, threshold: float = 900.0) -> dict:
       'fps_policy': median('perf/fps_policy'), 'fps_train': median('perf/fps_train'),
       'params': int(params[-1]) if len(params) else None,
   }
+
+
+def by_config(summaries_and_runs) -> list[dict]:
+  """Per config over its seeds: mean and std of the final score, how many seeds reached the
+  threshold and their mean frames / hours to it, median FPS, parameters."""
+  groups: dict[str, list[dict]] = {}
+  for run, s in summaries_and_runs:
+    groups.setdefault(run.config, []).append(s)
+  out = []
+  for config, rows in groups.items():
+    finals = [r['final_score'] for r in rows if r['final_score'] is not None]
+    reached = [r for r in rows if r['frames_to_threshold'] is not None]
+    mean = lambda xs: float(np.mean(xs)) if xs else None
+    out.append({
+        'config': config, 'seeds': len(rows),
+        'final_mean': mean(finals), 'final_std': float(np.std(finals)) if finals else None,
+        'reached': len(reached),
+        'frames_to_threshold': mean([r['frames_to_threshold'] for r in reached]),
+        'hours_to_threshold': mean([r['hours_to_threshold'] for r in reached]),
+        'fps_policy': mean([r['fps_policy'] for r in rows if r['fps_policy'] is not None]),
+        'fps_train': mean([r['fps_train'] for r in rows if r['fps_train'] is not None]),
+        'params': rows[0]['params'],
+    })
+  return out
+
+
+def sweep_outcomes(paths) -> dict[str, str]:
+  """{absolute logdir: outcome} from the sweep.jsonl files under `paths` (the latest entry per
+  logdir wins)."""
+  outcomes = {}
+  for top in paths:
+    for root, _, files in os.walk(top):
+      if 'sweep.jsonl' in files:
+        for row in _read_metrics(os.path.join(root, 'sweep.jsonl')):
+          outcomes[os.path.abspath(row['logdir'])] = row['outcome']
+  return outcomes

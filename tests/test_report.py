@@ -58,6 +58,23 @@ def test_report_writes_figures_and_table(tmp_path, capsys):
   assert '| fkan_pred (seed 0) | 920.0 | 3,000 | 3,000 | 0.30 |' in table
   assert '| baseline (seed 1) | 650.0 | 3,000 | - | - |' in table
   assert 'fkan_pred (seed 0)' in capsys.readouterr().out
+  # Table 1's form: per config over seeds (baseline: finals 700 and 650).
+  assert '| baseline | 2 | 675.0 +- 25.0 | 0/2 | - | - |' in table
+  assert '| fkan_pred | 1 | 920.0 +- 0.0 | 1/1 | 3,000 | 0.30 |' in table
+
+
+def test_report_marks_runs_the_sweep_saw_diverge(tmp_path):
+  _write_run(tmp_path / 'runs' / 'baseline-seed0', 'baseline', 0, [100, 400])
+  _write_run(tmp_path / 'runs' / 'baseline-seed1', 'baseline', 1, [150])
+  with open(tmp_path / 'runs' / 'sweep.jsonl', 'w') as f:
+    for seed, outcome in ((0, 'finished'), (1, 'diverged (non-finite loss)')):
+      f.write(json.dumps({'logdir': str(tmp_path / 'runs' / f'baseline-seed{seed}'),
+                          'outcome': outcome}) + '\n')
+  out = tmp_path / 'figs'
+  assert report.main([str(tmp_path / 'runs'), '--out', str(out)]) == 0
+  table = (out / 'table.md').read_text()
+  assert '| baseline (seed 1) | 150.0 | 1,000 | - | - | 100.0 | 25,600 | 10,494,158 | diverged (non-finite loss) |' in table
+  assert 'finished |' in table
 
 
 def test_report_names_a_bad_logdir(tmp_path, capsys):

@@ -1,0 +1,59 @@
+"""sweep.py: the plan (skip finished, resume checkpointed, start the rest) and its bookkeeping."""
+
+import json
+import os
+
+import pytest
+
+import sweep
+
+
+def _fake_run(logdir, frames, checkpoint=False):
+  os.makedirs(logdir, exist_ok=True)
+  with open(os.path.join(logdir, 'metrics.jsonl'), 'w') as f:
+    f.write(json.dumps({'env_frames': frames}) + '\n{"env_fra')      # a partial last line
+  if checkpoint:
+    os.makedirs(os.path.join(logdir, 'checkpoints', str(frames)))
+
+
+def test_plan_skips_resumes_and_starts(tmp_path):
+  root = str(tmp_path)
+  _fake_run(os.path.join(root, 'baseline-seed0'), 1000, checkpoint=True)   # finished
+  _fake_run(os.path.join(root, 'baseline-seed1'), 400, checkpoint=True)    # cut short
+  _fake_run(os.path.join(root, 'fkan_pred-seed0'), 0)                      # never checkpointed
+  entries = sweep.plan(['baseline', 'fkan_pred'], [0, 1], 1000, root)
+  assert [(os.path.basename(e['logdir']), e['action']) for e in entries] == [
+      ('baseline-seed0', 'skip'), ('baseline-seed1', 'resume'),
+      ('fkan_pred-seed0', 'start'), ('fkan_pred-seed1', 'start')]
+  assert entries[1]['args'][-1] == '--resume' and '--seed' in entries[1]['args']
+  together = sweep.plan(['kan_ac'], [3, 4, 5], 1000, root, together=True)
+  assert together[0]['logdir'].endswith('kan_ac-seeds3-3')
+  assert together[0]['args'][-2:] == ['--seeds', '3']
+  with pytest.raises(ValueError, match='consecutive'):
+    sweep.plan(['kan_ac'], [0, 2], 1000, root, together=True)
+
+
+def test_sweep_records_outcomes_and_goes_on_after_a_failure(tmp_path, capsys):
+  calls = []
+  def runner(cmd):
+    calls.append(cmd)
+    return {0: 3, 1: 0}[len(calls) - 1]                 # first run diverges, second finishes
+  root = str(tmp_path / 'sw')
+  code = sweep.main(['--configs', 'smoke', '--seeds', '0', '1', '--steps', '80', '--root', root,
+                     '--set', 'run.eval_every=0'], runner=runner)
+  assert code == 1 and len(calls) == 2
+  assert calls[0][-2:] == ['--set', 'run.eval_every=0']
+  with open(os.path.join(root, 'sweep.jsonl')) as f:
+    rows = [json.loads(l) for l in f]
+  assert [r['outcome'] for r in rows] == ['diverged (non-finite loss)', 'finished']
+  assert rows[0]['seeds'] == [0] and rows[1]['logdir'].endswith('smoke-seed1')
+
+
+def test_bad_config_fails_before_any_run(tmp_path, capsys):
+  runner = lambda cmd: pytest.fail('nothing may run')
+  assert sweep.main(['--configs', 'smoke', 'nonexistent', '--steps', '80', '--root',
+                     str(tmp_path)], runner=runner) == 2
+  assert 'nonexistent' in capsys.readouterr().err
+  assert sweep.main(['--configs', 'smoke', '--steps', '80', '--root', str(tmp_path),
+                     '--set', 'train.batch_sise=2'], runner=runner) == 2
+  assert 'batch_sise' in capsys.readouterr().err
