@@ -42,7 +42,7 @@ def fake_batch(cfg, key):
       stoch=jax.nn.one_hot(jax.random.randint(ks[4], (b, n, m.stoch), 0, m.classes), m.classes))
 
 
-def run_one(name, overrides, repeats, queue, scan):
+def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
   from benchmarks.common import device_name
   from mjx_kandreamer import agent as agent_lib
@@ -55,6 +55,9 @@ def run_one(name, overrides, repeats, queue, scan):
   t0 = time.perf_counter()
   compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()
   compile_s = time.perf_counter() - t0
+  if hlo_out:                      # the optimised program: count kernels per step offline
+    with open(hlo_out, 'w') as f:
+      f.write(compiled.as_text())
   keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
   for i in range(3):
     state, metrics, _ = compiled(state, batch, keys[i])
@@ -78,6 +81,14 @@ def run_one(name, overrides, repeats, queue, scan):
                 repeats=repeats, queue=queue, finite=finite,
                 batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
                 horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
+  if trace_dir:
+    # A device trace of 3 queued updates, with a perfetto JSON that
+    # benchmarks/trace_summary.py reads (kernel count, busy time, top kernels).
+    import jax.profiler
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+      for i in range(3):
+        state, metrics, _ = compiled(state, batch, keys[i])
+      jax.block_until_ready(state)
   if scan:
     def many(state, keys):
       def body(s, k):
@@ -107,10 +118,21 @@ def main(argv=None):
   p.add_argument('--queue', type=int, default=30)
   p.add_argument('--scan', action='store_true', help='also time a lax.scan over --queue updates')
   p.add_argument('--out', default=None)
+  p.add_argument('--trace', default=None, metavar='DIR',
+                 help='also write a profiler trace of 3 updates to DIR/CONFIG')
+  p.add_argument('--hlo', default=None, metavar='DIR',
+                 help="also write the compiled update's optimised HLO to DIR/CONFIG.hlo.txt")
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.queue, args.scan)))
+    name = args.configs[0]
+    trace = os.path.join(args.trace, name) if args.trace else None
+    hlo = os.path.join(args.hlo, f'{name}.hlo.txt') if args.hlo else None
+    for path in (args.trace, args.hlo):
+      if path:
+        os.makedirs(path, exist_ok=True)
+    print(json.dumps(run_one(name, args.overrides, args.repeats, args.queue, args.scan,
+                             trace, hlo)))
     return
   from benchmarks.common import commit, write_jsonl
   rows = []
@@ -118,6 +140,7 @@ def main(argv=None):
     cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
            '--repeats', str(args.repeats), '--queue', str(args.queue)]
     cmd += sum((['--set', o] for o in args.overrides), []) + (['--scan'] if args.scan else [])
+    cmd += (['--trace', args.trace] if args.trace else []) + (['--hlo', args.hlo] if args.hlo else [])
     out = subprocess.run(cmd, capture_output=True, text=True)
     lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
     if out.returncode or not lines:

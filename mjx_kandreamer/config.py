@@ -325,7 +325,7 @@ def _check_modules(cfg: Config):
   for k in ('eval_every', 'video_every'):
     if getattr(cfg.run, k) < 0:
       raise ConfigError(f'run.{k}: must be >= 0')
-  if not 0 < cfg.run.openloop_context < cfg.train.batch_length:
+  if cfg.run.video_every and not 0 < cfg.run.openloop_context < cfg.train.batch_length:
     raise ConfigError(f'run.openloop_context ({cfg.run.openloop_context}) must be in '
                       f'1..train.batch_length - 1 ({cfg.train.batch_length - 1})')
 

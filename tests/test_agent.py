@@ -156,7 +156,8 @@ def test_world_model_learns_a_fixed_batch(walker_frames):
 
 @pytest.mark.parametrize('variant', VARIANTS)
 def test_every_variant_runs_one_update(variant, walker_frames):
-  cfg = _smoke(variant, 'train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3')
+  cfg = _smoke(variant, 'train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3',
+               'run.video_every=0')             # no open-loop video: its context needs T > 5
   agent = agent_lib.Agent(cfg, 6)
   state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
   _, metrics, _ = jax.jit(agent.update)(state, _batch(cfg, walker_frames), jax.random.PRNGKey(1))

@@ -88,3 +88,11 @@ def test_train_writes_both_videos_from_the_replay(walker_frames, tmp_path, capsy
   (tmp_path / 'blocked').write_text('')
   train.write_videos(str(tmp_path / 'blocked'), 80, eval_frames, np.asarray(true), np.asarray(model))
   assert 'could not write the videos' in capsys.readouterr().err
+
+
+def test_openloop_context_is_checked_when_videos_are_on():
+  with pytest.raises(config.ConfigError, match=r'run.openloop_context \(16\)'):
+    config.load('smoke', ['run.openloop_context=16'])        # batch_length 16
+  config.load('smoke', ['run.openloop_context=16', 'run.video_every=0'])
+  with pytest.raises(config.ConfigError, match='run.video_every'):
+    config.load('smoke', ['run.video_every=-1'])
