@@ -3,6 +3,7 @@ two devices against one, the non-finite guard and the bad-input errors."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -36,6 +37,9 @@ def test_metrics_config_and_checkpoints(full_run):
   rows = _metrics(full_run)
   assert [r['env_frames'] for r in rows] == [80, 160, 240]
   assert rows[-1]['perf/updates'] > 0 and np.isfinite(rows[-1]['loss/total'])
+  # The world model learns inside the loop: the image loss falls between the two trained
+  # intervals (measured: 539 -> 212).
+  assert rows[2]['loss/image'] < 0.8 * rows[1]['loss/image']
   for key in ('loss/image', 'loss/policy', 'loss/value', 'loss/repval', 'ac/retnorm_scale',
               'ac/policy_entropy', 'perf/fps_policy', 'perf/fps_train', 'params/total'):
     assert key in rows[-1], key
@@ -46,11 +50,16 @@ def test_metrics_config_and_checkpoints(full_run):
 
 @pytest.mark.xdist_group('full_run')
 def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
+  # The full run's logdir as it stood after 160 frames: its checkpoint 160, its metrics to 160.
   logdir = str(tmp_path / 'resumed')
-  assert train.main(TINY + ['--steps', '160', '--logdir', logdir]) == 0
+  shutil.copytree(full_run, logdir)
+  shutil.rmtree(os.path.join(logdir, 'checkpoints', '240'))
+  rows = _metrics(logdir)
+  with open(os.path.join(logdir, 'metrics.jsonl'), 'w') as f:
+    f.writelines(json.dumps(r) + '\n' for r in rows if r['env_frames'] <= 160)
   assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume']) == 0
   a, b = _metrics(full_run)[-1], _metrics(logdir)[-1]
-  assert b['env_frames'] == 240
+  assert b['env_frames'] == 240 and len(_metrics(logdir)) == 3
   for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
     np.testing.assert_allclose(b[key], a[key], rtol=1e-4, err_msg=key)
 
