@@ -48,6 +48,13 @@ def _fmt(v, f):
   return '-' if v is None else format(v, f)
 
 
+def _weight(text: str) -> float:
+  value = float(text)
+  if not 0.0 <= value < 1.0:
+    raise argparse.ArgumentTypeError(f'{value} must be in [0, 1)')
+  return value
+
+
 def table(summaries, outcomes=None) -> str:
   """One row per run; `outcomes` (a list beside summaries) adds sweep.py's outcome column."""
   head = ('| run | final score | at env frames | frames to threshold | hours to threshold | '
@@ -85,13 +92,12 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('logdirs', nargs='+')
   p.add_argument('--out', default='report')
-  p.add_argument('--smoothing', type=float, default=0.8)
+  p.add_argument('--smoothing', type=_weight, default=0.8, help='EMA weight in [0, 1)')
   p.add_argument('--threshold', type=float, default=900.0, help='return for "frames/hours to"')
   args = p.parse_args(argv)
   from mjx_kandreamer import runs as runs_lib
   try:
     runs = runs_lib.find_runs(args.logdirs)
-    runs_lib.smooth([], args.smoothing)
   except (FileNotFoundError, ValueError) as e:
     print(f'report.py: {e}', file=sys.stderr)
     return 2

@@ -65,16 +65,15 @@ def cpu_estimate(cfg, agent, seeds: int = 1) -> str:
   and the policy come on top; the progress bar's ETA is the measured figure."""
   import jax
   import jax.numpy as jnp
-  from mjx_kandreamer import loop
-  t, e = cfg.train, cfg.env
-  b, n = t.batch_size, t.batch_length + t.replay_context
-  m = cfg.model
-  batch = {'image': jax.ShapeDtypeStruct((b, n, e.image_size, e.image_size, 3), jnp.uint8),
-           'action': jax.ShapeDtypeStruct((b, n, agent.action_size), jnp.float32),
-           'reward': jax.ShapeDtypeStruct((b, n), jnp.float32),
-           'deter': jax.ShapeDtypeStruct((b, n, m.deter), jnp.float32),
-           'stoch': jax.ShapeDtypeStruct((b, n, m.stoch, m.classes), jnp.float32),
-           **{k: jax.ShapeDtypeStruct((b, n), jnp.bool_) for k in ('is_first', 'is_last', 'is_terminal')}}
+  from mjx_kandreamer import loop, replay as replay_lib
+  t, e, m = cfg.train, cfg.env, cfg.model
+  length, _ = loop._window(cfg)
+  # The batch exactly as the loop feeds it: shapes of a replay window gathered from a replay.
+  replay = jax.eval_shape(lambda: replay_lib.create(t.num_envs, length, e.image_size,
+                                                    agent.action_size, m.deter, m.stoch))
+  batch = jax.eval_shape(lambda r, k: replay_lib.gather(
+      r, *replay_lib.sample_indices(r, k, t.batch_size, length), m.classes), replay,
+      jax.random.PRNGKey(0))
   state = jax.eval_shape(agent.init_state, jax.random.PRNGKey(0))
   cost = jax.jit(agent.update).lower(state, batch, jax.random.PRNGKey(0)).cost_analysis() or {}
   if isinstance(cost, (list, tuple)):
@@ -198,6 +197,7 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   # vmapped over a leading seed axis of the state, the keys and the results.
   batched = (lambda f: jax.vmap(f)) if n_seeds > 1 else (lambda f: f)
   per_seed = (lambda x: list(np.asarray(x))) if n_seeds > 1 else (lambda x: [np.asarray(x)])
+  fold_in = jax.vmap(jax.random.fold_in, (0, None)) if n_seeds > 1 else jax.random.fold_in
   keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s)))(np.array(seed_ids))
   k_init, k_eval = (keys[:, 0], keys[:, 1]) if n_seeds > 1 else (keys[0, 0], keys[0, 1])
   init = batched(lambda k: loop.init_state(agent, env, cfg, capacity, k))
@@ -227,9 +227,8 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   fused = cfg.train.fuse_updates
   train_step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iters_per_call, fused,
                                                     constrain)), donate_argnums=0, **place)
-  update_place = {} if mesh is None else dict(
-      in_shardings=(shardings, parallel.replicated(mesh)),
-      out_shardings=(shardings, parallel.replicated(mesh)))
+  update_place = {} if mesh is None else dict(in_shardings=place['out_shardings'],
+                                              out_shardings=place['out_shardings'])
   update_step = (None if fused else jax.jit(batched(loop.make_update_step(agent, cfg, constrain)),
                                             donate_argnums=0, **update_place))
   evaluate = (jax.jit(batched(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
@@ -277,15 +276,12 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
       due = lambda every: every and frames // every > (frames - iters_per_call * frames_per_iter) // every
       eval_returns = video_due = None
       if evaluate is not None and (due(cfg.run.eval_every) or host['iterations'] >= total_iters):
-        k = jax.vmap(jax.random.fold_in, (0, None))(k_eval, host['evals']) if n_seeds > 1 else \
-            jax.random.fold_in(k_eval, host['evals'])
+        k = fold_in(k_eval, host['evals'])
         returns, frames_eval = evaluate(state.agent.params, k)
         host['evals'] += 1
         eval_returns = per_seed(returns)
         if openloop is not None and host['evals'] % cfg.run.video_every == 0:
-          k_video = jax.vmap(jax.random.fold_in, (0, None))(k, 1) if n_seeds > 1 else \
-              jax.random.fold_in(k, 1)
-          true, model = openloop(state.agent.params, state.replay, k_video)
+          true, model = openloop(state.agent.params, state.replay, fold_in(k, 1))
           video_due = (per_seed(frames_eval), per_seed(true), per_seed(model))
       seed_sums = [{k: v[i] for k, v in sums.items()} for i in range(n_seeds)] if n_seeds > 1 \
           else [sums]

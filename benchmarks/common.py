@@ -47,3 +47,35 @@ def write_jsonl(path, record):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, 'a') as f:
       f.write(json.dumps(record) + '\n')
+
+
+def peak_gib():
+  """Peak device memory of this process in GiB, or None where the backend does not say."""
+  stats = jax.devices()[0].memory_stats() or {}
+  if 'peak_bytes_in_use' not in stats:
+    return None
+  return round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
+
+
+def run_per_config(script: str, configs, child_args, out_path) -> list[dict]:
+  """Runs `script --child --configs NAME *child_args` in a fresh process per config (so peak
+  memory and compilation are per config), reads the JSON line it prints, stamps it with the
+  commit, date and command, appends it to `out_path` and echoes it. A failed child is
+  reported with its stderr and skipped."""
+  import datetime
+  import sys
+  rows = []
+  for name in configs:
+    cmd = [sys.executable, os.path.abspath(script), '--child', '--configs', name, *child_args]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
+    if out.returncode or not lines:
+      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
+      continue
+    rec = json.loads(lines[-1])
+    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
+               command=f'python benchmarks/{os.path.basename(script)} ' + ' '.join(sys.argv[1:]))
+    write_jsonl(out_path, rec)
+    rows.append(rec)
+    print(json.dumps(rec), flush=True)
+  return rows

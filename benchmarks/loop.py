@@ -12,12 +12,10 @@ from a separately jitted scan of the same number of vmapped env steps (policy ex
 """
 
 import argparse
-import datetime
 import json
 import math
 import os
 import statistics
-import subprocess
 import sys
 import time
 
@@ -26,8 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def run_one(name, overrides, iterations, calls):
   import jax
-  import jax.numpy as jnp
-  from benchmarks.common import device_name
+  from benchmarks.common import device_name, peak_gib
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config, loop
   from train import make_env
@@ -92,9 +89,8 @@ def run_one(name, overrides, iterations, calls):
                 updates_per_s=round(n_up / med, 2),
                 env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
                 ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
-  stats = jax.devices()[0].memory_stats() or {}
-  if 'peak_bytes_in_use' in stats:
-    record['peak_gib'] = round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
+  if peak_gib() is not None:
+    record['peak_gib'] = peak_gib()
   return record
 
 
@@ -110,21 +106,10 @@ def main(argv=None):
   if args.child:
     print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls)))
     return
-  from benchmarks.common import commit, write_jsonl
-  for name in args.configs:
-    cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
-           '--iterations', str(args.iterations), '--calls', str(args.calls)]
-    cmd += sum((['--set', o] for o in args.overrides), [])
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
-    if out.returncode or not lines:
-      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
-      continue
-    rec = json.loads(lines[-1])
-    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
-               command='python benchmarks/loop.py ' + ' '.join(sys.argv[1:]))
-    write_jsonl(args.out, rec)
-    print(json.dumps(rec), flush=True)
+  from benchmarks.common import run_per_config
+  run_per_config(__file__, args.configs, ['--iterations', str(args.iterations), '--calls',
+                                          str(args.calls)] + sum((['--set', o] for o in args.overrides), []),
+                 args.out)
 
 
 if __name__ == '__main__':

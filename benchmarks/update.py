@@ -13,11 +13,9 @@ once (`queued_ms`, what a training loop sees); ms per update inside one jitted l
 """
 
 import argparse
-import datetime
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 
@@ -44,7 +42,7 @@ def fake_batch(cfg, key):
 
 def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
-  from benchmarks.common import device_name
+  from benchmarks.common import device_name, peak_gib
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
@@ -104,9 +102,8 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
     state, _ = c(state, scan_keys)
     jax.block_until_ready(state)
     record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
-  stats = jax.devices()[0].memory_stats() or {}
-  if 'peak_bytes_in_use' in stats:
-    record['peak_gib'] = round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
+  if peak_gib() is not None:
+    record['peak_gib'] = peak_gib()
   return record
 
 
@@ -134,24 +131,11 @@ def main(argv=None):
     print(json.dumps(run_one(name, args.overrides, args.repeats, args.queue, args.scan,
                              trace, hlo)))
     return
-  from benchmarks.common import commit, write_jsonl
-  rows = []
-  for name in args.configs:
-    cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
-           '--repeats', str(args.repeats), '--queue', str(args.queue)]
-    cmd += sum((['--set', o] for o in args.overrides), []) + (['--scan'] if args.scan else [])
-    cmd += (['--trace', args.trace] if args.trace else []) + (['--hlo', args.hlo] if args.hlo else [])
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
-    if out.returncode or not lines:
-      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
-      continue
-    rec = json.loads(lines[-1])
-    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
-               command='python benchmarks/update.py ' + ' '.join(sys.argv[1:]))
-    write_jsonl(args.out, rec)
-    rows.append(rec)
-    print(json.dumps(rec), flush=True)
+  from benchmarks.common import run_per_config
+  child = ['--repeats', str(args.repeats), '--queue', str(args.queue)]
+  child += sum((['--set', o] for o in args.overrides), []) + (['--scan'] if args.scan else [])
+  child += (['--trace', args.trace] if args.trace else []) + (['--hlo', args.hlo] if args.hlo else [])
+  rows = run_per_config(__file__, args.configs, child, args.out)
   print(f'\n{"config":<10} {"compile s":>9} {"single ms":>9} {"queued ms":>9} {"scan ms":>8} {"peak GiB":>8}')
   for r in rows:
     print(f'{r["config"]:<10} {r["compile_s"]:>9} {r["single_ms"]:>9} {r["queued_ms"]:>9} '

@@ -17,10 +17,8 @@ inside one program) or fall short of it (the losses and optimizer are not a piec
 """
 
 import argparse
-import datetime
 import json
 import os
-import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -41,7 +39,7 @@ def run_one(name, overrides, repeats):
   start, prev, obs = agent._split_context(batch)
   b, t = obs['is_first'].shape
   dt = agent.dtype
-  feat_of = lambda s: jnp.concatenate([s.deter, s.stoch.reshape(*s.stoch.shape[:-2], -1)], -1)
+  feat_of = agent_lib._feat                  # the agent's own [deter, flat stoch] feature
   embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
   states, _, _, _ = jax.jit(lambda p: rssm_lib.observe(
       agent.rssm, {'params': p}, start, prev, embed, obs['is_first'], jax.random.PRNGKey(2),
@@ -109,20 +107,10 @@ def main(argv=None):
   if args.child:
     print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats)))
     return
-  from benchmarks.common import commit, write_jsonl
-  for name in args.configs:
-    cmd = [sys.executable, os.path.abspath(__file__), '--child', '--configs', name,
-           '--repeats', str(args.repeats)] + sum((['--set', o] for o in args.overrides), [])
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
-    if out.returncode or not lines:
-      print(f'{name}: failed (rc {out.returncode})\n{out.stderr[-3000:]}', flush=True)
-      continue
-    rec = json.loads(lines[-1])
-    rec.update(commit=commit(), date=datetime.date.today().isoformat(),
-               command='python benchmarks/update_parts.py ' + ' '.join(sys.argv[1:]))
-    write_jsonl(args.out, rec)
-    print(json.dumps(rec), flush=True)
+  from benchmarks.common import run_per_config
+  run_per_config(__file__, args.configs,
+                 ['--repeats', str(args.repeats)] + sum((['--set', o] for o in args.overrides), []),
+                 args.out)
 
 
 if __name__ == '__main__':

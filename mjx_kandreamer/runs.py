@@ -105,7 +105,9 @@ def summary(run: Run, threshold: float = 900.0) -> dict:
   key = return_key(run)
   frames, hours, values = series(run, key)
   hit = np.nonzero(values >= threshold)[0]
-  median = lambda k: float(np.median(series(run, k)[2])) if len(series(run, k)[2]) else None
+  def median(k):
+    values = series(run, k)[2]
+    return float(np.median(values)) if len(values) else None
   params = series(run, 'params/total')[2]
   return {
       'run': run.label, 'return_key': key,

@@ -2,7 +2,6 @@
 forced CPU devices against the one-device run: tests/test_train.py."""
 
 import jax
-import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
