@@ -65,9 +65,10 @@ def run_one(name, overrides, repeats):
     return jax.value_and_grad(f)(p)
 
   def imagine(p):
-    policy = lambda s, k: agent._actor(p['actor'], feat_of(s)).sample(k)
+    policy = lambda s, eps: agent._actor(p['actor'], feat_of(s)).sample_from_noise(eps)
     return rssm_lib.imagine(agent.rssm, {'params': p['rssm']}, starts, policy,
-                            cfg.ac.imag_horizon, key, unroll=cfg.train.imagine_unroll)
+                            cfg.ac.imag_horizon, key, agent.action_size,
+                            unroll=cfg.train.imagine_unroll)
 
   img_states, img_actions = jax.jit(imagine)(params)
   img_feat = jnp.swapaxes(feat_of(img_states), 0, 1)

@@ -56,18 +56,26 @@ class PolicyCarry(NamedTuple):
   prev_action: jax.Array
 
 
+def linear_recurrence(a, g, last):
+  """R_t = a_t + g_t R_{t+1} for t = T-1 .. 0, R_T = last; a, g [N, T], last [N] -> R [N, T].
+
+  A log-depth associative scan over the affine maps x -> a_t + g_t x instead of T sequential
+  steps: each step of a lax.scan is its own handful of tiny kernels on the GPU, and the
+  replay return would need 63 of them."""
+  def compose(later, earlier):                   # earlier o later: x -> a_e + g_e (a_l + g_l x)
+    (a_l, g_l), (a_e, g_e) = later, earlier
+    return a_e + g_e * a_l, g_e * g_l
+  acc, gain = jax.lax.associative_scan(compose, (a, g), reverse=True, axis=1)
+  return acc + gain * last[:, None]
+
+
 def lambda_return(reward, cont, value, lam: float):
   """R_t = r_{t+1} + c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}), R_H = v_H.
 
   Inputs [N, H + 1] (index 0 is the start state); returns [N, H] for t = 0 .. H - 1.
   """
-  def step(nxt, inputs):
-    r, c, v = inputs
-    ret = r + c * ((1.0 - lam) * v + lam * nxt)
-    return ret, ret
-  xs = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[:, 1:], 0, 1)[::-1], (reward, cont, value))
-  _, rets = jax.lax.scan(step, value[:, -1], xs)
-  return jnp.swapaxes(rets[::-1], 0, 1)
+  a = reward[:, 1:] + cont[:, 1:] * (1.0 - lam) * value[:, 1:]
+  return linear_recurrence(a, cont[:, 1:] * lam, value[:, -1])
 
 
 def replay_return(reward, is_last, is_terminal, boot, disc: float, lam: float):
@@ -79,15 +87,8 @@ def replay_return(reward, is_last, is_terminal, boot, disc: float, lam: float):
   """
   live = (1.0 - is_terminal.astype(jnp.float32)[:, 1:]) * disc
   cont = (1.0 - is_last.astype(jnp.float32)[:, 1:]) * lam
-
-  def step(nxt, inputs):
-    r, l, c, b = inputs
-    ret = r + l * ((1.0 - c) * b + c * nxt)
-    return ret, ret
-  xs = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1)[::-1],
-                              (reward[:, 1:], live, cont, boot[:, 1:]))
-  _, rets = jax.lax.scan(step, boot[:, -1], xs)
-  return jnp.swapaxes(rets[::-1], 0, 1)
+  a = reward[:, 1:] + live * (1.0 - cont) * boot[:, 1:]
+  return linear_recurrence(a, live * cont, boot[:, -1])
 
 
 def update_retnorm(norm: RetNorm, returns, decay: float, low: float, high: float) -> RetNorm:
@@ -275,12 +276,12 @@ class Agent:
     n = b * t
     starts = jax.tree_util.tree_map(lambda x: sg(x).reshape(n, *x.shape[2:]), states)
 
-    def policy_fn(state, k):
-      return self._actor(frozen['actor'], _feat(state)).sample(k)
+    def policy_fn(state, eps):
+      return self._actor(frozen['actor'], _feat(state)).sample_from_noise(eps)
 
     img_states, img_actions = rssm_lib.imagine(
         self.rssm, {'params': frozen['rssm']}, starts, policy_fn, ac.imag_horizon, k_img,
-        unroll=cfg.train.imagine_unroll)
+        self.action_size, unroll=cfg.train.imagine_unroll)
     swap = lambda x: jnp.swapaxes(x, 0, 1)                     # -> [N, H + 1, ...]
     img_feat = sg(_feat(jax.tree_util.tree_map(swap, img_states)))
     img_actions = sg(swap(img_actions))

@@ -35,7 +35,9 @@ def twohot_encode(x, bins):
   """Two-hot weights [..., K] of scalars x [...]: linear interpolation between neighbours."""
   x = jnp.asarray(x, jnp.float32)
   k = bins.shape[0]
-  above = jnp.clip(jnp.searchsorted(bins, x, side='right'), 1, k - 1)
+  # compare_all: one fused comparison against the 255 bins instead of jnp.searchsorted's
+  # default binary search, a sequential loop of 8 steps on the GPU.
+  above = jnp.clip(jnp.searchsorted(bins, x, side='right', method='compare_all'), 1, k - 1)
   below = above - 1
   lo, hi = bins[below], bins[above]
   w_hi = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
@@ -75,7 +77,14 @@ def unimix_probs(logits, unimix: float):
 
 def straight_through_sample(key, probs):
   """One-hot sample whose gradient is that of `probs` (onehot + probs - sg(probs))."""
-  idx = jax.random.categorical(key, jnp.log(probs), axis=-1)
+  return straight_through_from_noise(jax.random.gumbel(key, probs.shape, jnp.float32), probs)
+
+
+def straight_through_from_noise(gumbel, probs):
+  """`straight_through_sample` with its Gumbel noise drawn beforehand (the Gumbel-max trick:
+  argmax(log p + g) is a sample of p). The scans draw the noise of all steps at once, which
+  keeps the random-number kernels out of their sequential bodies."""
+  idx = jnp.argmax(jnp.log(probs) + gumbel, axis=-1)
   onehot = jax.nn.one_hot(idx, probs.shape[-1], dtype=probs.dtype)
   return onehot + probs - jax.lax.stop_gradient(probs)
 
@@ -97,7 +106,11 @@ class BoundedNormal:
     self.std = (max_std - min_std) * jax.nn.sigmoid(jnp.asarray(std_raw, jnp.float32) + 2.0) + min_std
 
   def sample(self, key):
-    return self.mean + self.std * jax.random.normal(key, self.mean.shape)
+    return self.sample_from_noise(jax.random.normal(key, self.mean.shape))
+
+  def sample_from_noise(self, eps):
+    """mean + std * eps for standard-normal eps drawn beforehand (see straight_through_from_noise)."""
+    return self.mean + self.std * eps
 
   def log_prob(self, x):
     z = (x - self.mean) / self.std

@@ -131,26 +131,34 @@ class RSSM(nn.Module):
   def probs(self, logits):
     return dists.unimix_probs(logits, self.unimix)
 
+  def latent_noise(self, key, lead_shape):
+    """Gumbel noise [*lead_shape, S, C] for the straight-through samples of that many steps."""
+    return jax.random.gumbel(key, (*lead_shape, self.stoch, self.classes), jnp.float32)
+
   def img_step(self, state: RSSMState, action, key):
+    return self.prior_step(state, action, self.latent_noise(key, action.shape[:-1]))
+
+  def prior_step(self, state: RSSMState, action, gumbel):
+    """One imagination step with its sampling noise given (`latent_noise`)."""
     deter = self.core(state.deter, state.stoch, action)
     logits = self.prior_logits(deter)
-    stoch = dists.straight_through_sample(key, self.probs(logits))
+    stoch = dists.straight_through_from_noise(gumbel, self.probs(logits))
     return RSSMState(deter, stoch), logits
 
   def obs_step(self, state: RSSMState, prev_action, embed, is_first, key):
     keep = 1.0 - is_first.astype(jnp.float32)[..., None]
     state, post = self.post_step(state, self.action_features(prev_action * keep), embed,
-                                 is_first, key)
+                                 is_first, self.latent_noise(key, is_first.shape))
     return state, post, self.prior_logits(state.deter)
 
-  def post_step(self, state: RSSMState, action_feat, embed, is_first, key):
+  def post_step(self, state: RSSMState, action_feat, embed, is_first, gumbel):
     """The sequential part of a posterior step: reset on is_first, GRU, posterior, sample.
-    action_feat = action_features(prev_action * (1 - is_first))."""
+    action_feat = action_features(prev_action * (1 - is_first)); gumbel = latent_noise(...)."""
     keep = 1.0 - is_first.astype(jnp.float32)[..., None]
     state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
     deter = self.core_from_features(state.deter, state.stoch, action_feat)
     post = self.post_logits(deter, embed)
-    stoch = dists.straight_through_sample(key, self.probs(post))
+    stoch = dists.straight_through_from_noise(gumbel, self.probs(post))
     return RSSMState(deter, stoch), post
 
   def __call__(self, state, prev_action, embed, is_first, key):
@@ -163,40 +171,47 @@ def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first
   """Posterior rollout over time. Inputs are batch-major [B, T, ...]; returns states [B, T, ...],
   posterior and prior logits [B, T, S, C], and the last state.
 
-  Equal to scanning `obs_step`, but what does not feed the recurrence (the action's input
-  layer, the prior head) runs once over all B x T steps outside the scan: fewer, larger
-  kernels in the sequential part, forward and backward."""
+  Equal in distribution to scanning `obs_step`, but what does not feed the recurrence (the
+  action's input layer, the prior head, the sampling noise of every step) runs once over all
+  B x T steps outside the scan: fewer, larger kernels in the sequential part, forward and
+  backward."""
   swap = lambda x: jnp.swapaxes(x, 0, 1)
-  keys = jax.random.split(key, prev_actions.shape[1])
+  b, t = is_first.shape
+  gumbel = rssm.latent_noise(key, (t, b))                     # time-major, as the scan
   keep = 1.0 - is_first.astype(jnp.float32)[..., None]
   action_feat = rssm.apply(params, prev_actions * keep, method=RSSM.action_features)
 
   def step(state, inputs):
-    a, e, f, k = inputs
-    state, post = rssm.apply(params, state, a, e, f, k, method=RSSM.post_step)
+    a, e, f, g = inputs
+    state, post = rssm.apply(params, state, a, e, f, g, method=RSSM.post_step)
     return state, (state, post)
 
   last, (states, post) = jax.lax.scan(
-      step, start, (swap(action_feat), swap(embeds), swap(is_first), keys), unroll=unroll)
+      step, start, (swap(action_feat), swap(embeds), swap(is_first), gumbel), unroll=unroll)
   states = jax.tree_util.tree_map(swap, states)
   prior = rssm.apply(params, states.deter, method=RSSM.prior_logits)
   return states, swap(post), prior, last
 
 
 def imagine(rssm: RSSM, params, start: RSSMState, policy: Callable, horizon: int, key,
-            unroll: int = 1):
-  """Prior rollout: a_t = policy(state_t, key); returns states [H + 1, B, ...] (start first)
-  and actions [H + 1, B, A] (the last action is the policy's at the final state)."""
-  def step(carry, k):
-    state = carry
-    k_act, k_img = jax.random.split(k)
-    action = policy(state, k_act)
-    nxt, _ = rssm.apply(params, state, action, k_img, method=RSSM.img_step)
+            action_size: int, unroll: int = 1):
+  """Prior rollout: a_t = policy(state_t, eps_t) with eps_t ~ N(0, 1) [B, action_size] the
+  policy's sampling noise; returns states [H + 1, B, ...] (start first) and actions
+  [H + 1, B, A] (the last action is the policy's at the final state). All noise is drawn
+  before the scan, so its body holds only the network and the sampling arithmetic."""
+  k_act, k_img = jax.random.split(key)
+  batch = start.deter.shape[0]
+  eps = jax.random.normal(k_act, (horizon + 1, batch, action_size), jnp.float32)
+  gumbel = rssm.latent_noise(k_img, (horizon, batch))
+
+  def step(state, inputs):
+    e, g = inputs
+    action = policy(state, e)
+    nxt, _ = rssm.apply(params, state, action, g, method=RSSM.prior_step)
     return nxt, (state, action)
 
-  keys = jax.random.split(key, horizon + 1)
-  last, (states, actions) = jax.lax.scan(step, start, keys[:-1], length=horizon, unroll=unroll)
-  final_action = policy(last, keys[-1])
+  last, (states, actions) = jax.lax.scan(step, start, (eps[:-1], gumbel), unroll=unroll)
+  final_action = policy(last, eps[-1])
   states = jax.tree_util.tree_map(lambda s, l: jnp.concatenate([s, l[None]], 0), states, last)
   actions = jnp.concatenate([actions, final_action[None]], 0)
   return states, actions

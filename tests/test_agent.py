@@ -35,6 +35,20 @@ def test_replay_return_by_hand():
   np.testing.assert_allclose(out[0, 0], 4.6, rtol=1e-6)
 
 
+def test_linear_recurrence_equals_sequential_loop():
+  # The associative scan against the plain backward loop, with exact zeros in the gains
+  # (terminal steps and is_last cut the chain there).
+  a = jax.random.normal(jax.random.PRNGKey(0), (5, 63))
+  g = jax.random.uniform(jax.random.PRNGKey(1), (5, 63)) * (jax.random.uniform(
+      jax.random.PRNGKey(2), (5, 63)) > 0.1)
+  last = jax.random.normal(jax.random.PRNGKey(3), (5,))
+  ref, nxt = np.zeros((5, 63)), np.asarray(last, np.float64)
+  for t in reversed(range(63)):
+    nxt = np.asarray(a[:, t], np.float64) + np.asarray(g[:, t], np.float64) * nxt
+    ref[:, t] = nxt
+  np.testing.assert_allclose(agent_lib.linear_recurrence(a, g, last), ref, rtol=1e-5, atol=1e-5)
+
+
 def test_return_normalisation_by_hand():
   ret = jnp.arange(101.0)                      # P5 = 5, P95 = 95
   norm = agent_lib.RetNorm(jnp.zeros(()), jnp.zeros(()))

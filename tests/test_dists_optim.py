@@ -48,6 +48,28 @@ def test_unimix_and_straight_through():
   np.testing.assert_allclose(grad, 0.99 * np.array([-0.25, 0.25]), rtol=1e-5)
 
 
+def test_straight_through_from_noise_samples_the_categorical():
+  # Gumbel-max: argmax(log p + g) over pre-drawn noise has frequencies p (200k draws: the
+  # standard error of each frequency is under 1.1e-3).
+  probs = jnp.array([0.1, 0.2, 0.3, 0.4])
+  gumbel = jax.random.gumbel(jax.random.PRNGKey(0), (200_000, 4))
+  freq = np.asarray(dists.straight_through_from_noise(gumbel, probs)).mean(0)
+  np.testing.assert_allclose(freq, probs, atol=5e-3)
+
+
+def test_twohot_encode_matches_binary_search():
+  # compare_all must place every value, the bins themselves and values outside included, as
+  # jnp.searchsorted's binary search does.
+  bins = dists.twohot_bins(255, -20.0, 20.0)
+  x = jnp.concatenate([jax.random.normal(jax.random.PRNGKey(1), (1000,)) * 50, bins[::7],
+                       jnp.array([-1e10, 1e10, 0.0])])
+  k = bins.shape[0]
+  above = jnp.clip(jnp.searchsorted(bins, x, side='right', method='scan'), 1, k - 1)
+  w_hi = jnp.clip((x - bins[above - 1]) / (bins[above] - bins[above - 1]), 0.0, 1.0)
+  ref = jax.nn.one_hot(above - 1, k) * (1 - w_hi)[:, None] + jax.nn.one_hot(above, k) * w_hi[:, None]
+  np.testing.assert_array_equal(dists.twohot_encode(x, bins), ref)
+
+
 def test_categorical_kl_and_entropy_by_hand():
   p, q = jnp.array([0.5, 0.5]), jnp.array([0.25, 0.75])
   np.testing.assert_allclose(float(dists.categorical_kl(p, q)),

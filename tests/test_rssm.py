@@ -59,11 +59,15 @@ def test_observe_scan_equals_stepwise_loop(model):
   # observe hoists the action layer and the prior head out of the scan: same values as obs_step.
   states, post, prior, last = rssm_lib.observe(net, params, start, acts, embs, first, k, unroll=2)
   assert states.deter.shape == (b, t, D) and post.shape == (b, t, S, C)
-  keys = jax.random.split(k, t)
+  # The scan draws all steps' Gumbel noise at once (time-major); feed the loop the same noise.
+  gumbel = net.apply(params, k, (t, b), method=net.latent_noise)
   state = start
   for i in range(t):
-    state, post_i, prior_i = net.apply(params, state, acts[:, i], embs[:, i], first[:, i], keys[i],
-                                       method=net.obs_step)
+    keep = 1.0 - first[:, i].astype(jnp.float32)[:, None]
+    feat = net.apply(params, acts[:, i] * keep, method=net.action_features)
+    state, post_i = net.apply(params, state, feat, embs[:, i], first[:, i], gumbel[i],
+                              method=net.post_step)
+    prior_i = net.apply(params, state.deter, method=net.prior_logits)
     np.testing.assert_allclose(states.deter[:, i], state.deter, atol=1e-5)
     np.testing.assert_allclose(states.stoch[:, i], state.stoch, atol=1e-6)
     np.testing.assert_allclose(post[:, i], post_i, atol=1e-5)
@@ -74,8 +78,8 @@ def test_observe_scan_equals_stepwise_loop(model):
 def test_imagine_shapes(model):
   net, params = model
   start = rssm_lib.RSSMState(jnp.zeros((3, D)), jnp.zeros((3, S, C)))
-  policy = lambda s, k: jnp.tanh(s.deter[:, :A])
-  states, actions = rssm_lib.imagine(net, params, start, policy, 4, jax.random.PRNGKey(0))
+  policy = lambda s, eps: jnp.tanh(s.deter[:, :A]) + 0.0 * eps
+  states, actions = rssm_lib.imagine(net, params, start, policy, 4, jax.random.PRNGKey(0), A)
   assert states.deter.shape == (5, 3, D) and actions.shape == (5, 3, A)
   np.testing.assert_allclose(states.deter[0], 0.0)
 
