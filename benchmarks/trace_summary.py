@@ -1,6 +1,6 @@
 """Summarise a JAX profiler trace (the perfetto JSON that `update.py --trace` writes).
 
-python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [--updates 3] [--top 25]
+python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [--updates 3] [--top 25] [--hlo FILE]
 
 Reads every *perfetto_trace.json.gz under the path. Device events are the complete ('X')
 events of processes named like /device:GPU. Prints per update: the kernel count, the busy time
@@ -8,6 +8,11 @@ events of processes named like /device:GPU. Prints per update: the kernel count,
 their ratio, and a histogram of kernel durations. Then the top kernels by total time. Many
 short kernels with a low busy/span ratio mean launch-bound; a few long ones mean compute- or
 memory-bound.
+
+With `--hlo` (the optimised HLO that `update.py --hlo` writes) each kernel is attributed to the
+loop of the program it runs in: the top level, or a while loop (nested loops named
+outer/inner) with its trip count. That splits one update's kernels and time between the
+posterior scan forward and backward, the imagination scan and the rest, in one trace.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import sys
 
 BUCKETS_US = (2, 5, 10, 20, 50, 100, 1000)
@@ -38,6 +44,73 @@ def load_events(path: str, device_pattern: str = '/device:'):
              if e.get('ph') == 'M' and e.get('name') == 'process_name'}
     events += [e for e in trace if e.get('ph') == 'X' and device_pattern in names.get(e.get('pid'), '')]
   return events
+
+
+_COMPUTATION = re.compile(r'^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$')
+_INSTRUCTION = re.compile(r'^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=')
+_CALLEES = re.compile(r'(?:body|to_apply|calls|condition|true_computation|false_computation)'
+                      r'=%?([\w.\-]+)|branch_computations=\{([^}]*)\}')
+_TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"')
+
+
+def hlo_regions(text: str) -> dict:
+  """{instruction name: region} from optimised HLO text, where the region is 'top' or the
+  chain of while loops around the instruction, e.g. 'while.3 (x4)/while.9 (x8)'."""
+  comp_of, calls, loops = {}, collections.defaultdict(list), {}
+  current = None
+  for line in text.splitlines():
+    m = _COMPUTATION.match(line)
+    if m and '=' not in line.split('{')[0].split('(')[0]:
+      current = m.group(1)
+      continue
+    m = _INSTRUCTION.match(line)
+    if not (m and current):
+      continue
+    name = m.group(1)
+    comp_of[name] = current
+    is_while = re.search(r'=\s*[^=]*\bwhile\(', line) is not None
+    if is_while:
+      trip = _TRIP.search(line)
+      loops[name] = f'{name} (x{trip.group(1)})' if trip else name
+    for single, several in _CALLEES.findall(line):
+      for callee in ([single] if single else re.findall(r'%?([\w.\-]+)', several)):
+        calls[callee].append((name if is_while else None, current))
+  region_of_comp = {}
+
+  def region(comp, depth=0):
+    if comp in region_of_comp:
+      return region_of_comp[comp]
+    out = 'top'
+    if comp in calls and depth < 50:
+      loop, parent = calls[comp][0]
+      outer = region(parent, depth + 1)
+      if loop is None:
+        out = outer
+      else:
+        out = loops[loop] if outer == 'top' else f'{outer}/{loops[loop]}'
+    region_of_comp[comp] = out
+    return out
+  return {name: region(comp) for name, comp in comp_of.items()}
+
+
+def _kernel_op(event) -> str:
+  """The HLO instruction a device event ran for: the profiler's hlo_op argument where it has
+  one, else the kernel name (XLA names a fusion's kernel after the fusion, '.' as '_')."""
+  args = event.get('args') or {}
+  return args.get('hlo_op') or args.get('long_name', '').split(' ')[0] or event.get('name', '')
+
+
+def by_region(events, regions: dict, updates: int = 1) -> list:
+  """[(region, kernels per update, busy ms per update)], largest time first."""
+  alias = {k.replace('.', '_'): v for k, v in regions.items()}
+  acc = collections.defaultdict(lambda: [0, 0.0])
+  for e in events:
+    op = _kernel_op(e)
+    r = regions.get(op) or alias.get(op.replace('.', '_')) or 'unattributed'
+    acc[r][0] += 1
+    acc[r][1] += float(e.get('dur', 0.0))
+  return sorted(((r, c / updates, t / updates / 1e3) for r, (c, t) in acc.items()),
+                key=lambda x: -x[2])
 
 
 def summarise(events, updates: int = 1, top: int = 25) -> dict:
@@ -72,9 +145,14 @@ def main(argv=None) -> int:
   p.add_argument('--updates', type=int, default=3, help='updates in the trace (update.py: 3)')
   p.add_argument('--top', type=int, default=25)
   p.add_argument('--device', default='/device:', help='process-name pattern of device events')
+  p.add_argument('--hlo', default=None, help='optimised HLO text: kernels and time per loop')
   args = p.parse_args(argv)
   try:
-    s = summarise(load_events(args.path, args.device), args.updates, args.top)
+    events = load_events(args.path, args.device)
+    s = summarise(events, args.updates, args.top)
+    if args.hlo:
+      with open(args.hlo) as f:
+        regions = by_region(events, hlo_regions(f.read()), args.updates)
   except (FileNotFoundError, ValueError) as e:
     print(f'trace_summary.py: {e}', file=sys.stderr)
     return 2
@@ -85,6 +163,10 @@ def main(argv=None) -> int:
   print(f'\n{"count":>8} {"ms":>8}  kernel (per update)')
   for name, count, ms in s['top']:
     print(f'{count:>8.0f} {ms:>8.3f}  {name[:100]}')
+  if args.hlo:
+    print(f'\n{"kernels":>8} {"busy ms":>8}  region (per update)')
+    for name, count, ms in regions:
+      print(f'{count:>8.0f} {ms:>8.3f}  {name}')
   return 0
 
 

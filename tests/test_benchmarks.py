@@ -36,3 +36,45 @@ def test_trace_summary_by_hand(tmp_path):
 def test_trace_summary_errors(tmp_path, capsys):
   assert trace_summary.main([str(tmp_path)]) == 2
   assert 'no *perfetto_trace.json.gz' in capsys.readouterr().err
+
+
+HLO = '''HloModule jit_update
+
+%fused_add (p0: f32[4]) -> f32[4] {
+  %p0 = f32[4]{0} parameter(0)
+  ROOT %add.1 = f32[4]{0} add(%p0, %p0)
+}
+
+%inner_body (arg: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %arg = (s32[], f32[4]) parameter(0)
+  %gemm.7 = f32[4]{0} custom-call(%arg), custom_call_target="__cublas$gemm"
+  ROOT %tuple.2 = (s32[], f32[4]) tuple(%gemm.7)
+}
+
+%outer_body (arg: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %arg = (s32[], f32[4]) parameter(0)
+  %loop_add_fusion.3 = f32[4]{0} fusion(%arg), kind=kLoop, calls=%fused_add
+  ROOT %while.9 = (s32[], f32[4]) while(%arg), condition=%cond, body=%inner_body, backend_config={"known_trip_count":{"n":"8"}}
+}
+
+ENTRY %main.1 (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %fusion.5 = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_add
+  ROOT %while.2 = (s32[], f32[4]) while(%x), condition=%cond, body=%outer_body, backend_config={"known_trip_count":{"n":"4"}}
+}
+'''
+
+
+def test_trace_regions_from_hlo():
+  regions = trace_summary.hlo_regions(HLO)
+  assert regions['fusion.5'] == 'top'
+  assert regions['loop_add_fusion.3'] == 'while.2 (x4)'
+  assert regions['gemm.7'] == 'while.2 (x4)/while.9 (x8)'
+  events = [{'name': 'loop_add_fusion_3', 'dur': 2.0},                       # by kernel name
+            {'name': 'sm90_gemm', 'dur': 10.0, 'args': {'hlo_op': 'gemm.7'}},  # by hlo_op
+            {'name': 'sm90_gemm', 'dur': 10.0, 'args': {'hlo_op': 'gemm.7'}},
+            {'name': 'memcpy', 'dur': 1.0}]
+  rows = trace_summary.by_region(events, regions, updates=2)
+  assert rows[0] == ('while.2 (x4)/while.9 (x8)', 1.0, pytest.approx(0.010))
+  assert ('while.2 (x4)', 0.5, pytest.approx(0.001)) in rows
+  assert ('unattributed', 0.5, pytest.approx(0.0005)) in rows
