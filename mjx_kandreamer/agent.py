@@ -260,7 +260,8 @@ class Agent:
     embed = self.encoder.apply({'params': params['encoder']}, obs['image'])
     states, post, prior, _ = rssm_lib.observe(
         self.rssm, {'params': params['rssm']}, start, prev_actions, embed, obs['is_first'], k_obs,
-        unroll=cfg.train.observe_unroll)
+        unroll=cfg.train.observe_unroll,
+        batched_param_grads=cfg.train.observe_param_grads == 'batched')
     feat = _feat(states)
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     target = obs['image'].astype(jnp.float32) / 255.0

@@ -146,6 +146,7 @@ class TrainConfig:
   num_envs: int
   observe_unroll: int          # lax.scan unroll of the posterior scan
   imagine_unroll: int
+  observe_param_grads: str     # "scan" (plain autodiff) | "batched" (rssm.observe says why)
   fuse_updates: bool           # updates inside the jitted loop (GPU); false: host-driven (CPU)
 
 
@@ -319,6 +320,12 @@ def _check_modules(cfg: Config):
     raise ConfigError(f'train.replay_capacity ({cfg.train.replay_capacity}) / train.num_envs '
                       f'({cfg.train.num_envs}) must hold one window of batch_length + '
                       f'replay_context = {window} steps')
+  if cfg.train.observe_param_grads not in ('scan', 'batched'):
+    raise ConfigError(f'train.observe_param_grads: {cfg.train.observe_param_grads!r} is not '
+                      "one of 'scan', 'batched'")
+  for k in ('observe_unroll', 'imagine_unroll'):
+    if getattr(cfg.train, k) < 1:
+      raise ConfigError(f'train.{k}: must be >= 1')
   for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
     if getattr(cfg.run, k) < 1:
       raise ConfigError(f'run.{k}: must be >= 1')

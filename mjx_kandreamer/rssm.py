@@ -167,30 +167,91 @@ class RSSM(nn.Module):
 
 
 def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first, key,
-            unroll: int = 1):
+            unroll: int = 1, batched_param_grads: bool = False):
   """Posterior rollout over time. Inputs are batch-major [B, T, ...]; returns states [B, T, ...],
   posterior and prior logits [B, T, S, C], and the last state.
 
   Equal in distribution to scanning `obs_step`, but what does not feed the recurrence (the
   action's input layer, the prior head, the sampling noise of every step) runs once over all
   B x T steps outside the scan: fewer, larger kernels in the sequential part, forward and
-  backward."""
+  backward. With `batched_param_grads` the backward scan carries no parameter gradients
+  either (`_scan_with_batched_param_grads`)."""
   swap = lambda x: jnp.swapaxes(x, 0, 1)
   b, t = is_first.shape
   gumbel = rssm.latent_noise(key, (t, b))                     # time-major, as the scan
   keep = 1.0 - is_first.astype(jnp.float32)[..., None]
   action_feat = rssm.apply(params, prev_actions * keep, method=RSSM.action_features)
 
-  def step(state, inputs):
-    a, e, f, g = inputs
-    state, post = rssm.apply(params, state, a, e, f, g, method=RSSM.post_step)
-    return state, (state, post)
+  def step_fn(p, state, a, e, f, g):
+    return rssm.apply(p, state, a, e, f, g, method=RSSM.post_step)
 
-  last, (states, post) = jax.lax.scan(
-      step, start, (swap(action_feat), swap(embeds), swap(is_first), gumbel), unroll=unroll)
+  xs = (swap(action_feat), swap(embeds), swap(is_first), gumbel)
+  if batched_param_grads:
+    last, (states, post) = _scan_with_batched_param_grads(step_fn, unroll)(params, start, *xs)
+  else:
+    def step(state, inputs):
+      state, post = step_fn(params, state, *inputs)
+      return state, (state, post)
+    last, (states, post) = jax.lax.scan(step, start, xs, unroll=unroll)
   states = jax.tree_util.tree_map(swap, states)
   prior = rssm.apply(params, states.deter, method=RSSM.prior_logits)
   return states, swap(post), prior, last
+
+
+def _scan_with_batched_param_grads(step_fn, unroll: int):
+  """lax.scan of `step_fn(params, state, a, e, f, g) -> (state, post)` over time-major inputs,
+  whose gradient computes the parameters' share outside the sequential part.
+
+  Autodiff of a plain scan accumulates every weight's gradient inside the backward loop: per
+  step and layer a gemm x_t^T dz_t, an add into the carry, bias and norm-scale reductions.
+  Here the backward scan runs with the parameters held constant and yields only the cotangent
+  of each step's outputs (through zero taps added to them); the parameter gradient
+  sum_t (d step_t / d params)^T ct_t is then one vjp of the step applied to all T x B rows at
+  once. Same gradient up to float summation order (tests/test_rssm.py)."""
+
+  def tapped(params, start, taps, a, e, f, g):
+    sg_params = jax.lax.stop_gradient(params)
+
+    def body(state, inputs):
+      tap, a_t, e_t, f_t, g_t = inputs
+      new, post = step_fn(sg_params, state, a_t, e_t, f_t, g_t)
+      new = jax.tree_util.tree_map(jnp.add, new, tap[0])
+      post = post + tap[1]
+      return new, (new, post)
+    return jax.lax.scan(body, start, (taps, a, e, f, g), unroll=unroll)
+
+  @jax.custom_vjp
+  def run(params, start, a, e, f, g):
+    taps = _zero_taps(start, g)
+    return tapped(params, start, taps, a, e, f, g)
+
+  def fwd(params, start, a, e, f, g):
+    taps = _zero_taps(start, g)
+    out, vjp_fn = jax.vjp(lambda s, tp, a_, e_: tapped(params, s, tp, a_, e_, f, g),
+                          start, taps, a, e)
+    return out, (vjp_fn, params, start, out[1][0], a, e, f, g)
+
+  def bwd(res, ct):
+    vjp_fn, params, start, states, a, e, f, g = res
+    d_start, d_taps, d_a, d_e = vjp_fn(ct)
+    # The state each step started from: the start, then the previous step's output.
+    prev = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[None], s[:-1]], 0),
+                                  start, states)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])              # [T, B, ...] -> [T * B, ...]
+    inputs = jax.tree_util.tree_map(flat, (prev, a, e, f, g))
+    _, param_vjp = jax.vjp(lambda p: step_fn(p, *inputs), params)
+    (d_params,) = param_vjp(jax.tree_util.tree_map(flat, d_taps))
+    return d_params, d_start, d_a, d_e, None, None
+
+  run.defvjp(fwd, bwd)
+  return run
+
+
+def _zero_taps(start: RSSMState, gumbel):
+  """Zeros shaped like each step's outputs: (state [T, B, ...], posterior logits [T, B, S, C])."""
+  t = gumbel.shape[0]
+  state = jax.tree_util.tree_map(lambda x: jnp.zeros((t, *x.shape), x.dtype), start)
+  return state, jnp.zeros(gumbel.shape, jnp.float32)
 
 
 def imagine(rssm: RSSM, params, start: RSSMState, policy: Callable, horizon: int, key,

@@ -105,3 +105,34 @@ def test_bad_block_count():
   with pytest.raises(ValueError, match='rssm.deter'):
     net.init(jax.random.PRNGKey(0), rssm_lib.RSSMState(jnp.zeros((1, 10)), jnp.zeros((1, 2, 2))),
              jnp.zeros((1, 1)), jnp.zeros((1, 1)), jnp.zeros((1,), bool), jax.random.PRNGKey(0))
+
+
+def test_batched_param_grads_equal_plain_scan_autodiff(model):
+  # The custom backward (parameter gradients outside the scan) must give the gradient of
+  # every input autodiff of the plain scan gives, resets mid-sequence included.
+  net, params = model
+  b, t = 3, 6
+  acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
+  embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
+  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[2, 4].set(True)
+  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
+                             jax.nn.one_hot(jnp.zeros((b, S), int), C))
+  w = [jax.random.normal(jax.random.PRNGKey(8 + i), s) for i, s in
+       enumerate([(b, t, D), (b, t, S, C), (b, t, S, C), (b, t, S, C), (b, D)])]
+
+  def loss(p, e, a, s0, batched):
+    states, post, prior, last = rssm_lib.observe(net, p, s0, a, e, first, jax.random.PRNGKey(9),
+                                                 unroll=2, batched_param_grads=batched)
+    return (jnp.sum(states.deter * w[0]) + jnp.sum(states.stoch * w[1]) + jnp.sum(post * w[2])
+            + jnp.sum(jnp.tanh(prior) * w[3]) + jnp.sum(last.deter * w[4]))
+
+  grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)), static_argnums=4)
+  v_ref, g_ref = grad(params, embs, acts, start, False)
+  v_new, g_new = grad(params, embs, acts, start, True)
+  np.testing.assert_allclose(v_new, v_ref, rtol=1e-6)
+  flat_ref, tree_ref = jax.tree_util.tree_flatten(g_ref)
+  flat_new, tree_new = jax.tree_util.tree_flatten(g_new)
+  assert tree_ref == tree_new
+  for r, n in zip(flat_ref, flat_new):
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
+  assert any(float(jnp.max(jnp.abs(r))) > 1e-3 for r in flat_ref)   # gradients are not all zero
