@@ -1,5 +1,6 @@
 """Timing helpers shared by the benchmarks: warm up, synchronise, median of repeats."""
 
+import contextlib
 import json
 import os
 import platform
@@ -40,6 +41,23 @@ def time_fn(fn, *args, warmup=2, repeats=10):
     jax.block_until_ready(fn(*args))
     times.append(time.perf_counter() - t0)
   return statistics.median(times), times
+
+
+@contextlib.contextmanager
+def timing_lock():
+  """Holds the file lock named by BENCH_LOCK (when set) while timing: several benchmark
+  processes may then compile side by side (host CPU work) and take turns on the device."""
+  path = os.environ.get('BENCH_LOCK')
+  if not path:
+    yield
+    return
+  import fcntl
+  with open(path, 'a') as f:
+    fcntl.flock(f, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def write_jsonl(path, record):

@@ -40,22 +40,10 @@ def fake_batch(cfg, key):
       stoch=jax.nn.one_hot(jax.random.randint(ks[4], (b, n, m.stoch), 0, m.classes), m.classes))
 
 
-def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
+def _time(agent, compiled, state, batch, name, overrides, repeats, queue, scan, trace_dir,
+          compile_s, cfg):
   import jax
-  from benchmarks.common import device_name, peak_gib
-  from mjx_kandreamer import agent as agent_lib
-  from mjx_kandreamer import config
-  cfg = config.load(name, overrides)
-  agent = agent_lib.Agent(cfg, 6)
-  state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
-  batch = fake_batch(cfg, jax.random.PRNGKey(1))
-  update = jax.jit(agent.update, donate_argnums=0)
-  t0 = time.perf_counter()
-  compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()
-  compile_s = time.perf_counter() - t0
-  if hlo_out:                      # the optimised program: count kernels per step offline
-    with open(hlo_out, 'w') as f:
-      f.write(compiled.as_text())
+  from benchmarks.common import device_name
   keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
   for i in range(3):
     state, metrics, _ = compiled(state, batch, keys[i])
@@ -102,6 +90,28 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
     state, _ = c(state, scan_keys)
     jax.block_until_ready(state)
     record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
+  return record
+
+
+def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
+  import jax
+  from benchmarks.common import device_name, peak_gib, timing_lock
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config
+  cfg = config.load(name, overrides)
+  agent = agent_lib.Agent(cfg, 6)
+  state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+  batch = fake_batch(cfg, jax.random.PRNGKey(1))
+  update = jax.jit(agent.update, donate_argnums=0)
+  t0 = time.perf_counter()
+  compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()
+  compile_s = time.perf_counter() - t0
+  if hlo_out:                      # the optimised program: count kernels per step offline
+    with open(hlo_out, 'w') as f:
+      f.write(compiled.as_text())
+  with timing_lock():
+    record = _time(agent, compiled, state, batch, name, overrides, repeats, queue, scan,
+                   trace_dir, compile_s, cfg)
   if peak_gib() is not None:
     record['peak_gib'] = peak_gib()
   return record
