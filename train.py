@@ -109,6 +109,26 @@ def write_videos(logdir: str, frames: int, eval_frames, true, model):
     print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
 
 
+def _compile_in_background(jitted, *example_args):
+  """A callable that runs `jitted`, compiled ahead of time in a background thread for
+  arguments shaped like `example_args` (XLA releases the GIL while it compiles). A failed
+  background compile falls back to compiling at the first call."""
+  import concurrent.futures
+  import jax
+  specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), example_args)
+  pool = concurrent.futures.ThreadPoolExecutor(1)
+  future = pool.submit(lambda: jitted.lower(*specs).compile())
+  pool.shutdown(wait=False)
+
+  def call(*args):
+    try:
+      compiled = future.result()
+    except Exception:                     # noqa: BLE001 - the plain jit path reports it
+      return jitted(*args)
+    return compiled(*args)
+  return call
+
+
 def _prepare_logdir(path: str, resume: bool):
   """Creates the logdir and proves it writable, before anything is compiled."""
   if os.path.exists(path) and not os.path.isdir(path):
@@ -235,6 +255,14 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
                                                  record_video=True)))
               if cfg.run.eval_every else None)
   openloop = jax.jit(batched(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
+  if mesh is None:
+    # Compile the evaluation programs while the first training calls run, instead of
+    # stalling the run at the first evaluation (a minute or more on the GPU).
+    eval_key = fold_in(k_eval, 0)
+    if evaluate is not None:
+      evaluate = _compile_in_background(evaluate, state.agent.params, eval_key)
+    if openloop is not None:
+      openloop = _compile_in_background(openloop, state.agent.params, state.replay, eval_key)
   if n_seeds == 1:
     logs = [logger.Logger(logdir, cfg.run.steps, seed=seed_ids[0])]
   else:
