@@ -24,7 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def run_one(name, overrides, iterations, calls):
   import jax
-  from benchmarks.common import device_name, peak_gib
+  from benchmarks.common import device_name, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config, loop
   from train import make_env
@@ -52,30 +52,31 @@ def run_one(name, overrides, iterations, calls):
   compiled = step.lower(state).compile()
   compile_s = time.perf_counter() - t0
   step = compiled
-  for _ in range(warm_calls):
-    state, sums = call(state)
-  times, updates = [], []
-  for _ in range(calls):
-    t0 = time.perf_counter()
-    state, sums = call(state)
-    times.append(time.perf_counter() - t0)
-    updates.append(int(sums['updates']))
-  if bool(state.nonfinite):
-    raise SystemExit('non-finite update during the benchmark')
+  with timing_lock():               # the device is shared with other benchmark processes
+    for _ in range(warm_calls):
+      state, sums = call(state)
+    times, updates = [], []
+    for _ in range(calls):
+      t0 = time.perf_counter()
+      state, sums = call(state)
+      times.append(time.perf_counter() - t0)
+      updates.append(int(sums['updates']))
+    if bool(state.nonfinite):
+      raise SystemExit('non-finite update during the benchmark')
 
-  def env_only(s, key):
-    def body(s, k):
-      a = jax.random.uniform(k, (t.num_envs, env.action_size), minval=-1, maxval=1)
-      s = jax.vmap(env.step)(s, a)
-      return s, s.obs[:, 0, 0, 0].sum()
-    return jax.lax.scan(body, s, jax.random.split(key, iterations))
-  env_fn = jax.jit(env_only)
-  env_times = []
-  for i in range(max(3, calls) + 1):
-    t0 = time.perf_counter()
-    jax.block_until_ready(env_fn(state.env_state, jax.random.PRNGKey(i)))
-    env_times.append(time.perf_counter() - t0)
-  env_s = statistics.median(env_times[1:])
+    def env_only(s, key):
+      def body(s, k):
+        a = jax.random.uniform(k, (t.num_envs, env.action_size), minval=-1, maxval=1)
+        s = jax.vmap(env.step)(s, a)
+        return s, s.obs[:, 0, 0, 0].sum()
+      return jax.lax.scan(body, s, jax.random.split(key, iterations))
+    env_fn = jax.jit(env_only)
+    env_times = []
+    for i in range(max(3, calls) + 1):
+      t0 = time.perf_counter()
+      jax.block_until_ready(env_fn(state.env_state, jax.random.PRNGKey(i)))
+      env_times.append(time.perf_counter() - t0)
+    env_s = statistics.median(env_times[1:])
 
   med = statistics.median(times)
   n_up = statistics.median(updates)

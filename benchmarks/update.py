@@ -95,7 +95,7 @@ def _time(agent, compiled, state, batch, name, overrides, repeats, queue, scan, 
 
 def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
-  from benchmarks.common import device_name, peak_gib, timing_lock
+  from benchmarks.common import peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
