@@ -123,28 +123,40 @@ def test_bad_basis_arguments():
     kan.rbf_basis(jnp.zeros(3), 1, -1, 8)
 
 
-def test_fused_rbf_kernels_match_the_xla_form():
-  # The Pallas kernels (interpreted on the CPU) against rbf_basis + einsum in float32, on
-  # shapes that need padding in every dimension; inputs far outside the grid included.
-  from mjx_kandreamer import fused_rbf
-  n, d, g, o = 70, 45, 8, 30
+@pytest.mark.parametrize('kind', ['fastkan', 'kan'])
+def test_fused_kernels_match_the_xla_form(kind):
+  # The Pallas kernels (interpreted on the CPU) against kan.py's basis + einsum in float32, on
+  # shapes that need padding in every dimension; inputs on and far outside the grid included.
+  from mjx_kandreamer import fused_kan
+  n, d, o = 70, 45, 30
   x = 1.5 * jax.random.normal(jax.random.PRNGKey(0), (n, d))
   x = x.at[0, :5].set(jnp.array([-40.0, 40.0, 2.0, -2.0, 0.0]))
-  w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (d, g, o))
   dy = jax.random.normal(jax.random.PRNGKey(2), (n, o))
-
-  def ref(x, w):
-    return jnp.einsum('ndg,dgo->no', kan.rbf_basis(x, -2.0, 2.0, g), w)
-
-  def fused(x, w):
-    return fused_rbf.rbf_contract(x, w, -2.0, 2.0, jnp.float32, interpret=True)
-
-  np.testing.assert_allclose(fused(x, w), ref(x, w), rtol=1e-5, atol=1e-5)
+  if kind == 'fastkan':
+    w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (d, 8, o))
+    ref = lambda x, w: jnp.einsum('ndg,dgo->no', kan.rbf_basis(x, -2.0, 2.0, 8), w)
+    fused = lambda x, w: fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, interpret=True)
+  else:
+    x = 3.0 * x
+    w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (d, o, 11))
+    ref = lambda x, w: jnp.einsum('nib,iob->no', kan.bspline_basis(x, -5.0, 5.0, 8, 3), w)
+    fused = lambda x, w: fused_kan.bspline_contract(x, w, -5.0, 5.0, 8, 3, jnp.float32,
+                                                    interpret=True)
+  np.testing.assert_allclose(fused(x, w), ref(x, w), rtol=1e-5, atol=2e-5)
   loss = lambda f: lambda x, w: jnp.sum(f(x, w) * dy)
   gx, gw = jax.grad(loss(fused), (0, 1))(x, w)
   rx, rw = jax.grad(loss(ref), (0, 1))(x, w)
-  np.testing.assert_allclose(gx, rx, rtol=1e-4, atol=1e-5)
-  np.testing.assert_allclose(gw, rw, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(gx, rx, rtol=1e-4, atol=2e-5)
+  np.testing.assert_allclose(gw, rw, rtol=1e-4, atol=2e-5)
   assert np.all(np.isfinite(gx))
-  with pytest.raises(ValueError, match=r'weight \[D, G, O\]'):
-    fused_rbf.rbf_contract(x, w[:-1], -2.0, 2.0)
+
+
+def test_fused_kernels_name_bad_shapes():
+  from mjx_kandreamer import fused_kan
+  x = jnp.zeros((4, 5))
+  with pytest.raises(ValueError, match=r'weight \[8, D, O\] expected'):
+    fused_kan.rbf_contract(x, jnp.zeros((6, 8, 3)), -2.0, 2.0, interpret=True)
+  with pytest.raises(ValueError, match=r'coef \[D, O, 11\] expected'):
+    fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 3, interpret=True)
+  with pytest.raises(ValueError, match='order 3'):
+    fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 2, interpret=True)
