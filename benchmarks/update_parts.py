@@ -59,8 +59,10 @@ def run_one(name, overrides, repeats):
 
   def observe(p):
     def f(p):
-      s, post, prior, _ = rssm_lib.observe(agent.rssm, {'params': p}, start, prev, embed,
-                                           obs['is_first'], key, unroll=cfg.train.observe_unroll)
+      s, post, prior, _ = rssm_lib.observe(
+          agent.rssm, {'params': p}, start, prev, embed, obs['is_first'], key,
+          unroll=cfg.train.observe_unroll,
+          batched_param_grads=cfg.train.observe_param_grads == 'batched')
       return jnp.sum(s.deter) + jnp.sum(post) + jnp.sum(prior)
     return jax.value_and_grad(f)(p)
 

@@ -112,6 +112,9 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
   assert "'train.batch_sise'" in capsys.readouterr().err
   assert train.main(['--config', 'smoke', '--set', 'train.replay_capacity=10', '--dry-run']) == 2
   assert 'train.replay_capacity' in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--set', 'train.observe_param_grads=loop',
+                     '--dry-run']) == 2
+  assert "train.observe_param_grads: 'loop' is not one of 'scan', 'batched'" in capsys.readouterr().err
   assert train.main(['--config', 'nonexistent', '--dry-run']) == 2
   assert 'known: baseline' in capsys.readouterr().err
   blocker = tmp_path / 'file'
