@@ -34,9 +34,10 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-BLOCK_ROWS = 64
-BLOCK_IN = 64
-BLOCK_OUT = 32
+# Tile sizes (rows, inputs, outputs); outputs None: every output in one tile (the basis tile
+# is then evaluated once per row and input tile). Powers of two (Triton). 64/64/32 is the
+# version measured in BENCHMARKS.md; benchmarks/fused_kan.py --tiles compares others.
+DEFAULT_TILES = (64, 64, None)
 
 
 def _pad_to(x, axis: int, multiple: int):
@@ -99,14 +100,15 @@ def bspline_basis_spec(lo: float, hi: float, grid_size: int, order: int = 3) -> 
   return Basis('bspline3', grid_size + order, float(lo), float(hi), (hi - lo) / grid_size)
 
 
-def _forward_kernel(x_ref, w_ref, o_ref, *, basis, n_in_blocks, dtype):
+def _forward_kernel(x_ref, w_ref, o_ref, *, basis, n_in_blocks, dtype, tiles):
+  _, tile_in, _ = tiles
   acc = jnp.zeros(o_ref.shape, jnp.float32)
 
   def body(k, acc):
-    x = x_ref[:, pl.ds(k * BLOCK_IN, BLOCK_IN)].astype(jnp.float32)
+    x = x_ref[:, pl.ds(k * tile_in, tile_in)].astype(jnp.float32)
     for j in range(basis.count):
       b, _ = basis.value_and_grad(x, j)
-      w = w_ref[j, pl.ds(k * BLOCK_IN, BLOCK_IN), :].astype(dtype)
+      w = w_ref[j, pl.ds(k * tile_in, tile_in), :].astype(dtype)
       acc = acc + jnp.dot(b.astype(dtype), w, preferred_element_type=jnp.float32)
     return acc
 
@@ -114,28 +116,30 @@ def _forward_kernel(x_ref, w_ref, o_ref, *, basis, n_in_blocks, dtype):
   o_ref[...] = acc.astype(o_ref.dtype)
 
 
-def _weight_grad_kernel(x_ref, dy_ref, dw_ref, *, basis, n_row_blocks, dtype):
+def _weight_grad_kernel(x_ref, dy_ref, dw_ref, *, basis, n_row_blocks, dtype, tiles):
+  tile_rows, _, _ = tiles
   j = pl.program_id(0).astype(jnp.float32)
   acc = jnp.zeros(dw_ref.shape[1:], jnp.float32)
 
   def body(r, acc):
-    x = x_ref[pl.ds(r * BLOCK_ROWS, BLOCK_ROWS), :].astype(jnp.float32)
+    x = x_ref[pl.ds(r * tile_rows, tile_rows), :].astype(jnp.float32)
     b, _ = basis.value_and_grad(x, j)
-    dy = dy_ref[pl.ds(r * BLOCK_ROWS, BLOCK_ROWS), :].astype(dtype)
+    dy = dy_ref[pl.ds(r * tile_rows, tile_rows), :].astype(dtype)
     return acc + jnp.dot(b.astype(dtype).T, dy, preferred_element_type=jnp.float32)
 
   acc = jax.lax.fori_loop(0, n_row_blocks, body, acc)
   dw_ref[0, :, :] = acc
 
 
-def _input_grad_kernel(x_ref, dy_ref, w_ref, dx_ref, *, basis, n_out_blocks, dtype):
+def _input_grad_kernel(x_ref, dy_ref, w_ref, dx_ref, *, basis, n_out_blocks, dtype, tiles):
+  _, _, tile_out = tiles
   x = x_ref[...].astype(jnp.float32)
   acc = jnp.zeros(x.shape, jnp.float32)
 
   def body(i, acc):
-    dy = dy_ref[:, pl.ds(i * BLOCK_OUT, BLOCK_OUT)].astype(dtype)
+    dy = dy_ref[:, pl.ds(i * tile_out, tile_out)].astype(dtype)
     for j in range(basis.count):
-      w = w_ref[j, :, pl.ds(i * BLOCK_OUT, BLOCK_OUT)].astype(dtype)
+      w = w_ref[j, :, pl.ds(i * tile_out, tile_out)].astype(dtype)
       t = jnp.dot(dy, w.T, preferred_element_type=jnp.float32)           # [rows, D-tile]
       _, slope = basis.value_and_grad(x, j)
       acc = acc + t * slope
@@ -145,95 +149,112 @@ def _input_grad_kernel(x_ref, dy_ref, w_ref, dx_ref, *, basis, n_out_blocks, dty
   dx_ref[...] = acc.astype(dx_ref.dtype)
 
 
-def _forward(x, w, basis, dtype, interpret):
+def _forward(x, w, basis, dtype, interpret, tiles):
   """x [N, D] -> [N, O] for weights w [J, D, O] (basis-major); shapes already padded."""
+  tile_rows, tile_in, tile_out = tiles
   n, d = x.shape
   count, _, o = w.shape
-  kernel = functools.partial(_forward_kernel, basis=basis, n_in_blocks=d // BLOCK_IN, dtype=dtype)
+  kernel = functools.partial(_forward_kernel, basis=basis, n_in_blocks=d // tile_in, dtype=dtype,
+                             tiles=tiles)
   return pl.pallas_call(
       kernel, out_shape=jax.ShapeDtypeStruct((n, o), dtype),
-      grid=(n // BLOCK_ROWS, o // BLOCK_OUT),
-      in_specs=[pl.BlockSpec((BLOCK_ROWS, d), lambda i, j: (i, 0)),
-                pl.BlockSpec((count, d, BLOCK_OUT), lambda i, j: (0, 0, j))],
-      out_specs=pl.BlockSpec((BLOCK_ROWS, BLOCK_OUT), lambda i, j: (i, j)),
+      grid=(n // tile_rows, o // tile_out),
+      in_specs=[pl.BlockSpec((tile_rows, d), lambda i, j: (i, 0)),
+                pl.BlockSpec((count, d, tile_out), lambda i, j: (0, 0, j))],
+      out_specs=pl.BlockSpec((tile_rows, tile_out), lambda i, j: (i, j)),
       interpret=interpret, name=f'{basis.kind}_forward')(x, w)
 
 
-def _weight_grad(x, dy, basis, dtype, interpret):
+def _weight_grad(x, dy, basis, dtype, interpret, tiles):
+  tile_rows, tile_in, tile_out = tiles
   n, d = x.shape
   o = dy.shape[1]
-  kernel = functools.partial(_weight_grad_kernel, basis=basis, n_row_blocks=n // BLOCK_ROWS,
-                             dtype=dtype)
+  kernel = functools.partial(_weight_grad_kernel, basis=basis, n_row_blocks=n // tile_rows,
+                             dtype=dtype, tiles=tiles)
   return pl.pallas_call(
       kernel, out_shape=jax.ShapeDtypeStruct((basis.count, d, o), jnp.float32),
-      grid=(basis.count, d // BLOCK_IN, o // BLOCK_OUT),
-      in_specs=[pl.BlockSpec((n, BLOCK_IN), lambda g, i, j: (0, i)),
-                pl.BlockSpec((n, BLOCK_OUT), lambda g, i, j: (0, j))],
-      out_specs=pl.BlockSpec((1, BLOCK_IN, BLOCK_OUT), lambda g, i, j: (g, i, j)),
+      grid=(basis.count, d // tile_in, o // tile_out),
+      in_specs=[pl.BlockSpec((n, tile_in), lambda g, i, j: (0, i)),
+                pl.BlockSpec((n, tile_out), lambda g, i, j: (0, j))],
+      out_specs=pl.BlockSpec((1, tile_in, tile_out), lambda g, i, j: (g, i, j)),
       interpret=interpret, name=f'{basis.kind}_weight_grad')(x, dy)
 
 
-def _input_grad(x, dy, w, basis, dtype, interpret):
+def _input_grad(x, dy, w, basis, dtype, interpret, tiles):
+  tile_rows, tile_in, tile_out = tiles
   n, d = x.shape
   count, _, o = w.shape
-  kernel = functools.partial(_input_grad_kernel, basis=basis, n_out_blocks=o // BLOCK_OUT,
-                             dtype=dtype)
+  kernel = functools.partial(_input_grad_kernel, basis=basis, n_out_blocks=o // tile_out,
+                             dtype=dtype, tiles=tiles)
   return pl.pallas_call(
       kernel, out_shape=jax.ShapeDtypeStruct((n, d), jnp.float32),
-      grid=(n // BLOCK_ROWS, d // BLOCK_IN),
-      in_specs=[pl.BlockSpec((BLOCK_ROWS, BLOCK_IN), lambda i, k: (i, k)),
-                pl.BlockSpec((BLOCK_ROWS, o), lambda i, k: (i, 0)),
-                pl.BlockSpec((count, BLOCK_IN, o), lambda i, k: (0, k, 0))],
-      out_specs=pl.BlockSpec((BLOCK_ROWS, BLOCK_IN), lambda i, k: (i, k)),
+      grid=(n // tile_rows, d // tile_in),
+      in_specs=[pl.BlockSpec((tile_rows, tile_in), lambda i, k: (i, k)),
+                pl.BlockSpec((tile_rows, o), lambda i, k: (i, 0)),
+                pl.BlockSpec((count, tile_in, o), lambda i, k: (0, k, 0))],
+      out_specs=pl.BlockSpec((tile_rows, tile_in), lambda i, k: (i, k)),
       interpret=interpret, name=f'{basis.kind}_input_grad')(x, dy, w)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _contract_padded(x, w, basis, dtype, interpret):
-  return _forward(x, w, basis, dtype, interpret)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _contract_padded(x, w, basis, dtype, interpret, tiles):
+  return _forward(x, w, basis, dtype, interpret, tiles)
 
 
-def _contract_fwd(x, w, basis, dtype, interpret):
-  return _forward(x, w, basis, dtype, interpret), (x, w)
+def _contract_fwd(x, w, basis, dtype, interpret, tiles):
+  return _forward(x, w, basis, dtype, interpret, tiles), (x, w)
 
 
-def _contract_bwd(basis, dtype, interpret, res, dy):
+def _contract_bwd(basis, dtype, interpret, tiles, res, dy):
   x, w = res
-  dw = _weight_grad(x, dy, basis, dtype, interpret)
-  dx = _input_grad(x, dy, w, basis, dtype, interpret)
+  dw = _weight_grad(x, dy, basis, dtype, interpret, tiles)
+  dx = _input_grad(x, dy, w, basis, dtype, interpret, tiles)
   return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
 _contract_padded.defvjp(_contract_fwd, _contract_bwd)
 
 
-def contract(x, weight, basis: Basis, dtype=jnp.bfloat16, interpret: bool = False):
+def _resolve_tiles(tiles, outputs: int):
+  rows, inputs, outs = tiles
+  if outs is None:
+    outs = max(16, 1 << (outputs - 1).bit_length())
+  for t in (rows, inputs, outs):
+    if t < 16 or t & (t - 1):
+      raise ValueError(f'fused_kan: tile sizes must be powers of two >= 16, got {tiles}')
+  return rows, inputs, outs
+
+
+def contract(x, weight, basis: Basis, dtype=jnp.bfloat16, interpret: bool = False,
+             tiles=DEFAULT_TILES):
   """sum_{d, j} B_j(x[n, d]) weight[j, d, o] for x [N, D], weight [J, D, O]; returns [N, O]
-  in `dtype`, differentiable in x and weight."""
+  in `dtype`, differentiable in x and weight. `tiles`: (rows, inputs, outputs or None)."""
   if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1] \
       or weight.shape[0] != basis.count:
     raise ValueError(f'fused_kan.contract: x [N, D] and weight [{basis.count}, D, O] expected, '
                      f'got {x.shape} and {weight.shape}')
   n, o = x.shape[0], weight.shape[2]
-  xp = _pad_to(_pad_to(x, 0, BLOCK_ROWS), 1, BLOCK_IN)
-  wp = _pad_to(_pad_to(weight, 1, BLOCK_IN), 2, BLOCK_OUT)
-  return _contract_padded(xp, wp, basis, dtype, interpret)[:n, :o]
+  tiles = _resolve_tiles(tuple(tiles), o)
+  xp = _pad_to(_pad_to(x, 0, tiles[0]), 1, tiles[1])
+  wp = _pad_to(_pad_to(weight, 1, tiles[1]), 2, tiles[2])
+  return _contract_padded(xp, wp, basis, dtype, interpret, tiles)[:n, :o]
 
 
-def rbf_contract(x, weight, lo: float, hi: float, dtype=jnp.bfloat16, interpret: bool = False):
+def rbf_contract(x, weight, lo: float, hi: float, dtype=jnp.bfloat16, interpret: bool = False,
+                 tiles=DEFAULT_TILES):
   """FastKAN's RBF branch: einsum('ndg,dgo->no', kan.rbf_basis(x, lo, hi, G), weight) for
   weight [D, G, O] (kan.FastKAN's layout), fused."""
   if weight.ndim != 3:
     raise ValueError(f'rbf_contract: weight [D, G, O] expected, got {weight.shape}')
   basis = rbf_basis_spec(lo, hi, weight.shape[1])
-  return contract(x, jnp.transpose(weight, (1, 0, 2)), basis, dtype, interpret)
+  return contract(x, jnp.transpose(weight, (1, 0, 2)), basis, dtype, interpret, tiles)
 
 
 def bspline_contract(x, coef, lo: float, hi: float, grid_size: int, order: int = 3,
-                     dtype=jnp.bfloat16, interpret: bool = False):
+                     dtype=jnp.bfloat16, interpret: bool = False, tiles=DEFAULT_TILES):
   """KAN's spline branch: einsum('nib,iob->no', kan.bspline_basis(x, ...), coef) for coef
   [D, O, G + order] (kan.KAN's layout), fused."""
   basis = bspline_basis_spec(lo, hi, grid_size, order)
   if coef.ndim != 3 or coef.shape[2] != basis.count:
     raise ValueError(f'bspline_contract: coef [D, O, {basis.count}] expected, got {coef.shape}')
-  return contract(x, jnp.transpose(coef, (2, 0, 1)), basis, dtype, interpret)
+  return contract(x, jnp.transpose(coef, (2, 0, 1)), basis, dtype, interpret, tiles)

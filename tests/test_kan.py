@@ -160,3 +160,15 @@ def test_fused_kernels_name_bad_shapes():
     fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 3, interpret=True)
   with pytest.raises(ValueError, match='order 3'):
     fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 2, interpret=True)
+
+
+def test_fused_kernels_tiles_give_the_same_result():
+  from mjx_kandreamer import fused_kan
+  x = jax.random.normal(jax.random.PRNGKey(0), (40, 50))
+  w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (50, 8, 20))
+  outs = [fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, True, tiles)
+          for tiles in ((64, 64, None), (16, 32, 16), (32, 16, 32))]
+  for out in outs[1:]:
+    np.testing.assert_allclose(out, outs[0], rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match='powers of two'):
+    fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, True, (48, 64, None))
