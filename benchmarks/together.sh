@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Runs several benchmark commands at once: they compile side by side on the host's cores and
+# take turns on the device for their timed parts (BENCH_LOCK, benchmarks/common.py). One
+# device call then measures several programs in about one compile time (100-170 s each).
+#
+#   bash benchmarks/together.sh LOGDIR 'python benchmarks/update.py --configs baseline' \
+#       'python benchmarks/update.py --configs baseline --set train.observe_param_grads=scan'
+#
+# Each command's output goes to LOGDIR/N.log; at the end the JSON result lines and the tail of
+# every failed command are printed. XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / the
+# number of commands so that they all fit on the device; set it to override.
+set -u
+logdir=$1
+shift
+mkdir -p "$logdir"
+export BENCH_LOCK=${BENCH_LOCK:-$logdir/device.lock}
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $#, 3))")}
+pids=()
+i=0
+for cmd in "$@"; do
+  bash -c "$cmd" > "$logdir/$i.log" 2>&1 &
+  pids+=($!)
+  i=$((i + 1))
+done
+status=0
+for n in "${!pids[@]}"; do
+  if ! wait "${pids[$n]}"; then
+    status=1
+    echo "== command $n failed: ${@:$((n + 1)):1}"
+    tail -c 800 "$logdir/$n.log"
+  fi
+done
+grep -h '^{' "$logdir"/*.log | cut -c1-600
+exit $status
