@@ -62,7 +62,8 @@ def run_one(name, overrides, repeats):
       s, post, prior, _ = rssm_lib.observe(
           agent.rssm, {'params': p}, start, prev, embed, obs['is_first'], key,
           unroll=cfg.train.observe_unroll,
-          batched_param_grads=cfg.train.observe_param_grads == 'batched')
+          batched_param_grads=cfg.train.observe_param_grads == 'batched',
+          merge_layers=cfg.train.observe_merge_layers)
       return jnp.sum(s.deter) + jnp.sum(post) + jnp.sum(prior)
     return jax.value_and_grad(f)(p)
 

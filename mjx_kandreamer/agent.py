@@ -261,7 +261,8 @@ class Agent:
     states, post, prior, _ = rssm_lib.observe(
         self.rssm, {'params': params['rssm']}, start, prev_actions, embed, obs['is_first'], k_obs,
         unroll=cfg.train.observe_unroll,
-        batched_param_grads=cfg.train.observe_param_grads == 'batched')
+        batched_param_grads=cfg.train.observe_param_grads == 'batched',
+        merge_layers=cfg.train.observe_merge_layers)
     feat = _feat(states)
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     target = obs['image'].astype(jnp.float32) / 255.0

@@ -147,6 +147,7 @@ class TrainConfig:
   observe_unroll: int          # lax.scan unroll of the posterior scan
   imagine_unroll: int
   observe_param_grads: str     # "scan" (plain autodiff) | "batched" (rssm.observe says why)
+  observe_merge_layers: bool   # RSSM.post_step_merged in the posterior scan (rssm.py says why)
   fuse_updates: bool           # updates inside the jitted loop (GPU); false: host-driven (CPU)
 
 

@@ -102,9 +102,14 @@ class RMSNorm(nn.Module):
   @nn.compact
   def __call__(self, x):
     scale = self.param('scale', nn.initializers.ones, (x.shape[-1],), jnp.float32)
-    x32 = x.astype(jnp.float32)
-    y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + self.eps) * scale
-    return y.astype(self.dtype)
+    return rms_norm(x, scale, self.eps, self.dtype)
+
+
+def rms_norm(x, scale, eps: float = 1e-4, dtype=jnp.float32):
+  """RMSNorm's arithmetic on given parameters (the module above; rssm.py's merged layers)."""
+  x32 = x.astype(jnp.float32)
+  y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + eps) * scale
+  return y.astype(dtype)
 
 
 class KAN(nn.Module):

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_kandreamer import dists
-from mjx_kandreamer.kan import RMSNorm, dreamer_init
+from mjx_kandreamer.kan import RMSNorm, dreamer_init, rms_norm
 from mjx_kandreamer.nets import Linear
 
 
@@ -97,9 +97,11 @@ class RSSM(nn.Module):
     return self.core_from_features(deter, stoch, self.action_features(action))
 
   def core_from_features(self, deter, stoch, action_feat):
+    return self._core(deter, self.in_deter(deter), stoch, action_feat)
+
+  def _core(self, deter, deter_feat, stoch, action_feat):
     g, d = self.blocks, self.deter
-    x = jnp.concatenate([self.in_deter(deter),
-                         self.in_stoch(stoch.reshape(*stoch.shape[:-2], -1)),
+    x = jnp.concatenate([deter_feat, self.in_stoch(stoch.reshape(*stoch.shape[:-2], -1)),
                          action_feat], -1)
     x = jnp.broadcast_to(x[..., None, :], (*x.shape[:-1], g, x.shape[-1]))
     h_blocks = deter.reshape(*deter.shape[:-1], g, d // g).astype(self.dtype)
@@ -161,13 +163,60 @@ class RSSM(nn.Module):
     stoch = dists.straight_through_from_noise(gumbel, self.probs(post))
     return RSSMState(deter, stoch), post
 
+  # ------------------------------------------------------------ merged layers (observe only)
+  # The first posterior layer is Linear(concat(h', e)) = h' W_h + e W_e + b, and the next
+  # step's deter input layer starts with h' W_in. `observe(..., merge_layers=True)` computes
+  # e W_e + b for all steps before the scan and h' [W_h | W_in] as one product per step: one
+  # matrix product and one concatenation fewer in each step's chain, forward and backward.
+  # Same parameters and values (up to the rounding of bf16 partial sums).
+
+  def _dense(self, module: str):
+    p = self.variables['params'][module]
+    return p['linear']['dense']['kernel'], p['linear']['dense']['bias'], p['norm']['scale']
+
+  def _matmul(self, x, kernel):
+    """x @ kernel with operands in the compute dtype, accumulated and returned in float32: the
+    partial sums of a split layer are added before any rounding to the compute dtype."""
+    dt = self.dtype
+    return jnp.matmul(x.astype(dt), kernel.astype(dt), preferred_element_type=jnp.float32)
+
+  def embed_projection(self, embed):
+    """e W_e + b of the first posterior layer, for any leading shape (float32)."""
+    kernel, bias, _ = self._dense('post_layers_0')
+    return self._matmul(embed, kernel[self.deter:]) + bias
+
+  def deter_projection(self, deter):
+    """h W_in of the deter input layer, float32 (its bias is added in the step)."""
+    kernel, _, _ = self._dense('in_deter')
+    return self._matmul(deter, kernel)
+
+  def post_step_merged(self, carry, action_feat, embed_proj, is_first, gumbel):
+    """post_step on carry = (state, deter_projection(state.deter)) and embed_proj =
+    embed_projection(embed); returns ((state', deter_projection(h')), posterior logits)."""
+    state, deter_proj = carry
+    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+    state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
+    k_in, b_in, s_in = self._dense('in_deter')
+    k_post, _, s_post = self._dense('post_layers_0')
+    dt, h = self.dtype, self.hidden
+    deter_feat = nn.silu(rms_norm(deter_proj * keep + b_in, s_in, dtype=dt))
+    deter = self._core(state.deter, deter_feat, state.stoch, action_feat)
+    both = self._matmul(deter, jnp.concatenate([k_post[:self.deter], k_in], 1))
+    x = nn.silu(rms_norm(both[..., :h] + embed_proj, s_post, dtype=dt))
+    for layer in self.post_layers[1:]:
+      x = layer(x)
+    post = self.post_out(x).astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch,
+                                                        self.classes)
+    stoch = dists.straight_through_from_noise(gumbel, self.probs(post))
+    return (RSSMState(deter, stoch), both[..., h:]), post
+
   def __call__(self, state, prev_action, embed, is_first, key):
     """One observe step (used to initialise all parameters)."""
     return self.obs_step(state, prev_action, embed, is_first, key)
 
 
 def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first, key,
-            unroll: int = 1, batched_param_grads: bool = False):
+            unroll: int = 1, batched_param_grads: bool = False, merge_layers: bool = False):
   """Posterior rollout over time. Inputs are batch-major [B, T, ...]; returns states [B, T, ...],
   posterior and prior logits [B, T, S, C], and the last state.
 
@@ -175,32 +224,41 @@ def observe(rssm: RSSM, params, start: RSSMState, prev_actions, embeds, is_first
   action's input layer, the prior head, the sampling noise of every step) runs once over all
   B x T steps outside the scan: fewer, larger kernels in the sequential part, forward and
   backward. With `batched_param_grads` the backward scan carries no parameter gradients
-  either (`_scan_with_batched_param_grads`)."""
+  either (`_scan_with_batched_param_grads`); with `merge_layers` each step runs
+  `RSSM.post_step_merged` (one matrix product fewer)."""
   swap = lambda x: jnp.swapaxes(x, 0, 1)
   b, t = is_first.shape
   gumbel = rssm.latent_noise(key, (t, b))                     # time-major, as the scan
   keep = 1.0 - is_first.astype(jnp.float32)[..., None]
   action_feat = rssm.apply(params, prev_actions * keep, method=RSSM.action_features)
 
-  def step_fn(p, state, a, e, f, g):
-    return rssm.apply(p, state, a, e, f, g, method=RSSM.post_step)
+  if merge_layers:
+    embeds = rssm.apply(params, embeds, method=RSSM.embed_projection)
+    carry0 = (start, rssm.apply(params, start.deter, method=RSSM.deter_projection))
+    step_fn = lambda p, c, a, e, f, g: rssm.apply(p, c, a, e, f, g, method=RSSM.post_step_merged)
+    state_of = lambda c: c[0]
+  else:
+    carry0 = start
+    step_fn = lambda p, c, a, e, f, g: rssm.apply(p, c, a, e, f, g, method=RSSM.post_step)
+    state_of = lambda c: c
 
   xs = (swap(action_feat), swap(embeds), swap(is_first), gumbel)
   if batched_param_grads:
-    last, (states, post) = _scan_with_batched_param_grads(step_fn, unroll)(params, start, *xs)
+    last, (carries, post) = _scan_with_batched_param_grads(step_fn, unroll)(params, carry0, *xs)
   else:
-    def step(state, inputs):
-      state, post = step_fn(params, state, *inputs)
-      return state, (state, post)
-    last, (states, post) = jax.lax.scan(step, start, xs, unroll=unroll)
-  states = jax.tree_util.tree_map(swap, states)
+    def step(carry, inputs):
+      carry, post = step_fn(params, carry, *inputs)
+      return carry, (carry, post)
+    last, (carries, post) = jax.lax.scan(step, carry0, xs, unroll=unroll)
+  states = jax.tree_util.tree_map(swap, state_of(carries))
   prior = rssm.apply(params, states.deter, method=RSSM.prior_logits)
-  return states, swap(post), prior, last
+  return states, swap(post), prior, state_of(last)
 
 
 def _scan_with_batched_param_grads(step_fn, unroll: int):
-  """lax.scan of `step_fn(params, state, a, e, f, g) -> (state, post)` over time-major inputs,
-  whose gradient computes the parameters' share outside the sequential part.
+  """lax.scan of `step_fn(params, carry, a, e, f, g) -> (carry, post)` over time-major inputs
+  (any carry pytree), returning (last carry, (carries, posts)), whose gradient computes the
+  parameters' share outside the sequential part.
 
   Autodiff of a plain scan accumulates every weight's gradient inside the backward loop: per
   step and layer a gemm x_t^T dz_t, an add into the carry, bias and norm-scale reductions.
@@ -247,11 +305,11 @@ def _scan_with_batched_param_grads(step_fn, unroll: int):
   return run
 
 
-def _zero_taps(start: RSSMState, gumbel):
-  """Zeros shaped like each step's outputs: (state [T, B, ...], posterior logits [T, B, S, C])."""
+def _zero_taps(start, gumbel):
+  """Zeros shaped like each step's outputs: (carry [T, B, ...], posterior logits [T, B, S, C])."""
   t = gumbel.shape[0]
-  state = jax.tree_util.tree_map(lambda x: jnp.zeros((t, *x.shape), x.dtype), start)
-  return state, jnp.zeros(gumbel.shape, jnp.float32)
+  carry = jax.tree_util.tree_map(lambda x: jnp.zeros((t, *x.shape), x.dtype), start)
+  return carry, jnp.zeros(gumbel.shape, jnp.float32)
 
 
 def imagine(rssm: RSSM, params, start: RSSMState, policy: Callable, horizon: int, key,

@@ -136,3 +136,36 @@ def test_batched_param_grads_equal_plain_scan_autodiff(model):
   for r, n in zip(flat_ref, flat_new):
     np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
   assert any(float(jnp.max(jnp.abs(r))) > 1e-3 for r in flat_ref)   # gradients are not all zero
+
+
+@pytest.mark.parametrize('batched', [False, True])
+def test_merged_layers_equal_the_plain_step(batched):
+  # post_step_merged computes the first posterior layer and the next step's deter input layer
+  # from one product: same values and gradients as the plain step (float32), resets included.
+  net = rssm_lib.RSSM(deter=D, hidden=H, stoch=S, classes=C, blocks=G, obs_layers=2)
+  state = rssm_lib.RSSMState(jnp.zeros((2, D)), jnp.zeros((2, S, C)))
+  params = net.init(jax.random.PRNGKey(0), state, jnp.zeros((2, A)), jnp.zeros((2, E)),
+                    jnp.zeros((2,), bool), jax.random.PRNGKey(1))
+  b, t = 3, 6
+  acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
+  embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
+  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[1, 3].set(True)
+  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
+                             jax.nn.one_hot(jnp.ones((b, S), int), C))
+  w = jax.random.normal(jax.random.PRNGKey(8), (b, t, S, C))
+
+  def run(p, e, merged):
+    states, post, prior, last = rssm_lib.observe(net, p, start, acts, e, first,
+                                                 jax.random.PRNGKey(9), unroll=2,
+                                                 batched_param_grads=batched,
+                                                 merge_layers=merged)
+    loss = jnp.sum(post * w) + jnp.sum(jnp.tanh(states.deter)) + jnp.sum(prior * w)
+    return loss, (states, post, prior, last)
+
+  grad = jax.jit(jax.value_and_grad(run, argnums=(0, 1), has_aux=True), static_argnums=2)
+  (v_ref, out_ref), g_ref = grad(params, embs, False)
+  (v_new, out_new), g_new = grad(params, embs, True)
+  for r, n in zip(jax.tree_util.tree_leaves(out_ref), jax.tree_util.tree_leaves(out_new)):
+    np.testing.assert_allclose(n, r, rtol=1e-5, atol=1e-5)
+  for r, n in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_new)):
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
