@@ -75,16 +75,18 @@ def peak_gib():
   return round(stats['peak_bytes_in_use'] / 2 ** 30, 2)
 
 
-def run_per_config(script: str, configs, child_args, out_path) -> list[dict]:
-  """Runs `script --child --configs NAME *child_args` in a fresh process per config (so peak
-  memory and compilation are per config), reads the JSON line it prints, stamps it with the
-  commit, date and command, appends it to `out_path` and echoes it. A failed child is
-  reported with its stderr and skipped."""
+def run_per_config(script: str, configs, child_args, out_path, overrides=()) -> list[dict]:
+  """Runs `script --child --configs NAME *child_args --set O ...` in a fresh process per config
+  (so peak memory and compilation are per config), reads the JSON line it prints, stamps it
+  with the commit, date and command, appends it to `out_path` and echoes it. A failed child
+  is reported with its stderr and skipped."""
   import datetime
   import sys
+  sets = [a for o in overrides for a in ('--set', o)]
   rows = []
   for name in configs:
-    cmd = [sys.executable, os.path.abspath(script), '--child', '--configs', name, *child_args]
+    cmd = [sys.executable, os.path.abspath(script), '--child', '--configs', name, *child_args,
+           *sets]
     out = subprocess.run(cmd, capture_output=True, text=True)
     lines = [l for l in out.stdout.splitlines() if l.startswith('{')]
     if out.returncode or not lines:

@@ -90,8 +90,9 @@ def run_one(name, overrides, iterations, calls):
                 updates_per_s=round(n_up / med, 2),
                 env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
                 ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
-  if peak_gib() is not None:
-    record['peak_gib'] = peak_gib()
+  peak = peak_gib()
+  if peak is not None:
+    record['peak_gib'] = peak
   return record
 
 
@@ -108,9 +109,9 @@ def main(argv=None):
     print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls)))
     return
   from benchmarks.common import run_per_config
-  run_per_config(__file__, args.configs, ['--iterations', str(args.iterations), '--calls',
-                                          str(args.calls)] + sum((['--set', o] for o in args.overrides), []),
-                 args.out)
+  run_per_config(__file__, args.configs,
+                 ['--iterations', str(args.iterations), '--calls', str(args.calls)], args.out,
+                 args.overrides)
 
 
 if __name__ == '__main__':

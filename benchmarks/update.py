@@ -40,62 +40,9 @@ def fake_batch(cfg, key):
       stoch=jax.nn.one_hot(jax.random.randint(ks[4], (b, n, m.stoch), 0, m.classes), m.classes))
 
 
-def _time(agent, compiled, state, batch, name, overrides, repeats, queue, scan, trace_dir,
-          compile_s, cfg):
-  import jax
-  from benchmarks.common import device_name
-  keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
-  for i in range(3):
-    state, metrics, _ = compiled(state, batch, keys[i])
-  jax.block_until_ready(state)
-  finite = bool(metrics['opt/finite'])
-  times = []
-  for i in range(repeats):
-    t0 = time.perf_counter()
-    state, metrics, _ = compiled(state, batch, keys[3 + i])
-    jax.block_until_ready(metrics)
-    times.append(time.perf_counter() - t0)
-  t0 = time.perf_counter()
-  for i in range(queue):
-    state, metrics, _ = compiled(state, batch, keys[3 + repeats + i])
-  jax.block_until_ready(state)
-  queued = (time.perf_counter() - t0) / queue
-  record = dict(config=name, overrides=list(overrides), device=device_name(),
-                jax=jax.__version__, compile_s=round(compile_s, 1),
-                single_ms=round(1e3 * statistics.median(times), 2),
-                single_min_ms=round(1e3 * min(times), 2), queued_ms=round(1e3 * queued, 2),
-                repeats=repeats, queue=queue, finite=finite,
-                batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
-                horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
-  if trace_dir:
-    # A device trace of 3 queued updates, with a perfetto JSON that
-    # benchmarks/trace_summary.py reads (kernel count, busy time, top kernels).
-    import jax.profiler
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-      for i in range(3):
-        state, metrics, _ = compiled(state, batch, keys[i])
-      jax.block_until_ready(state)
-  if scan:
-    def many(state, keys):
-      def body(s, k):
-        s, m, _ = agent.update(s, batch, k)
-        return s, m['loss/total']
-      return jax.lax.scan(body, state, keys)
-    many = jax.jit(many, donate_argnums=0)
-    scan_keys = jax.random.split(jax.random.PRNGKey(4), queue)
-    c = many.lower(state, scan_keys).compile()
-    state, _ = c(state, scan_keys)
-    jax.block_until_ready(state)
-    t0 = time.perf_counter()
-    state, _ = c(state, scan_keys)
-    jax.block_until_ready(state)
-    record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
-  return record
-
-
 def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
-  from benchmarks.common import peak_gib, timing_lock
+  from benchmarks.common import device_name, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
@@ -109,11 +56,56 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
   if hlo_out:                      # the optimised program: count kernels per step offline
     with open(hlo_out, 'w') as f:
       f.write(compiled.as_text())
-  with timing_lock():
-    record = _time(agent, compiled, state, batch, name, overrides, repeats, queue, scan,
-                   trace_dir, compile_s, cfg)
-  if peak_gib() is not None:
-    record['peak_gib'] = peak_gib()
+  with timing_lock():                # the timed part: one process at a time on the device
+    keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
+    for i in range(3):
+      state, metrics, _ = compiled(state, batch, keys[i])
+    jax.block_until_ready(state)
+    finite = bool(metrics['opt/finite'])
+    times = []
+    for i in range(repeats):
+      t0 = time.perf_counter()
+      state, metrics, _ = compiled(state, batch, keys[3 + i])
+      jax.block_until_ready(metrics)
+      times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(queue):
+      state, metrics, _ = compiled(state, batch, keys[3 + repeats + i])
+    jax.block_until_ready(state)
+    queued = (time.perf_counter() - t0) / queue
+    record = dict(config=name, overrides=list(overrides), device=device_name(),
+                  jax=jax.__version__, compile_s=round(compile_s, 1),
+                  single_ms=round(1e3 * statistics.median(times), 2),
+                  single_min_ms=round(1e3 * min(times), 2), queued_ms=round(1e3 * queued, 2),
+                  repeats=repeats, queue=queue, finite=finite,
+                  batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
+                  horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
+    if trace_dir:
+      # A device trace of 3 queued updates, with a perfetto JSON that
+      # benchmarks/trace_summary.py reads (kernel count, busy time, top kernels).
+      import jax.profiler
+      with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for i in range(3):
+          state, metrics, _ = compiled(state, batch, keys[i])
+        jax.block_until_ready(state)
+    if scan:
+      def many(state, keys):
+        def body(s, k):
+          s, m, _ = agent.update(s, batch, k)
+          return s, m['loss/total']
+        return jax.lax.scan(body, state, keys)
+      many = jax.jit(many, donate_argnums=0)
+      scan_keys = jax.random.split(jax.random.PRNGKey(4), queue)
+      c = many.lower(state, scan_keys).compile()
+      state, _ = c(state, scan_keys)
+      jax.block_until_ready(state)
+      t0 = time.perf_counter()
+      state, _ = c(state, scan_keys)
+      jax.block_until_ready(state)
+      record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
+  peak = peak_gib()
+  if peak is not None:
+    record['peak_gib'] = peak
   return record
 
 
@@ -143,9 +135,9 @@ def main(argv=None):
     return
   from benchmarks.common import run_per_config
   child = ['--repeats', str(args.repeats), '--queue', str(args.queue)]
-  child += sum((['--set', o] for o in args.overrides), []) + (['--scan'] if args.scan else [])
+  child += ['--scan'] if args.scan else []
   child += (['--trace', args.trace] if args.trace else []) + (['--hlo', args.hlo] if args.hlo else [])
-  rows = run_per_config(__file__, args.configs, child, args.out)
+  rows = run_per_config(__file__, args.configs, child, args.out, args.overrides)
   print(f'\n{"config":<10} {"compile s":>9} {"single ms":>9} {"queued ms":>9} {"scan ms":>8} {"peak GiB":>8}')
   for r in rows:
     print(f'{r["config"]:<10} {r["compile_s"]:>9} {r["single_ms"]:>9} {r["queued_ms"]:>9} '

@@ -41,9 +41,8 @@ def run_one(name, overrides, repeats):
   dt = agent.dtype
   feat_of = agent_lib._feat                  # the agent's own [deter, flat stoch] feature
   embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
-  states, _, _, _ = jax.jit(lambda p: rssm_lib.observe(
-      agent.rssm, {'params': p}, start, prev, embed, obs['is_first'], jax.random.PRNGKey(2),
-      unroll=cfg.train.observe_unroll))(params['rssm'])
+  states, _, _, _ = jax.jit(lambda p: agent.observe(
+      p, start, prev, embed, obs['is_first'], jax.random.PRNGKey(2)))(params['rssm'])
   feat = feat_of(states)
   n = b * t
   starts = jax.tree_util.tree_map(lambda x: x.reshape(n, *x.shape[2:]), states)
@@ -59,11 +58,7 @@ def run_one(name, overrides, repeats):
 
   def observe(p):
     def f(p):
-      s, post, prior, _ = rssm_lib.observe(
-          agent.rssm, {'params': p}, start, prev, embed, obs['is_first'], key,
-          unroll=cfg.train.observe_unroll,
-          batched_param_grads=cfg.train.observe_param_grads == 'batched',
-          merge_layers=cfg.train.observe_merge_layers)
+      s, post, prior, _ = agent.observe(p, start, prev, embed, obs['is_first'], key)
       return jnp.sum(s.deter) + jnp.sum(post) + jnp.sum(prior)
     return jax.value_and_grad(f)(p)
 
@@ -112,9 +107,8 @@ def main(argv=None):
     print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats)))
     return
   from benchmarks.common import run_per_config
-  run_per_config(__file__, args.configs,
-                 ['--repeats', str(args.repeats)] + sum((['--set', o] for o in args.overrides), []),
-                 args.out)
+  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats)], args.out,
+                 args.overrides)
 
 
 if __name__ == '__main__':

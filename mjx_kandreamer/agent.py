@@ -216,9 +216,8 @@ class Agent:
       raise ValueError(f'openloop: context {context} must be in 1..{t - 1} (the batch has {t} steps)')
     k_obs, k_img = jax.random.split(key)
     embed = self.encoder.apply({'params': params['encoder']}, obs['image'][:, :context])
-    states, _, _, last = rssm_lib.observe(
-        self.rssm, {'params': params['rssm']}, start, prev[:, :context], embed,
-        obs['is_first'][:, :context], k_obs)
+    states, _, _, last = self.observe(params['rssm'], start, prev[:, :context], embed,
+                                      obs['is_first'][:, :context], k_obs)
 
     def step(state, inputs):
       action, k = inputs
@@ -235,6 +234,14 @@ class Agent:
     return obs['image'], model
 
   # ---------------------------------------------------------------- losses
+
+  def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
+    """rssm.observe with the config's scan options (unroll, gradient mode, merged layers)."""
+    t = self.cfg.train
+    return rssm_lib.observe(self.rssm, {'params': rssm_params}, start, prev_actions, embed,
+                            is_first, key, unroll=t.observe_unroll,
+                            batched_param_grads=t.observe_param_grads == 'batched',
+                            merge_layers=t.observe_merge_layers)
 
   def _split_context(self, batch):
     k = self.cfg.train.replay_context
@@ -258,11 +265,8 @@ class Agent:
 
     # World model.
     embed = self.encoder.apply({'params': params['encoder']}, obs['image'])
-    states, post, prior, _ = rssm_lib.observe(
-        self.rssm, {'params': params['rssm']}, start, prev_actions, embed, obs['is_first'], k_obs,
-        unroll=cfg.train.observe_unroll,
-        batched_param_grads=cfg.train.observe_param_grads == 'batched',
-        merge_layers=cfg.train.observe_merge_layers)
+    states, post, prior, _ = self.observe(params['rssm'], start, prev_actions, embed,
+                                          obs['is_first'], k_obs)
     feat = _feat(states)
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     target = obs['image'].astype(jnp.float32) / 255.0

@@ -116,19 +116,24 @@ class RSSM(nn.Module):
     update = jax.nn.sigmoid(update - 1.0)
     return update * cand + (1.0 - update) * deter
 
-  def prior_logits(self, deter):
-    x = deter
-    for layer in self.prior_layers:
+  def _logits(self, x, layers, out):
+    """layers, then the output Linear, as float32 logits [..., S, C]."""
+    for layer in layers:
       x = layer(x)
-    x = self.prior_out(x)
-    return x.astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch, self.classes)
+    return out(x).astype(jnp.float32).reshape(*x.shape[:-1], self.stoch, self.classes)
+
+  def prior_logits(self, deter):
+    return self._logits(deter, self.prior_layers, self.prior_out)
 
   def post_logits(self, deter, embed):
     x = jnp.concatenate([deter.astype(self.dtype), embed.astype(self.dtype)], -1)
-    for layer in self.post_layers:
-      x = layer(x)
-    x = self.post_out(x)
-    return x.astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch, self.classes)
+    return self._logits(x, self.post_layers, self.post_out)
+
+  @staticmethod
+  def _reset(state: RSSMState, is_first):
+    """The state zeroed where is_first, and the keep mask 1 - is_first [..., 1]."""
+    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+    return RSSMState(state.deter * keep, state.stoch * keep[..., None]), keep
 
   def probs(self, logits):
     return dists.unimix_probs(logits, self.unimix)
@@ -156,8 +161,7 @@ class RSSM(nn.Module):
   def post_step(self, state: RSSMState, action_feat, embed, is_first, gumbel):
     """The sequential part of a posterior step: reset on is_first, GRU, posterior, sample.
     action_feat = action_features(prev_action * (1 - is_first)); gumbel = latent_noise(...)."""
-    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
-    state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
+    state, _ = self._reset(state, is_first)
     deter = self.core_from_features(state.deter, state.stoch, action_feat)
     post = self.post_logits(deter, embed)
     stoch = dists.straight_through_from_noise(gumbel, self.probs(post))
@@ -194,8 +198,7 @@ class RSSM(nn.Module):
     """post_step on carry = (state, deter_projection(state.deter)) and embed_proj =
     embed_projection(embed); returns ((state', deter_projection(h')), posterior logits)."""
     state, deter_proj = carry
-    keep = 1.0 - is_first.astype(jnp.float32)[..., None]
-    state = RSSMState(state.deter * keep, state.stoch * keep[..., None])
+    state, keep = self._reset(state, is_first)
     k_in, b_in, s_in = self._dense('in_deter')
     k_post, _, s_post = self._dense('post_layers_0')
     dt, h = self.dtype, self.hidden
@@ -203,10 +206,7 @@ class RSSM(nn.Module):
     deter = self._core(state.deter, deter_feat, state.stoch, action_feat)
     both = self._matmul(deter, jnp.concatenate([k_post[:self.deter], k_in], 1))
     x = nn.silu(rms_norm(both[..., :h] + embed_proj, s_post, dtype=dt))
-    for layer in self.post_layers[1:]:
-      x = layer(x)
-    post = self.post_out(x).astype(jnp.float32).reshape(*deter.shape[:-1], self.stoch,
-                                                        self.classes)
+    post = self._logits(x, self.post_layers[1:], self.post_out)
     stoch = dists.straight_through_from_noise(gumbel, self.probs(post))
     return (RSSMState(deter, stoch), both[..., h:]), post
 

@@ -107,16 +107,23 @@ def test_bad_block_count():
              jnp.zeros((1, 1)), jnp.zeros((1, 1)), jnp.zeros((1,), bool), jax.random.PRNGKey(0))
 
 
+def _sequence(b, t, reset_at, start_class):
+  """Random actions and embeddings [b, t, ...], is_first at t = 0 and at `reset_at` (row,
+  step), and a random start state with every latent in `start_class`."""
+  acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
+  embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
+  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[reset_at].set(True)
+  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
+                             jax.nn.one_hot(jnp.full((b, S), start_class), C))
+  return acts, embs, first, start
+
+
 def test_batched_param_grads_equal_plain_scan_autodiff(model):
   # The custom backward (parameter gradients outside the scan) must give the gradient of
   # every input autodiff of the plain scan gives, resets mid-sequence included.
   net, params = model
   b, t = 3, 6
-  acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
-  embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
-  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[2, 4].set(True)
-  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
-                             jax.nn.one_hot(jnp.zeros((b, S), int), C))
+  acts, embs, first, start = _sequence(b, t, reset_at=(2, 4), start_class=0)
   w = [jax.random.normal(jax.random.PRNGKey(8 + i), s) for i, s in
        enumerate([(b, t, D), (b, t, S, C), (b, t, S, C), (b, t, S, C), (b, D)])]
 
@@ -147,11 +154,7 @@ def test_merged_layers_equal_the_plain_step(batched):
   params = net.init(jax.random.PRNGKey(0), state, jnp.zeros((2, A)), jnp.zeros((2, E)),
                     jnp.zeros((2,), bool), jax.random.PRNGKey(1))
   b, t = 3, 6
-  acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
-  embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
-  first = jnp.zeros((b, t), bool).at[:, 0].set(True).at[1, 3].set(True)
-  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
-                             jax.nn.one_hot(jnp.ones((b, S), int), C))
+  acts, embs, first, start = _sequence(b, t, reset_at=(1, 3), start_class=1)
   w = jax.random.normal(jax.random.PRNGKey(8), (b, t, S, C))
 
   def run(p, e, merged):
