@@ -4,7 +4,8 @@
   python report.py runs/ --threshold 900 --smoothing 0.8
 
 Each argument is a run folder (with metrics.jsonl) or a folder of runs. Writes into --out:
-return_vs_frames.png, return_vs_hours.png (hours of training calls, evaluation excluded),
+return_vs_frames.png (with the official DreamerV3 curve unless --no-reference),
+return_vs_hours.png (time in training calls, evaluation excluded; in minutes for runs under 2 h),
 losses.png (image, reward, continue, policy and value losses) and table.md; prints the table.
 Curves: the raw trace faint, its debiased exponential moving average (--smoothing) bold; runs
 of one config share a colour. Needs matplotlib (`pip install -e '.[plot]'`).
@@ -26,12 +27,12 @@ def _colours(runs):
   return {n: cycle[i % len(cycle)] for i, n in enumerate(names)}
 
 
-def _curves(ax, runs, key_of, x_index, smoothing, colours):
+def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
   from mjx_kandreamer import runs as runs_lib
   labelled = set()
   for run in runs:
     data = runs_lib.series(run, key_of(run))
-    x, y = data[x_index], data[2]
+    x, y = data[x_index] * x_scale, data[2]
     if not len(y):
       continue
     c = colours[run.config]
@@ -42,6 +43,22 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours):
   if labelled:
     ax.legend(fontsize=8)
   ax.grid(alpha=0.3)
+
+
+def _reference(ax, runs):
+  """The official DreamerV3 curve, as far as the longest run goes (one bin beyond)."""
+  from mjx_kandreamer import runs as runs_lib
+  last = max(runs_lib.last_frames(r) for r in runs)
+  points = [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] <= last]
+  points += [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] > last][:1]
+  x = [f for f, _, _ in points]
+  lo = [l for _, l, _ in points]
+  hi = [h for _, _, h in points]
+  mid = [(l + h) / 2 for l, h in zip(lo, hi)]
+  ax.errorbar(x, mid, yerr=[[m - l for m, l in zip(mid, lo)], [h - m for h, m in zip(hi, mid)]],
+              color='black', linestyle='--', linewidth=1.0, marker='o', markersize=3, capsize=2,
+              label='DreamerV3 official (10 seeds)')
+  ax.legend(fontsize=8)
 
 
 def _fmt(v, f):
@@ -94,6 +111,8 @@ def main(argv=None) -> int:
   p.add_argument('--out', default='report')
   p.add_argument('--smoothing', type=_weight, default=0.8, help='EMA weight in [0, 1)')
   p.add_argument('--threshold', type=float, default=900.0, help='return for "frames/hours to"')
+  p.add_argument('--no-reference', dest='reference', action='store_false',
+                 help="leave out the official DreamerV3 walker_walk curve")
   args = p.parse_args(argv)
   from mjx_kandreamer import runs as runs_lib
   try:
@@ -111,10 +130,16 @@ def main(argv=None) -> int:
   os.makedirs(args.out, exist_ok=True)
   colours = _colours(runs)
   ret = runs_lib.return_key
-  for x_index, name, xlabel in ((0, 'return_vs_frames', 'env frames'),
-                                (1, 'return_vs_hours', 'hours (training)')):
+  # Runs shorter than two hours read better in minutes.
+  longest_h = max((runs_lib.series(r, ret(r))[1][-1:].tolist() or [0.0])[0] for r in runs)
+  minutes = longest_h < 2.0
+  time_label = 'minutes (training)' if minutes else 'hours (training)'
+  for x_index, name, xlabel, x_scale in ((0, 'return_vs_frames', 'env frames', 1.0),
+                                         (1, 'return_vs_hours', time_label, 60.0 if minutes else 1.0)):
     fig, ax = plt.subplots(figsize=(6, 4))
-    _curves(ax, runs, ret, x_index, args.smoothing, colours)
+    _curves(ax, runs, ret, x_index, args.smoothing, colours, x_scale)
+    if x_index == 0 and args.reference:
+      _reference(ax, runs)
     ax.set_xlabel(xlabel)
     ax.set_ylabel('episode return (eval where logged)')
     ax.set_title('walker_walk')
@@ -137,6 +162,8 @@ def main(argv=None) -> int:
         os.path.dirname(r.path))) for r in runs]
   text = (config_table(runs_lib.by_config(zip(runs, summaries))) + '\n\n' +
           table(summaries, outcomes))
+  if args.reference and runs_lib.reference_table(runs):
+    text += '\n\n' + runs_lib.reference_table(runs)
   with open(os.path.join(args.out, 'table.md'), 'w') as f:
     f.write(f'Return threshold {args.threshold:g}; hours count training calls only.\n\n{text}\n')
   print(text)

@@ -15,6 +15,14 @@ import warnings
 import numpy as np
 
 
+# The official DreamerV3's walker_walk-from-pixels mean eval return over 10 seeds, from its
+# published score file (x = env frames), as read into shared/spec/DREAMERV3.md. Each entry is
+# (frames, low, high): two readings at neighbouring bins where they differ.
+DREAMERV3_WALKER_WALK = ((50_000, 366, 366), (100_000, 586, 639), (150_000, 804, 804),
+                         (200_000, 862, 875), (250_000, 899, 899), (300_000, 914, 914),
+                         (500_000, 942, 942), (1_000_000, 960, 960))
+
+
 @dataclasses.dataclass
 class Run:
   path: str
@@ -118,6 +126,44 @@ def summary(run: Run, threshold: float = 900.0) -> dict:
       'fps_policy': median('perf/fps_policy'), 'fps_train': median('perf/fps_train'),
       'params': int(params[-1]) if len(params) else None,
   }
+
+
+def last_frames(run: Run) -> int:
+  """Env frames of the run's last logged return (0 when it logged none)."""
+  x = series(run, return_key(run))[0]
+  return int(x[-1]) if len(x) else 0
+
+
+def nearest(run: Run, frames: float):
+  """(env frames, return) of the return logged nearest to `frames`; None if the run logged none
+  or ended more than one logging interval short of `frames`."""
+  x, _, values = series(run, return_key(run))
+  if not len(x):
+    return None
+  gap = float(np.median(np.diff(x))) if len(x) > 1 else x[0]
+  if x[-1] + gap < frames:
+    return None
+  i = int(np.argmin(np.abs(x - frames)))
+  return int(x[i]), float(values[i])
+
+
+def reference_table(runs) -> str:
+  """Each run's return nearest the official curve's frame counts, beside the official mean."""
+  cells = {r.label: [nearest(r, f) for f, _, _ in DREAMERV3_WALKER_WALK] for r in runs}
+  keep = [i for i in range(len(DREAMERV3_WALKER_WALK)) if any(c[i] for c in cells.values())]
+  if not keep:
+    return ''
+  marks = [DREAMERV3_WALKER_WALK[i] for i in keep]
+  lines = ['| return at env frames (nearest logged) | ' +
+           ' | '.join(f'{f // 1000}k' for f, _, _ in marks) + ' |',
+           '| --- ' * (len(marks) + 1) + '|',
+           '| DreamerV3 official, 10-seed mean | ' +
+           ' | '.join(str(lo) if lo == hi else f'{lo}-{hi}' for _, lo, hi in marks) + ' |']
+  for label, row in cells.items():
+    lines.append(f'| {label} | ' + ' | '.join(
+        '-' if row[i] is None else f'{row[i][1]:.1f} ({row[i][0] / 1000:.0f}k)' for i in keep)
+        + ' |')
+  return '\n'.join(lines)
 
 
 def by_config(summaries_and_runs) -> list[dict]:

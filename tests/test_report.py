@@ -88,3 +88,27 @@ def test_report_names_a_bad_logdir(tmp_path, capsys):
     f.write('garbage\n{"env_frames": 5}\n')
   assert report.main([str(tmp_path / 'bad')]) == 2
   assert 'metrics.jsonl:3: not a JSON line' in capsys.readouterr().err
+
+
+def test_reference_table_takes_the_return_nearest_each_official_mark(tmp_path):
+  # Evals every 20k frames from 25k: nearest 50k is 45k, nearest 100k is 105k; the run ends at
+  # 125k, so 150k (more than one 20k interval beyond) gets no cell and no column.
+  os.makedirs(tmp_path / 'r')
+  with open(tmp_path / 'r' / 'config.json', 'w') as f:
+    json.dump({'name': 'baseline'}, f)
+  with open(tmp_path / 'r' / 'metrics.jsonl', 'w') as f:
+    for frames, ret in ((25_000, 270.0), (45_000, 425.0), (65_000, 570.0), (85_000, 500.0),
+                        (105_000, 567.0), (125_000, 593.0)):
+      f.write(json.dumps({'env_frames': frames, 'eval/return': ret}) + '\n')
+  (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
+  assert runs_lib.nearest(run, 100_000) == (105_000, 567.0)
+  assert runs_lib.nearest(run, 150_000) is None
+  table = runs_lib.reference_table([run])
+  assert '| DreamerV3 official, 10-seed mean | 366 | 586-639 |' in table
+  assert '| baseline | 425.0 (45k) | 567.0 (105k) |' in table
+  assert '150k' not in table
+  out = tmp_path / 'figs'
+  assert report.main([str(tmp_path / 'r'), '--out', str(out)]) == 0
+  assert '567.0 (105k)' in (out / 'table.md').read_text()
+  assert report.main([str(tmp_path / 'r'), '--out', str(out), '--no-reference']) == 0
+  assert '586-639' not in (out / 'table.md').read_text()
