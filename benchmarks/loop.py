@@ -2,6 +2,7 @@
 
 python benchmarks/loop.py --configs baseline fkan_pred --out bench_loop.jsonl
 python benchmarks/loop.py --configs smoke --iterations 8 --calls 2      # CPU
+python benchmarks/loop.py --configs baseline --seeds 3   # 3 agents in one program (train.py --seeds)
 
 Per config (own process): builds the agent, environments and replay as train.py does, jits
 `make_train_step` over `--iterations` loop iterations, runs calls until the replay is ready
@@ -9,6 +10,9 @@ and one full call has trained, then times `--calls` calls (each synchronised). R
 FPS(Pol.) (env frames per second: agent steps x action repeat), FPS(Trn.) (replayed steps per
 second: updates x B x T), updates per second, ms per call, and the environment's share,
 from a separately jitted scan of the same number of vmapped env steps (policy excluded).
+With --seeds K the state has a leading seed axis and the programs are vmapped over it, as
+train.py --seeds runs them; FPS counts all K seeds' frames and updates, and the `_per_seed`
+fields divide by K.
 """
 
 import argparse
@@ -22,7 +26,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def run_one(name, overrides, iterations, calls):
+def run_one(name, overrides, iterations, calls, seeds=1):
   import jax
   from benchmarks.common import device_name, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
@@ -36,10 +40,17 @@ def run_one(name, overrides, iterations, calls):
   warm_calls = math.ceil(max(length, min_steps / t.num_envs) / iterations) + 1
   total = (warm_calls + calls) * iterations * t.num_envs
   capacity = loop.replay_capacity(cfg, total)
-  state = jax.jit(lambda k: loop.init_state(agent, env, cfg, capacity, k))(jax.random.PRNGKey(0))
+  if seeds < 1:
+    raise SystemExit(f'--seeds {seeds}: must be at least 1')
+  batched = jax.vmap if seeds > 1 else (lambda f: f)
+  keys = jax.random.split(jax.random.PRNGKey(0), seeds) if seeds > 1 else jax.random.PRNGKey(0)
+  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(keys)
   fused = t.fuse_updates
-  step = jax.jit(loop.make_train_step(agent, env, cfg, iterations, fused), donate_argnums=0)
-  update_step = None if fused else jax.jit(loop.make_update_step(agent, cfg), donate_argnums=0)
+  step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iterations, fused)),
+                 donate_argnums=0)
+  update_step = (None if fused else
+                 jax.jit(batched(loop.make_update_step(agent, cfg)), donate_argnums=0))
+  first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)
 
   def call(state):
     state, sums = step(state)
@@ -60,8 +71,8 @@ def run_one(name, overrides, iterations, calls):
       t0 = time.perf_counter()
       state, sums = call(state)
       times.append(time.perf_counter() - t0)
-      updates.append(int(sums['updates']))
-    if bool(state.nonfinite):
+      updates.append(int(first(sums['updates'])))     # every seed follows one schedule
+    if bool(state.nonfinite.any()):
       raise SystemExit('non-finite update during the benchmark')
 
     def env_only(s, key):
@@ -70,22 +81,24 @@ def run_one(name, overrides, iterations, calls):
         s = jax.vmap(env.step)(s, a)
         return s, s.obs[:, 0, 0, 0].sum()
       return jax.lax.scan(body, s, jax.random.split(key, iterations))
-    env_fn = jax.jit(env_only)
+    env_fn = jax.jit(batched(env_only))
     env_times = []
     for i in range(max(3, calls) + 1):
+      k = jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1 else jax.random.PRNGKey(i)
       t0 = time.perf_counter()
-      jax.block_until_ready(env_fn(state.env_state, jax.random.PRNGKey(i)))
+      jax.block_until_ready(env_fn(state.env_state, k))
       env_times.append(time.perf_counter() - t0)
     env_s = statistics.median(env_times[1:])
 
   med = statistics.median(times)
-  n_up = statistics.median(updates)
-  frames = iterations * t.num_envs * cfg.env.action_repeat
+  n_up = statistics.median(updates) * seeds           # over all seeds
+  frames = iterations * t.num_envs * cfg.env.action_repeat * seeds
   record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
-                num_envs=t.num_envs, iterations=iterations, calls=calls, fused=fused,
+                seeds=seeds, num_envs=t.num_envs, iterations=iterations, calls=calls, fused=fused,
                 train_ratio=t.train_ratio, compile_s=round(compile_s, 1),
                 call_s=round(med, 3), updates_per_call=n_up,
                 fps_policy=round(frames / med, 1),
+                fps_policy_per_seed=round(frames / seeds / med, 1),
                 fps_train=round(n_up * t.batch_size * t.batch_length / med, 1),
                 updates_per_s=round(n_up / med, 2),
                 env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
@@ -102,15 +115,18 @@ def main(argv=None):
   p.add_argument('--set', dest='overrides', action='append', default=[])
   p.add_argument('--iterations', type=int, default=32, help='loop iterations per jitted call')
   p.add_argument('--calls', type=int, default=3, help='timed calls')
+  p.add_argument('--seeds', type=int, default=1, help='agents vmapped in one program')
   p.add_argument('--out', default=None)
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls)))
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls,
+                             args.seeds)))
     return
   from benchmarks.common import run_per_config
   run_per_config(__file__, args.configs,
-                 ['--iterations', str(args.iterations), '--calls', str(args.calls)], args.out,
+                 ['--iterations', str(args.iterations), '--calls', str(args.calls),
+                  '--seeds', str(args.seeds)], args.out,
                  args.overrides)
 
 
