@@ -52,7 +52,8 @@ def main():
       data = states.pipeline_state
       # A different pose each iteration so XLA cannot hoist the render out of the loop.
       data = data.replace(geom_xpos=data.geom_xpos + 1e-4 * i.astype(jnp.float32))
-      return i + 1, jax.vmap(env.render)(data)[:, 0, 0, 0].sum()
+      # The sum over every pixel keeps XLA from computing only the pixels a slice would read.
+      return i + 1, jnp.sum(jax.vmap(env.render)(data), dtype=jnp.int32)
     return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=args.scan)[1]
 
   def run_physics(states, key):
@@ -67,7 +68,7 @@ def main():
     def body(s, k):
       a = jax.random.uniform(k, (s.reward.shape[0], env.action_size), minval=-1, maxval=1)
       s = jax.vmap(env.step)(s, a)
-      return s, s.obs[:, 0, 0, 0].sum()
+      return s, jnp.sum(s.obs, dtype=jnp.int32)
     return jax.lax.scan(body, states, jax.random.split(key, args.scan))
 
   fns = {'render': jax.jit(run_render), 'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}

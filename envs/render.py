@@ -193,7 +193,10 @@ def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
 
 
 def _dot(a, b):
-  return jnp.sum(a * b, axis=-1)
+  """Dot product over the last axis (3 wide), written out as products and sums. The render is
+  4x faster so on the CPU than with a sum over the axis (BENCHMARKS.md); the likely reason is
+  that a reduction ends XLA's fusion, so each [rays, capsules] intermediate went to memory."""
+  return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _normalize(v):
