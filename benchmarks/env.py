@@ -1,6 +1,7 @@
 """Frames per second of the walker: rendering alone, physics alone, physics + render.
 
 python benchmarks/env.py --sizes 1 16 256 1024 4096 --out bench_env.jsonl
+python benchmarks/env.py --sizes 16 4096 --parts render step   # beside others: BENCH_LOCK
 
 Each measurement runs `--scan` agent steps (or frames) inside one jitted lax.scan over a
 vmapped batch, warm, synchronised, the median of `--repeats` calls. An agent step is
@@ -19,7 +20,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs
-from benchmarks.common import commit, device_name, time_fn, write_jsonl
+from benchmarks.common import commit, device_name, time_fn, timing_lock, write_jsonl
 
 
 def main():
@@ -77,7 +78,9 @@ def main():
     states = reset(jax.random.split(jax.random.PRNGKey(n), n))
     for part in args.parts:
       call_args = (states,) if part == 'render' else (states, jax.random.PRNGKey(1))
-      med, times = time_fn(fns[part], *call_args, repeats=args.repeats)
+      compiled = fns[part].lower(*call_args).compile()    # compile outside the device lock
+      with timing_lock():
+        med, times = time_fn(compiled, *call_args, repeats=args.repeats)
       fps = n * args.scan / med
       print(f'{part:8s} {n:6d} {fps:12.0f} {1e3 * med:9.2f}', flush=True)
       write_jsonl(args.out, dict(base, part=part, num_envs=n, scan=args.scan,
@@ -85,9 +88,10 @@ def main():
 
   n = args.latency_envs
   states = reset(jax.random.split(jax.random.PRNGKey(0), n))
-  step = jax.jit(jax.vmap(env.step))
   action = jnp.zeros((n, env.action_size))
-  med, times = time_fn(step, states, action, repeats=max(args.repeats, 10))
+  step = jax.jit(jax.vmap(env.step)).lower(states, action).compile()
+  with timing_lock():
+    med, times = time_fn(step, states, action, repeats=max(args.repeats, 10))
   print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')
   write_jsonl(args.out, dict(base, part='step_latency', num_envs=n, median_s=med, times_s=times))
 
