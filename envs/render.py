@@ -243,8 +243,7 @@ def _capsule_normal(p, a, b, radius):
 
 def _first_capsule(ro, rd, a, b, radius):
   t = _capsule_hits(ro, rd, a, b, radius)
-  idx = jnp.argmin(t, axis=-1)
-  return jnp.take_along_axis(t, idx[:, None], axis=-1)[:, 0], idx
+  return jnp.min(t, axis=-1), jnp.argmin(t, axis=-1)
 
 
 def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_specular):
@@ -328,8 +327,8 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
       return jnp.zeros(points.shape[:-1])
     to_light = light_pos - points
     dist = jnp.sqrt(_dot(to_light, to_light))
-    t, _ = _first_capsule(points, to_light / dist[..., None], a, b, radius)
-    return (t < dist).astype(jnp.float32)
+    t = _capsule_hits(points, to_light / dist[..., None], a, b, radius)
+    return (jnp.min(t, axis=-1) < dist).astype(jnp.float32)
 
   def shade_capsules(ro_, rd_, t, idx):
     p = ro_ + t[:, None] * rd_
@@ -343,30 +342,37 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
   pf = ro + t_floor[:, None] * rd
   on_floor = (t_floor < _FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
   t_floor = jnp.where(on_floor, t_floor, _FAR)
+  hit_cap = t_cap < t_floor
 
-  cap_color = shade_capsules(ro, rd, t_cap, idx)
-
+  # Each pixel shades one surface, the capsule or the floor it sees: one shadow ray and one
+  # lighting pass per pixel (shading both and choosing after cost twice the shadow rays).
   check = (jnp.floor(pf[:, 0] / (0.5 * scene.checker_period))
            + jnp.floor(pf[:, 1] / (0.5 * scene.checker_period))) % 2
   albedo = jnp.where((check == 0)[:, None], scene.checker_rgb1, scene.checker_rgb2)
-  up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), pf.shape)
-  floor_color = _shade(scene, pf, up, -rd, albedo, scene.floor_specular, scene.floor_shininess,
-                       light_pos, head_dir, occluded(pf))
+  pc = ro + t_cap[:, None] * rd
+  p = jnp.where(hit_cap[:, None], pc, pf)
+  up = jnp.array([0.0, 0.0, 1.0])
+  nrm = jnp.where(hit_cap[:, None], _capsule_normal(pc, a[idx], b[idx], radius[idx]), up)
+  pick = lambda cap, floor: jnp.where(hit_cap.reshape(hit_cap.shape + (1,) * (cap.ndim - 1)),
+                                      cap, floor)
+  color = _shade(scene, p, nrm, -rd, pick(scene.capsule_rgb[idx], albedo),
+                 pick(scene.capsule_specular[idx], scene.floor_specular),
+                 pick(scene.capsule_shininess[idx], scene.floor_shininess),
+                 light_pos, head_dir, occluded(p))
   if options.reflection:
     rd_m = rd * jnp.array([1.0, 1.0, -1.0])
     t_m, idx_m = _first_capsule(pf, rd_m, a, b, radius)
     # Where no capsule is mirrored the floor keeps its own colour (MuJoCo's frames show no sky
     # in the floor).
-    floor_color = jnp.clip(floor_color, 0.0, 1.0)
+    floor_color = jnp.clip(color, 0.0, 1.0)
     mirrored = jnp.clip(shade_capsules(pf, rd_m, t_m, idx_m), 0.0, 1.0)
-    floor_color = jnp.where((t_m < _FAR)[:, None],
-                            (1.0 - scene.floor_reflectance) * floor_color
-                            + scene.floor_reflectance * mirrored, floor_color)
+    mirror = (~hit_cap & (t_m < _FAR))[:, None]
+    color = jnp.where(mirror, (1.0 - scene.floor_reflectance) * floor_color
+                      + scene.floor_reflectance * mirrored, color)
 
   sky = _sky(scene, rd)
 
-  color = jnp.where((t_cap < t_floor)[:, None], cap_color,
-                    jnp.where(on_floor[:, None], floor_color, sky))
+  color = jnp.where((hit_cap | on_floor)[:, None], color, sky)
   color = jnp.clip(color, 0.0, 1.0).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
   return (color * 255.0 + 0.5).astype(jnp.uint8)
 
