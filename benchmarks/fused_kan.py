@@ -6,7 +6,8 @@ For each kind (FastKAN's RBF branch, KAN's spline branch), row count and output 
 A1's predictor and actor-critic widths): the relative error of the fused forward and both
 gradients against a float32 XLA reference on fresh random inputs, then forward + backward
 milliseconds of (a) the MLP layer it replaces (Dense 2560 -> 256, bf16), (b) the XLA branch
-(basis [N, D, J] materialised, einsum), (c) the fused kernels. Warm, synchronised, median of
+(basis [N, D, J] materialised, einsum), (c) the per-basis XLA form (`impl='xla'`: J matmuls
+of elementwise basis slices, recomputed in the backward), (d) the Pallas kernels per tiling. Warm, synchronised, median of
 repeats; the timed part holds BENCH_LOCK when set (benchmarks/common.py).
 """
 
@@ -27,12 +28,14 @@ KINDS = {
     'fastkan': (lambda d, o: (d, 8, o),
                 lambda x, w, dt: jnp.einsum('ndg,dgo->no', kan.rbf_basis(x, -2.0, 2.0, 8)
                                             .astype(dt), w.astype(dt)),
-                lambda x, w, dt, i, t: fused_kan.rbf_contract(x, w, -2.0, 2.0, dt, i, t),
+                lambda x, w, dt, i, t, impl='pallas': fused_kan.rbf_contract(
+                    x, w, -2.0, 2.0, dt, i, t, impl),
                 (30, 34), 1.5),
     'kan': (lambda d, o: (d, o, 11),
             lambda x, w, dt: jnp.einsum('nib,iob->no', kan.bspline_basis(x, -5.0, 5.0, 8, 3)
                                         .astype(dt), w.astype(dt)),
-            lambda x, w, dt, i, t: fused_kan.bspline_contract(x, w, -5.0, 5.0, 8, 3, dt, i, t),
+            lambda x, w, dt, i, t, impl='pallas': fused_kan.bspline_contract(
+                x, w, -5.0, 5.0, 8, 3, dt, i, t, impl),
             (20, 24), 3.0),
 }
 
@@ -46,6 +49,8 @@ def main():
                  help="tile sizes to compare ('all': every output in one tile)")
   p.add_argument('--repeats', type=int, default=20)
   p.add_argument('--interpret', action='store_true', help='run the kernels interpreted (CPU)')
+  p.add_argument('--no-pallas', dest='pallas', action='store_false',
+                 help='leave out the Pallas kernels (e.g. on a CPU, where they only interpret)')
   p.add_argument('--out', default=None)
   args = p.parse_args()
   dev, rev, bf16 = device_name(), commit(), jnp.bfloat16
@@ -54,8 +59,10 @@ def main():
   rel = lambda a, b: float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
   for kind in args.kinds:
     shape_of, xla_form, fused_form, widths, scale = KINDS[kind]
-    fused_forms = {t: (lambda tiles: lambda x, w: fused_form(x, w, bf16, args.interpret, tiles))(
-        tuple(None if v == 'all' else int(v) for v in t.split(','))) for t in args.tiles}
+    forms = {'xla per-basis': lambda x, w: fused_form(x, w, bf16, False, None, 'xla')}
+    if args.pallas:
+      forms.update({t: (lambda tiles: lambda x, w: fused_form(x, w, bf16, args.interpret, tiles))(
+          tuple(None if v == 'all' else int(v) for v in t.split(','))) for t in args.tiles})
     for rows in args.rows:
       for width in widths:
         ks = jax.random.split(jax.random.PRNGKey(rows * 1000 + width), 5)
@@ -72,7 +79,7 @@ def main():
           t_mlp, _ = time_fn(mlp, x, dense_w, dense_dy, warmup=3, repeats=args.repeats)
           t_xla, _ = time_fn(grad(lambda x, w: xla_form(x, w, bf16)), x, w, dy, warmup=3,
                              repeats=args.repeats)
-        for tiles, fused in fused_forms.items():
+        for tiles, fused in forms.items():
           out = grad(fused)(x, w, dy)
           y = jax.jit(fused)(x, w).astype(jnp.float32)
           errors = dict(fwd=rel(y, y_ref), dx=rel(out[1][0], ref[1][0]),
@@ -84,7 +91,7 @@ def main():
                                      mlp_ms=1e3 * t_mlp, xla_ms=1e3 * t_xla, fused_ms=1e3 * t_fused,
                                      device=dev, commit=rev,
                                      date=datetime.date.today().isoformat()))
-          print(f'{kind:8s} rows {rows:6d} width {width:3d} tiles {tiles:10s} err fwd '
+          print(f'{kind:8s} rows {rows:6d} width {width:3d} form {tiles:13s} err fwd '
                 f'{errors["fwd"]:.1e} dx {errors["dx"]:.1e} dw {errors["dw"]:.1e}  ms: mlp '
                 f'{1e3 * t_mlp:.3f} xla {1e3 * t_xla:.3f} fused {1e3 * t_fused:.3f}', flush=True)
 

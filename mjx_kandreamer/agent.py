@@ -145,10 +145,10 @@ class Agent:
     kw = dict(kind=mod.kind, width=mod.width or None, depth=mod.depth or None)
     if mod.kind == 'kan':
       kw.update(grid_size=m.kan.grid_size, order=m.kan.order, grid_range=m.kan.grid_range,
-                spline_scale=m.kan.spline_scale)
+                spline_scale=m.kan.spline_scale, contraction=m.kan.contraction)
     elif mod.kind == 'fastkan':
       kw.update(grid_size=m.fastkan.grid_size, grid_range=m.fastkan.grid_range,
-                input_norm=m.fastkan.input_norm)
+                input_norm=m.fastkan.input_norm, contraction=m.fastkan.contraction)
     if name in ('encoder', 'decoder'):
       if mod.kind == 'cnn':
         kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel)

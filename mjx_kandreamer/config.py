@@ -61,6 +61,7 @@ class KANConfig:
   order: int
   grid_range: tuple[float, ...]
   spline_scale: str            # fixed | per_edge
+  contraction: str             # einsum | per_basis (kan.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +69,7 @@ class FastKANConfig:
   grid_size: int
   grid_range: tuple[float, ...]
   input_norm: bool
+  contraction: str             # einsum | per_basis (kan.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +182,8 @@ class Config:
 CHOICES = {
     'model.compute_dtype': ('bfloat16', 'float32'),
     'model.kan.spline_scale': ('fixed', 'per_edge'),
+    'model.kan.contraction': ('einsum', 'per_basis'),
+    'model.fastkan.contraction': ('einsum', 'per_basis'),
     'env.camera': ('side', 'back'),
 }
 

@@ -23,6 +23,12 @@ basis is float32, cast to the compute dtype for the products (as kan.py), with f
 accumulation. Shapes are padded to the tile sizes (padded weights are zero, so padded inputs
 contribute nothing) and the result sliced back. `interpret=True` runs the same kernels on the
 CPU (tests); on the GPU they lower through Triton.
+
+`impl='xla'` is the same sum without Pallas: J products of the [N, D] basis slice B_j(x) with
+W[j], each basis slice an elementwise function of x, and a custom VJP that recomputes the
+slices in the backward pass instead of saving them. Whether the basis then stays off memory
+is up to XLA: its GPU matmul fusion can take elementwise producers of an operand into the
+matmul kernel. Plain autodiff of the same form would save all J slices for the backward.
 """
 
 from __future__ import annotations
@@ -215,6 +221,41 @@ def _contract_bwd(basis, dtype, interpret, tiles, res, dy):
 _contract_padded.defvjp(_contract_fwd, _contract_bwd)
 
 
+def _per_basis_forward(x, w, basis, dtype):
+  x32 = x.astype(jnp.float32)
+  y = jnp.zeros((x.shape[0], w.shape[2]), jnp.float32)
+  for j in range(basis.count):
+    b, _ = basis.value_and_grad(x32, j)
+    y = y + jnp.dot(b.astype(dtype), w[j].astype(dtype), preferred_element_type=jnp.float32)
+  return y.astype(dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _per_basis(x, w, basis, dtype):
+  return _per_basis_forward(x, w, basis, dtype)
+
+
+def _per_basis_fwd(x, w, basis, dtype):
+  return _per_basis_forward(x, w, basis, dtype), (x, w)
+
+
+def _per_basis_bwd(basis, dtype, res, dy):
+  x, w = res
+  x32, dy_c = x.astype(jnp.float32), dy.astype(dtype)
+  dx = jnp.zeros(x.shape, jnp.float32)
+  dws = []
+  for j in range(basis.count):
+    b, slope = basis.value_and_grad(x32, j)
+    dws.append(jnp.dot(b.astype(dtype).T, dy_c, preferred_element_type=jnp.float32))
+    dx = dx + slope * jnp.dot(dy_c, w[j].astype(dtype).T, preferred_element_type=jnp.float32)
+  return dx.astype(x.dtype), jnp.stack(dws).astype(w.dtype)
+
+
+_per_basis.defvjp(_per_basis_fwd, _per_basis_bwd)
+
+IMPLS = ('pallas', 'xla')
+
+
 def _resolve_tiles(tiles, outputs: int):
   rows, inputs, outs = tiles
   if outs is None:
@@ -226,13 +267,18 @@ def _resolve_tiles(tiles, outputs: int):
 
 
 def contract(x, weight, basis: Basis, dtype=jnp.bfloat16, interpret: bool = False,
-             tiles=DEFAULT_TILES):
+             tiles=DEFAULT_TILES, impl: str = 'pallas'):
   """sum_{d, j} B_j(x[n, d]) weight[j, d, o] for x [N, D], weight [J, D, O]; returns [N, O]
-  in `dtype`, differentiable in x and weight. `tiles`: (rows, inputs, outputs or None)."""
+  in `dtype`, differentiable in x and weight. `tiles`: (rows, inputs, outputs or None), for
+  impl 'pallas'; impl 'xla': J matmuls left to XLA (module docstring)."""
   if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1] \
       or weight.shape[0] != basis.count:
     raise ValueError(f'fused_kan.contract: x [N, D] and weight [{basis.count}, D, O] expected, '
                      f'got {x.shape} and {weight.shape}')
+  if impl not in IMPLS:
+    raise ValueError(f'fused_kan.contract: impl must be one of {IMPLS}, got {impl!r}')
+  if impl == 'xla':
+    return _per_basis(x, weight, basis, dtype)
   n, o = x.shape[0], weight.shape[2]
   tiles = _resolve_tiles(tuple(tiles), o)
   xp = _pad_to(_pad_to(x, 0, tiles[0]), 1, tiles[1])
@@ -241,20 +287,21 @@ def contract(x, weight, basis: Basis, dtype=jnp.bfloat16, interpret: bool = Fals
 
 
 def rbf_contract(x, weight, lo: float, hi: float, dtype=jnp.bfloat16, interpret: bool = False,
-                 tiles=DEFAULT_TILES):
+                 tiles=DEFAULT_TILES, impl: str = 'pallas'):
   """FastKAN's RBF branch: einsum('ndg,dgo->no', kan.rbf_basis(x, lo, hi, G), weight) for
   weight [D, G, O] (kan.FastKAN's layout), fused."""
   if weight.ndim != 3:
     raise ValueError(f'rbf_contract: weight [D, G, O] expected, got {weight.shape}')
   basis = rbf_basis_spec(lo, hi, weight.shape[1])
-  return contract(x, jnp.transpose(weight, (1, 0, 2)), basis, dtype, interpret, tiles)
+  return contract(x, jnp.transpose(weight, (1, 0, 2)), basis, dtype, interpret, tiles, impl)
 
 
 def bspline_contract(x, coef, lo: float, hi: float, grid_size: int, order: int = 3,
-                     dtype=jnp.bfloat16, interpret: bool = False, tiles=DEFAULT_TILES):
+                     dtype=jnp.bfloat16, interpret: bool = False, tiles=DEFAULT_TILES,
+                     impl: str = 'pallas'):
   """KAN's spline branch: einsum('nib,iob->no', kan.bspline_basis(x, ...), coef) for coef
   [D, O, G + order] (kan.KAN's layout), fused."""
   basis = bspline_basis_spec(lo, hi, grid_size, order)
   if coef.ndim != 3 or coef.shape[2] != basis.count:
     raise ValueError(f'bspline_contract: coef [D, O, {basis.count}] expected, got {coef.shape}')
-  return contract(x, jnp.transpose(coef, (2, 0, 1)), basis, dtype, interpret, tiles)
+  return contract(x, jnp.transpose(coef, (2, 0, 1)), basis, dtype, interpret, tiles, impl)

@@ -68,12 +68,13 @@ class KANStack(nn.Module):
   grid_range: Sequence[float] | None = None
   spline_scale: str | None = None   # KAN only: 'fixed' | 'per_edge'
   input_norm: bool | None = None    # FastKAN only
+  contraction: str | None = None    # 'einsum' | 'per_basis' (kan.py)
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    kw = {k: v for k, v in (('grid_size', self.grid_size), ('grid_range', self.grid_range))
-          if v is not None}
+    kw = {k: v for k, v in (('grid_size', self.grid_size), ('grid_range', self.grid_range),
+                            ('contraction', self.contraction)) if v is not None}
     if 'grid_range' in kw:
       kw['grid_range'] = tuple(kw['grid_range'])
     if self.kind == 'kan':
@@ -219,13 +220,13 @@ def make_backbone(module: str, kind: str, width: int | None = None, depth: int |
                   decoder_blocks: int = 8, grid_size: int | None = None,
                   order: int | None = None, grid_range: Sequence[float] | None = None,
                   spline_scale: str | None = None, input_norm: bool | None = None,
-                  dtype: Any = jnp.float32) -> nn.Module:
+                  contraction: str | None = None, dtype: Any = jnp.float32) -> nn.Module:
   """The backbone of DreamerV3 module `module` ('reward', ..., 'decoder') of kind `kind`.
 
   `width` / `depth` size MLP and KAN stacks; `cnn_*` size the CNNs; the CNN decoder also needs
   `deter` (the size of the deter part of its input) and its stoch projection width.
-  `grid_size`, `order`, `grid_range`, `spline_scale` and `input_norm` override the KAN /
-  FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True).
+  `grid_size`, `order`, `grid_range`, `spline_scale`, `input_norm` and `contraction` override
+  the KAN / FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True; 'einsum').
   """
   if module == 'sequence':
     raise ValueError('sequence: the GRU sequence model is never swapped (rssm.py builds it)')
@@ -245,6 +246,8 @@ def make_backbone(module: str, kind: str, width: int | None = None, depth: int |
       kw['grid_size'] = grid_size
     if grid_range is not None:
       kw['grid_range'] = tuple(grid_range)
+    if contraction is not None:
+      kw['contraction'] = contraction
     if kind == 'kan':
       kw.update({k: v for k, v in (('order', order), ('spline_scale', spline_scale))
                  if v is not None})

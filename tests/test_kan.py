@@ -8,7 +8,7 @@ import optax
 import pytest
 from scipy.interpolate import BSpline
 
-from mjx_kandreamer import kan
+from mjx_kandreamer import kan, nets
 
 
 @pytest.mark.parametrize('grid_size,order', [(8, 3), (5, 2), (4, 1)])
@@ -123,10 +123,12 @@ def test_bad_basis_arguments():
     kan.rbf_basis(jnp.zeros(3), 1, -1, 8)
 
 
+@pytest.mark.parametrize('impl', ['pallas', 'xla'])
 @pytest.mark.parametrize('kind', ['fastkan', 'kan'])
-def test_fused_kernels_match_the_xla_form(kind):
-  # The Pallas kernels (interpreted on the CPU) against kan.py's basis + einsum in float32, on
-  # shapes that need padding in every dimension; inputs on and far outside the grid included.
+def test_fused_kernels_match_the_xla_form(kind, impl):
+  # The Pallas kernels (interpreted on the CPU) and the per-basis XLA form against kan.py's
+  # basis + einsum in float32, on shapes that need padding in every dimension (Pallas); inputs
+  # on and far outside the grid included.
   from mjx_kandreamer import fused_kan
   n, d, o = 70, 45, 30
   x = 1.5 * jax.random.normal(jax.random.PRNGKey(0), (n, d))
@@ -135,13 +137,14 @@ def test_fused_kernels_match_the_xla_form(kind):
   if kind == 'fastkan':
     w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (d, 8, o))
     ref = lambda x, w: jnp.einsum('ndg,dgo->no', kan.rbf_basis(x, -2.0, 2.0, 8), w)
-    fused = lambda x, w: fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, interpret=True)
+    fused = lambda x, w: fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, interpret=True,
+                                                impl=impl)
   else:
     x = 3.0 * x
     w = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (d, o, 11))
     ref = lambda x, w: jnp.einsum('nib,iob->no', kan.bspline_basis(x, -5.0, 5.0, 8, 3), w)
     fused = lambda x, w: fused_kan.bspline_contract(x, w, -5.0, 5.0, 8, 3, jnp.float32,
-                                                    interpret=True)
+                                                    interpret=True, impl=impl)
   np.testing.assert_allclose(fused(x, w), ref(x, w), rtol=1e-5, atol=2e-5)
   loss = lambda f: lambda x, w: jnp.sum(f(x, w) * dy)
   gx, gw = jax.grad(loss(fused), (0, 1))(x, w)
@@ -160,6 +163,8 @@ def test_fused_kernels_name_bad_shapes():
     fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 3, interpret=True)
   with pytest.raises(ValueError, match='order 3'):
     fused_kan.bspline_contract(x, jnp.zeros((5, 3, 10)), -5.0, 5.0, 8, 2, interpret=True)
+  with pytest.raises(ValueError, match="impl must be one of"):
+    fused_kan.rbf_contract(x, jnp.zeros((5, 8, 3)), -2.0, 2.0, impl='triton')
 
 
 def test_fused_kernels_tiles_give_the_same_result():
@@ -172,3 +177,26 @@ def test_fused_kernels_tiles_give_the_same_result():
     np.testing.assert_allclose(out, outs[0], rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match='powers of two'):
     fused_kan.rbf_contract(x, w, -2.0, 2.0, jnp.float32, True, (48, 64, None))
+
+
+@pytest.mark.parametrize('kind', ['kan', 'fastkan'])
+def test_per_basis_contraction_matches_the_einsum_layer(kind):
+  # The same parameters through both contractions (kan.py `contraction`), values and gradients
+  # in float32, with a spline scale per edge for KAN (the paper's setting).
+  extra = {'spline_scale': 'per_edge'} if kind == 'kan' else {}
+  make = lambda c: nets.make_backbone('reward', kind, 7, 2, contraction=c, **extra)
+  x = 2.0 * jax.random.normal(jax.random.PRNGKey(0), (3, 5, 12))
+  params = make('einsum').init(jax.random.PRNGKey(1), x)
+  loss = lambda c: lambda p, x: jnp.sum(jnp.sin(make(c).apply(p, x)))
+  np.testing.assert_allclose(make('per_basis').apply(params, x), make('einsum').apply(params, x),
+                             rtol=1e-5, atol=1e-5)
+  g_new = jax.grad(loss('per_basis'), (0, 1))(params, x)
+  g_ref = jax.grad(loss('einsum'), (0, 1))(params, x)
+  for a, b in zip(jax.tree_util.tree_leaves(g_new), jax.tree_util.tree_leaves(g_ref)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+  with pytest.raises(ValueError, match='contraction must be one of'):
+    nets.make_backbone('reward', kind, 7, 1, contraction='fused').init(jax.random.PRNGKey(1), x)
+  if kind == 'kan':
+    with pytest.raises(ValueError, match='order 3'):
+      nets.make_backbone('reward', 'kan', 7, 1, order=2, contraction='per_basis').init(
+          jax.random.PRNGKey(1), x)
