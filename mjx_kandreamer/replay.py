@@ -9,6 +9,11 @@ lockstep, so one write counter serves them all.
 
 Sampling draws B sequences of L = T + K steps uniformly over all (env, start) pairs whose window
 lies inside the stored data; windows may cross episode boundaries (is_first resets the RSSM).
+
+Left out of the official replay (embodied's `Replay(online=True)`, on in its default config):
+each environment's newest non-overlapping window, one per L steps, jumps the queue once. At the
+baseline's rates (16 envs, 0.5 updates of 16 sequences per agent step, L = 65) that is 1 in
+520 sampled sequences, about 0.2%.
 """
 
 from __future__ import annotations
