@@ -48,7 +48,7 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
 def _reference(ax, runs):
   """The official DreamerV3 curve, as far as the longest run goes (one bin beyond)."""
   from mjx_kandreamer import runs as runs_lib
-  last = max(runs_lib.last_frames(r) for r in runs)
+  last = max(runs_lib.last_point(r)[0] for r in runs)
   points = [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] <= last]
   points += [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] > last][:1]
   x = [f for f, _, _ in points]
@@ -131,8 +131,7 @@ def main(argv=None) -> int:
   colours = _colours(runs)
   ret = runs_lib.return_key
   # Runs shorter than two hours read better in minutes.
-  longest_h = max((runs_lib.series(r, ret(r))[1][-1:].tolist() or [0.0])[0] for r in runs)
-  minutes = longest_h < 2.0
+  minutes = max(runs_lib.last_point(r)[1] for r in runs) < 2.0
   time_label = 'minutes (training)' if minutes else 'hours (training)'
   for x_index, name, xlabel, x_scale in ((0, 'return_vs_frames', 'env frames', 1.0),
                                          (1, 'return_vs_hours', time_label, 60.0 if minutes else 1.0)):
@@ -162,8 +161,9 @@ def main(argv=None) -> int:
         os.path.dirname(r.path))) for r in runs]
   text = (config_table(runs_lib.by_config(zip(runs, summaries))) + '\n\n' +
           table(summaries, outcomes))
-  if args.reference and runs_lib.reference_table(runs):
-    text += '\n\n' + runs_lib.reference_table(runs)
+  reference = runs_lib.reference_table(runs) if args.reference else ''
+  if reference:
+    text += '\n\n' + reference
   with open(os.path.join(args.out, 'table.md'), 'w') as f:
     f.write(f'Return threshold {args.threshold:g}; hours count training calls only.\n\n{text}\n')
   print(text)

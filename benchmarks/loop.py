@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def run_one(name, overrides, iterations, calls, seeds=1):
   import jax
+  import jax.numpy as jnp
   from benchmarks.common import device_name, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config, loop
@@ -43,8 +44,10 @@ def run_one(name, overrides, iterations, calls, seeds=1):
   if seeds < 1:
     raise SystemExit(f'--seeds {seeds}: must be at least 1')
   batched = jax.vmap if seeds > 1 else (lambda f: f)
-  keys = jax.random.split(jax.random.PRNGKey(0), seeds) if seeds > 1 else jax.random.PRNGKey(0)
-  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(keys)
+  # One key per seed along the leading axis, or a plain key for one seed.
+  keys = lambda i: (jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1
+                    else jax.random.PRNGKey(i))
+  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(keys(0))
   fused = t.fuse_updates
   step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iterations, fused)),
                  donate_argnums=0)
@@ -79,12 +82,12 @@ def run_one(name, overrides, iterations, calls, seeds=1):
       def body(s, k):
         a = jax.random.uniform(k, (t.num_envs, env.action_size), minval=-1, maxval=1)
         s = jax.vmap(env.step)(s, a)
-        return s, s.obs[:, 0, 0, 0].sum()
+        return s, jnp.sum(s.obs, dtype=jnp.int32)      # every pixel: none can be skipped
       return jax.lax.scan(body, s, jax.random.split(key, iterations))
     env_fn = jax.jit(batched(env_only))
     env_times = []
     for i in range(max(3, calls) + 1):
-      k = jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1 else jax.random.PRNGKey(i)
+      k = keys(i)
       t0 = time.perf_counter()
       jax.block_until_ready(env_fn(state.env_state, k))
       env_times.append(time.perf_counter() - t0)

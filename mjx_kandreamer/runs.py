@@ -128,10 +128,11 @@ def summary(run: Run, threshold: float = 900.0) -> dict:
   }
 
 
-def last_frames(run: Run) -> int:
-  """Env frames of the run's last logged return (0 when it logged none)."""
-  x = series(run, return_key(run))[0]
-  return int(x[-1]) if len(x) else 0
+def last_point(run: Run) -> tuple[int, float]:
+  """(env frames, training hours) of the run's last logged return; (0, 0.0) when it logged
+  none. Hours are NaN where the run logged no wall time."""
+  x, hours, _ = series(run, return_key(run))
+  return (int(x[-1]), float(hours[-1])) if len(x) else (0, 0.0)
 
 
 def nearest(run: Run, frames: float):
