@@ -43,10 +43,37 @@ def time_fn(fn, *args, warmup=2, repeats=10):
   return statistics.median(times), times
 
 
+_barrier_passed = False
+
+
+def compile_barrier():
+  """With BENCH_BARRIER=N and BENCH_TOKEN set (together.sh sets both), marks this command ready
+  and waits until all N commands are: then no command times while another still compiles
+  (compiles load the host's cores, which launch-bound timings feel, and autotune on the
+  device). together.sh marks a command ready when it exits too, so one that fails does not
+  hold the others; BENCH_BARRIER_TIMEOUT (s, default 900) bounds the wait. Once per process."""
+  global _barrier_passed
+  n, token = int(os.environ.get('BENCH_BARRIER', '0')), os.environ.get('BENCH_TOKEN')
+  if _barrier_passed or n <= 1 or not token:
+    return
+  _barrier_passed = True
+  folder = os.environ.get('BENCH_BARRIER_DIR') or os.path.dirname(
+      os.path.abspath(os.environ.get('BENCH_LOCK', 'x')))
+  open(os.path.join(folder, f'ready.{token}'), 'a').close()
+  deadline = time.monotonic() + float(os.environ.get('BENCH_BARRIER_TIMEOUT', '900'))
+  while time.monotonic() < deadline:
+    if sum(f.startswith('ready.') for f in os.listdir(folder)) >= n:
+      return
+    time.sleep(0.5)
+  print(f'compile_barrier: timed out waiting for {n} commands in {folder}', flush=True)
+
+
 @contextlib.contextmanager
 def timing_lock():
   """Holds the file lock named by BENCH_LOCK (when set) while timing: several benchmark
-  processes may then compile side by side (host CPU work) and take turns on the device."""
+  processes may then compile side by side (host CPU work) and take turns on the device. The
+  first entry waits at compile_barrier() for the other commands to finish compiling."""
+  compile_barrier()
   path = os.environ.get('BENCH_LOCK')
   if not path:
     yield

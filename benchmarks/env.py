@@ -74,24 +74,27 @@ def main():
 
   fns = {'render': jax.jit(run_render), 'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}
   reset = jax.jit(jax.vmap(env.reset))
+  # Everything compiles first, then everything is timed: beside other benchmark processes
+  # (together.sh) no compile of this one then runs while any of them times.
+  runs = []
   for n in args.sizes:
     states = reset(jax.random.split(jax.random.PRNGKey(n), n))
     for part in args.parts:
       call_args = (states,) if part == 'render' else (states, jax.random.PRNGKey(1))
-      compiled = fns[part].lower(*call_args).compile()    # compile outside the device lock
-      with timing_lock():
-        med, times = time_fn(compiled, *call_args, repeats=args.repeats)
+      runs.append((n, part, fns[part].lower(*call_args).compile(), call_args))
+  n = args.latency_envs
+  latency_args = (reset(jax.random.split(jax.random.PRNGKey(0), n)), jnp.zeros((n, env.action_size)))
+  step = jax.jit(jax.vmap(env.step)).lower(*latency_args).compile()
+
+  with timing_lock():
+    for n, part, compiled, call_args in runs:
+      med, times = time_fn(compiled, *call_args, repeats=args.repeats)
       fps = n * args.scan / med
       print(f'{part:8s} {n:6d} {fps:12.0f} {1e3 * med:9.2f}', flush=True)
       write_jsonl(args.out, dict(base, part=part, num_envs=n, scan=args.scan,
                                  frames_per_s=fps, median_s=med, times_s=times))
-
+    med, times = time_fn(step, *latency_args, repeats=max(args.repeats, 10))
   n = args.latency_envs
-  states = reset(jax.random.split(jax.random.PRNGKey(0), n))
-  action = jnp.zeros((n, env.action_size))
-  step = jax.jit(jax.vmap(env.step)).lower(states, action).compile()
-  with timing_lock():
-    med, times = time_fn(step, states, action, repeats=max(args.repeats, 10))
   print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')
   write_jsonl(args.out, dict(base, part='step_latency', num_envs=n, median_s=med, times_s=times))
 

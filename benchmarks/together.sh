@@ -6,6 +6,8 @@
 #   bash benchmarks/together.sh LOGDIR 'python benchmarks/update.py --configs baseline' \
 #       'python benchmarks/update.py --configs baseline --set train.observe_param_grads=scan'
 #
+# Timing starts only when every command has compiled (BENCH_BARRIER, common.compile_barrier):
+# compiles running beside a timed command load the host and bias launch-bound timings.
 # Each command's output goes to LOGDIR/N.log; at the end the JSON result lines and the tail of
 # every failed command are printed. XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / the
 # number of commands so that they all fit on the device; set it to override.
@@ -15,10 +17,13 @@ shift
 mkdir -p "$logdir"
 export BENCH_LOCK=${BENCH_LOCK:-$logdir/device.lock}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $#, 3))")}
+export BENCH_BARRIER=$# BENCH_BARRIER_DIR=$logdir
+rm -f "$logdir"/ready.*
 pids=()
 i=0
 for cmd in "$@"; do
-  bash -c "$cmd" > "$logdir/$i.log" 2>&1 &
+  # ready.N also on exit, so that a command that fails before timing does not hold the others.
+  (BENCH_TOKEN=$i bash -c "$cmd" > "$logdir/$i.log" 2>&1; rc=$?; touch "$logdir/ready.$i"; exit $rc) &
   pids+=($!)
   i=$((i + 1))
 done

@@ -151,7 +151,8 @@ class Agent:
                 input_norm=m.fastkan.input_norm, contraction=m.fastkan.contraction)
     if name in ('encoder', 'decoder'):
       if mod.kind == 'cnn':
-        kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel)
+        kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel,
+                  cnn_channel_multiple=m.cnn.channel_multiple)
       if name == 'decoder':
         kw['image_shape'] = self.image_shape
         if mod.kind == 'cnn':

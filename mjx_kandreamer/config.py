@@ -53,6 +53,7 @@ class CNNConfig:
   kernel: int
   decoder_stoch_units: int     # the decoder's Linear on the stoch part (official: 2 x units)
   decoder_blocks: int          # groups of the decoder's block-linear map of deter
+  channel_multiple: int        # convs pad channels to multiples of this (same values; speed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,6 +315,9 @@ def _check_modules(cfg: Config):
   if cfg.model.deter % cfg.model.blocks:
     raise ConfigError(f'model.deter ({cfg.model.deter}) must be divisible by model.blocks '
                       f'({cfg.model.blocks})')
+  if cfg.model.cnn.channel_multiple < 1:
+    raise ConfigError(f'model.cnn.channel_multiple: must be >= 1 (1: no padding), got '
+                      f'{cfg.model.cnn.channel_multiple}')
   if cfg.env.image_size % 2 ** len(cfg.model.cnn.mults):
     raise ConfigError(f'env.image_size ({cfg.env.image_size}) must be divisible by '
                       f'2^len(model.cnn.mults)')

@@ -88,10 +88,42 @@ class KANStack(nn.Module):
     return x
 
 
-def _conv(features, kernel, dtype, name):
-  """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters."""
-  return nn.Conv(features, (kernel, kernel), padding='SAME', dtype=dtype, param_dtype=jnp.float32,
-                 kernel_init=dreamer_init((0, 1, 2)), name=name)
+class Conv(nn.Module):
+  """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters ('kernel'
+  [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
+
+  With `channel_multiple` m > 1, input and output channels are zero-padded to multiples of m for
+  the convolution and the output is sliced back: the same values and gradients (the padded
+  weights are constant zeros, not parameters), but GPU convolution libraries pick tensor-core
+  kernels for channel counts like 8 where 3 (the RGB image in, the image out) gets generic ones.
+  """
+  features: int
+  kernel: int = 5
+  dtype: Any = jnp.float32
+  channel_multiple: int = 1
+
+  @nn.compact
+  def __call__(self, x):
+    k, cin, cout = self.kernel, x.shape[-1], self.features
+    w = self.param('kernel', dreamer_init((0, 1, 2)), (k, k, cin, cout), jnp.float32)
+    b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
+    x, w = x.astype(self.dtype), w.astype(self.dtype)
+    m = self.channel_multiple
+    pad_in, pad_out = -cin % m, -cout % m
+    if pad_in:
+      x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad_in)])
+    if pad_in or pad_out:
+      w = jnp.pad(w, ((0, 0), (0, 0), (0, pad_in), (0, pad_out)))
+    y = jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME',
+                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    return y[..., :cout] + b.astype(self.dtype)
+
+
+def _max_pool2(x):
+  """2x2 max-pool, stride 2, as the official encoder writes it (a reshape and a max): its
+  gradient is a mask, not the scatter that reduce_window's gradient becomes."""
+  n, h, w, c = x.shape
+  return x.reshape(n, h // 2, 2, w // 2, 2, c).max((2, 4))
 
 
 def _image_in(image):
@@ -103,6 +135,7 @@ class ConvEncoder(nn.Module):
   depth: int = 16
   mults: Sequence[int] = (2, 3, 4, 4)
   kernel: int = 5
+  channel_multiple: int = 1
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -111,8 +144,8 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = _conv(self.depth * m, self.kernel, self.dtype, f'conv{i}')(x)
-      x = nn.max_pool(x, (2, 2), (2, 2))
+      x = Conv(self.depth * m, self.kernel, self.dtype, self.channel_multiple, name=f'conv{i}')(x)
+      x = _max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
 
@@ -132,6 +165,7 @@ class ConvDecoder(nn.Module):
   kernel: int = 5
   stoch_units: int = 512
   blocks: int = 8
+  channel_multiple: int = 1
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -159,10 +193,10 @@ class ConvDecoder(nn.Module):
     x = nn.silu(RMSNorm(dtype=self.dtype, name='norm_in')(x))
     for i, c in enumerate(chans[1:]):
       x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-      x = _conv(c, self.kernel, self.dtype, f'conv{i}')(x)
+      x = Conv(c, self.kernel, self.dtype, self.channel_multiple, name=f'conv{i}')(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    x = _conv(self.image_shape[-1], self.kernel, self.dtype, 'out')(x)
+    x = Conv(self.image_shape[-1], self.kernel, self.dtype, self.channel_multiple, name='out')(x)
     return jax.nn.sigmoid(x.astype(jnp.float32)).reshape(*lead, *self.image_shape)
 
 
@@ -215,7 +249,8 @@ def _check(module, kind, width, depth, allowed):
 
 def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
                   *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
-                  cnn_kernel: int = 5, image_shape: Sequence[int] = (64, 64, 3),
+                  cnn_kernel: int = 5, cnn_channel_multiple: int = 1,
+                  image_shape: Sequence[int] = (64, 64, 3),
                   deter: int | None = None, decoder_stoch_units: int = 512,
                   decoder_blocks: int = 8, grid_size: int | None = None,
                   order: int | None = None, grid_range: Sequence[float] | None = None,
@@ -259,11 +294,13 @@ def make_backbone(module: str, kind: str, width: int | None = None, depth: int |
     return KANStack(width, depth, kind, dtype=dtype, **kw, name=module)
   if module == 'encoder':
     if kind == 'cnn':
-      return ConvEncoder(cnn_depth, tuple(cnn_mults), cnn_kernel, dtype=dtype, name=module)
+      return ConvEncoder(cnn_depth, tuple(cnn_mults), cnn_kernel, cnn_channel_multiple,
+                         dtype=dtype, name=module)
     return KANEncoder(width, depth, kind, kw, dtype=dtype, name=module)
   if kind == 'cnn':
     if deter is None:
       raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
     return ConvDecoder(deter, tuple(image_shape), cnn_depth, tuple(cnn_mults), cnn_kernel,
-                       decoder_stoch_units, decoder_blocks, dtype=dtype, name=module)
+                       decoder_stoch_units, decoder_blocks, cnn_channel_multiple, dtype=dtype,
+                       name=module)
   return KANDecoder(width, depth, kind, tuple(image_shape), kw, dtype=dtype, name=module)

@@ -53,6 +53,26 @@ def test_cnn_encoder_and_decoder_shapes_and_counts():
   assert count(q) == expected
 
 
+def test_conv_matches_flax_and_channel_padding_changes_nothing():
+  """nets.Conv is flax's nn.Conv (same parameter names, init and values); padding the channels
+  to multiples of 8 gives the same outputs and gradients; the 2x2 pool equals flax's."""
+  import flax.linen as nn
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 8, 8, 3))
+  ref = nn.Conv(5, (5, 5), padding='SAME', kernel_init=kan.dreamer_init((0, 1, 2)))
+  p = ref.init(jax.random.PRNGKey(1), x)
+  loss = lambda f: lambda p, x: jnp.sum(jnp.sin(f(p, x)))
+  want = jax.value_and_grad(loss(ref.apply), argnums=(0, 1))(p, x)
+  for m in (1, 8):
+    conv = nets.Conv(5, 5, channel_multiple=m)
+    assert jax.tree.map(jnp.shape, conv.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)
+    np.testing.assert_array_equal(conv.init(jax.random.PRNGKey(1), x)['params']['kernel'],
+                                  p['params']['kernel'])
+    got = jax.value_and_grad(loss(conv.apply), argnums=(0, 1))(p, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), got, want)
+  y = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 8, 4))
+  np.testing.assert_array_equal(nets._max_pool2(y), nn.max_pool(y, (2, 2), (2, 2)))
+
+
 def test_cnn_decoder_needs_deter():
   with pytest.raises(ValueError, match='decoder.*deter'):
     nets.make_backbone('decoder', 'cnn')
