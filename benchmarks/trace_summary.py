@@ -100,13 +100,19 @@ def _kernel_op(event) -> str:
   return args.get('hlo_op') or args.get('long_name', '').split(' ')[0] or event.get('name', '')
 
 
-def by_region(events, regions: dict, updates: int = 1) -> list:
-  """[(region, kernels per update, busy ms per update)], largest time first."""
+def by_region(events, regions: dict, updates: int = 1, missed: list | None = None) -> list:
+  """[(region, kernels per update, busy ms per update)], largest time first. Events whose
+  instruction is not in `regions` count as 'unattributed'; their (op, event) pairs are
+  appended to `missed` when it is given."""
   alias = {k.replace('.', '_'): v for k, v in regions.items()}
   acc = collections.defaultdict(lambda: [0, 0.0])
   for e in events:
     op = _kernel_op(e)
-    r = regions.get(op) or alias.get(op.replace('.', '_')) or 'unattributed'
+    r = regions.get(op) or alias.get(op.replace('.', '_'))
+    if r is None:
+      r = 'unattributed'
+      if missed is not None:
+        missed.append((op, e))
     acc[r][0] += 1
     acc[r][1] += float(e.get('dur', 0.0))
   return sorted(((r, c / updates, t / updates / 1e3) for r, (c, t) in acc.items()),
@@ -152,7 +158,9 @@ def main(argv=None) -> int:
     s = summarise(events, args.updates, args.top)
     if args.hlo:
       with open(args.hlo) as f:
-        regions = by_region(events, hlo_regions(f.read()), args.updates)
+        names = hlo_regions(f.read())
+      missed = []
+      regions = by_region(events, names, args.updates, missed)
   except (FileNotFoundError, ValueError) as e:
     print(f'trace_summary.py: {e}', file=sys.stderr)
     return 2
@@ -167,6 +175,11 @@ def main(argv=None) -> int:
     print(f'\n{"kernels":>8} {"busy ms":>8}  region (per update)')
     for name, count, ms in regions:
       print(f'{count:>8.0f} {ms:>8.3f}  {name}')
+    if missed:   # what to match them by: the events' names and arguments beside HLO names
+      print(f'\nunattributed, first of {len(missed)}:')
+      for op, e in missed[:5]:
+        print(f'  op {op!r}; name {e.get("name", "")[:80]!r}; args {str(e.get("args"))[:300]}')
+      print('  HLO names, a sample: ' + ', '.join(list(names)[:: max(1, len(names) // 12)][:12]))
   return 0
 
 
