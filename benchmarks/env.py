@@ -33,7 +33,7 @@ def main():
                  choices=['render', 'physics', 'step'])
   p.add_argument('--latency-envs', type=int, default=16)
   p.add_argument('--solver-iterations', type=int, default=10, help="the env's default; 100 for MuJoCo's")
-  p.add_argument('--ls-iterations', type=int, default=10, help="the env's default; 50 for MuJoCo's")
+  p.add_argument('--ls-iterations', type=int, default=4, help="the env's default; 50 for MuJoCo's")
   p.add_argument('--out', default=None, help='append JSON lines here')
   args = p.parse_args()
 

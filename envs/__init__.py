@@ -19,7 +19,7 @@ def make(name: str, **options):
   """Builds the environment `name` (walker_walk, walker_stand, walker_run).
 
   Options (keyword only): action_repeat=2, image_size=64, camera='side', shadows=True,
-  reflection=True, supersample=1, solver_iterations=10, ls_iterations=10 (None: the model's
+  reflection=True, supersample=1, solver_iterations=10, ls_iterations=4 (None: the model's
   own, MuJoCo's 100 and 50).
   """
   if name not in _TASKS:

@@ -5,12 +5,15 @@ one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
 
 - Physics: `envs/assets/walker.xml`, the suite's model and numbers (timestep 0.0025 s, 10
   physics steps per control step, 1000 control steps per episode). MJX `impl="jax"`, Newton
-  solver. Solver shortcut, with its measured parity: at most 10 solver and 10 line-search
+  solver. Solver shortcut, with its measured parity: at most 10 solver and 4 line-search
   iterations (MuJoCo's defaults are 100 and 50). Max |qpos - dm_control's qpos| after one
-  control step over 208 states of random-action rollouts: median 2.35e-07, p99 7.7e-06, max
-  7.2e-05 with (10, 10) against 2.31e-07, 7.3e-06, 7.2e-05 with (100, 50)
-  (benchmarks/solver_parity.py, BENCHMARKS.md); on one H100 it makes physics about 10x faster
-  (the vmapped while-loop waits for the slowest world). (4, 8) is not parity: p99 3e-2.
+  control step over 208 states of random-action rollouts: median 2.38e-07, p99 7.7e-06, max
+  7.2e-05 with (10, 4) against 2.31e-07, 7.3e-06, 7.2e-05 with (100, 50)
+  (benchmarks/solver_parity.py, BENCHMARKS.md). (10, 3) still matches; (10, 2) and (4, 8) do
+  not (p99 3.6e-2 and 3.2e-2), so (10, 4) keeps one line-search iteration in hand. Under vmap
+  every line-search iteration runs for every world, and the solver's while loop waits for
+  the slowest one: on one H100, (10, 10) made physics about 10x faster than (100, 50), and
+  (10, 3) made a 16-env agent step 1.54x faster than (10, 10).
   `solver_iterations=100, ls_iterations=50` restores MuJoCo's defaults.
 - Reward: dm_control's `walker` task formula (tolerance with gaussian and linear sigmoids),
   computed per control step at the post-step state and summed over `action_repeat`.
@@ -91,7 +94,7 @@ class Walker(Env):
   def __init__(self, task: str = 'walk', action_repeat: int = 2, image_size: int = 64,
                camera: str = 'side', shadows: bool = True, reflection: bool = True,
                supersample: int = 1, solver_iterations: Optional[int] = 10,
-               ls_iterations: Optional[int] = 10):
+               ls_iterations: Optional[int] = 4):
     if task not in TASK_SPEEDS:
       raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
     for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
