@@ -14,6 +14,7 @@ import datetime
 
 import jax
 import jax.numpy as jnp
+import jax.profiler
 
 import os
 import sys
@@ -35,6 +36,9 @@ def main():
   p.add_argument('--solver-iterations', type=int, default=10, help="the env's default; 100 for MuJoCo's")
   p.add_argument('--ls-iterations', type=int, default=4, help="the env's default; 50 for MuJoCo's")
   p.add_argument('--out', default=None, help='append JSON lines here')
+  p.add_argument('--trace', default=None, metavar='DIR',
+                 help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
+                      '(benchmarks/trace_summary.py DIR/SIZE_PART --updates 1)')
   args = p.parse_args()
 
   env = envs.make(args.env, solver_iterations=args.solver_iterations,
@@ -94,6 +98,10 @@ def main():
       write_jsonl(args.out, dict(base, part=part, num_envs=n, scan=args.scan,
                                  frames_per_s=fps, median_s=med, times_s=times))
     med, times = time_fn(step, *latency_args, repeats=max(args.repeats, 10))
+    if args.trace:
+      for n_, part, compiled, call_args in runs:
+        with jax.profiler.trace(os.path.join(args.trace, f'{n_}_{part}'), create_perfetto_trace=True):
+          jax.block_until_ready(compiled(*call_args))
   n = args.latency_envs
   print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')
   write_jsonl(args.out, dict(base, part='step_latency', num_envs=n, median_s=med, times_s=times))
