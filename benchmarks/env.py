@@ -99,8 +99,8 @@ def main():
                                  frames_per_s=fps, median_s=med, times_s=times))
     med, times = time_fn(step, *latency_args, repeats=max(args.repeats, 10))
     if args.trace:
-      for n_, part, compiled, call_args in runs:
-        with jax.profiler.trace(os.path.join(args.trace, f'{n_}_{part}'), create_perfetto_trace=True):
+      for size, part, compiled, call_args in runs:
+        with jax.profiler.trace(os.path.join(args.trace, f'{size}_{part}'), create_perfetto_trace=True):
           jax.block_until_ready(compiled(*call_args))
   n = args.latency_envs
   print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')

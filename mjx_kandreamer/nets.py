@@ -121,7 +121,7 @@ class Conv(nn.Module):
 
 def _max_pool2(x):
   """2x2 max-pool, stride 2, as the official encoder writes it (a reshape and a max): its
-  gradient is a mask, not the scatter that reduce_window's gradient becomes."""
+  gradient is a mask (tied maxima share it), not the scatter of reduce_window's gradient."""
   n, h, w, c = x.shape
   return x.reshape(n, h // 2, 2, w // 2, 2, c).max((2, 4))
 
