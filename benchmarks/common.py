@@ -47,18 +47,17 @@ _barrier_passed = False
 
 
 def compile_barrier():
-  """With BENCH_BARRIER=N and BENCH_TOKEN set (together.sh sets both), marks this command ready
-  and waits until all N commands are: then no command times while another still compiles
+  """With BENCH_BARRIER=N, BENCH_BARRIER_DIR and BENCH_TOKEN set (together.sh sets them), marks
+  this command ready in that folder and waits until all N commands are: then no command times while another still compiles
   (compiles load the host's cores, which launch-bound timings feel, and autotune on the
   device). together.sh marks a command ready when it exits too, so one that fails does not
   hold the others; BENCH_BARRIER_TIMEOUT (s, default 900) bounds the wait. Once per process."""
   global _barrier_passed
   n, token = int(os.environ.get('BENCH_BARRIER', '0')), os.environ.get('BENCH_TOKEN')
-  if _barrier_passed or n <= 1 or not token:
+  folder = os.environ.get('BENCH_BARRIER_DIR')
+  if _barrier_passed or n <= 1 or not token or not folder:
     return
   _barrier_passed = True
-  folder = os.environ.get('BENCH_BARRIER_DIR') or os.path.dirname(
-      os.path.abspath(os.environ.get('BENCH_LOCK', 'x')))
   open(os.path.join(folder, f'ready.{token}'), 'a').close()
   deadline = time.monotonic() + float(os.environ.get('BENCH_BARRIER_TIMEOUT', '900'))
   while time.monotonic() < deadline:
@@ -85,6 +84,15 @@ def timing_lock():
       yield
     finally:
       fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def device_trace(folder):
+  """A JAX profiler trace of the block into `folder`, with the perfetto JSON that
+  benchmarks/trace_summary.py reads (kernel count, busy time, top kernels)."""
+  import jax.profiler
+  with jax.profiler.trace(folder, create_perfetto_trace=True):
+    yield
 
 
 def write_jsonl(path, record):

@@ -14,14 +14,13 @@ import datetime
 
 import jax
 import jax.numpy as jnp
-import jax.profiler
 
 import os
 import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs
-from benchmarks.common import commit, device_name, time_fn, timing_lock, write_jsonl
+from benchmarks.common import commit, device_name, device_trace, time_fn, timing_lock, write_jsonl
 
 
 def main():
@@ -33,16 +32,19 @@ def main():
   p.add_argument('--parts', nargs='+', default=['render', 'physics', 'step'],
                  choices=['render', 'physics', 'step'])
   p.add_argument('--latency-envs', type=int, default=16)
-  p.add_argument('--solver-iterations', type=int, default=10, help="the env's default; 100 for MuJoCo's")
-  p.add_argument('--ls-iterations', type=int, default=4, help="the env's default; 50 for MuJoCo's")
+  p.add_argument('--solver-iterations', type=int, default=None,
+                 help="default: the env's (envs.make); 100 for MuJoCo's")
+  p.add_argument('--ls-iterations', type=int, default=None,
+                 help="default: the env's (envs.make); 50 for MuJoCo's")
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
                       '(benchmarks/trace_summary.py DIR/SIZE_PART --updates 1)')
   args = p.parse_args()
 
-  env = envs.make(args.env, solver_iterations=args.solver_iterations,
-                  ls_iterations=args.ls_iterations)
+  solver = {k: v for k, v in (('solver_iterations', args.solver_iterations),
+                              ('ls_iterations', args.ls_iterations)) if v is not None}
+  env = envs.make(args.env, **solver)
   dev, rev = device_name(), commit()
   base = dict(bench='env', env=args.env, device=dev, commit=rev,
               date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
@@ -100,7 +102,7 @@ def main():
     med, times = time_fn(step, *latency_args, repeats=max(args.repeats, 10))
     if args.trace:
       for size, part, compiled, call_args in runs:
-        with jax.profiler.trace(os.path.join(args.trace, f'{size}_{part}'), create_perfetto_trace=True):
+        with device_trace(os.path.join(args.trace, f'{size}_{part}')):
           jax.block_until_ready(compiled(*call_args))
   n = args.latency_envs
   print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')

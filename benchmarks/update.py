@@ -42,7 +42,7 @@ def fake_batch(cfg, key):
 
 def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
-  from benchmarks.common import device_name, peak_gib, timing_lock
+  from benchmarks.common import device_name, device_trace, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
@@ -80,11 +80,8 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
                   repeats=repeats, queue=queue, finite=finite,
                   batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
                   horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
-    if trace_dir:
-      # A device trace of 3 queued updates, with a perfetto JSON that
-      # benchmarks/trace_summary.py reads (kernel count, busy time, top kernels).
-      import jax.profiler
-      with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+    if trace_dir:                    # 3 queued updates
+      with device_trace(trace_dir):
         for i in range(3):
           state, metrics, _ = compiled(state, batch, keys[i])
         jax.block_until_ready(state)

@@ -20,6 +20,8 @@ import tomllib
 import typing
 from typing import Any
 
+from mjx_kandreamer import kan
+
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'configs')
 
 
@@ -182,9 +184,9 @@ class Config:
 
 CHOICES = {
     'model.compute_dtype': ('bfloat16', 'float32'),
-    'model.kan.spline_scale': ('fixed', 'per_edge'),
-    'model.kan.contraction': ('einsum', 'per_basis'),
-    'model.fastkan.contraction': ('einsum', 'per_basis'),
+    'model.kan.spline_scale': kan.SPLINE_SCALES,
+    'model.kan.contraction': kan.CONTRACTIONS,
+    'model.fastkan.contraction': kan.CONTRACTIONS,
     'env.camera': ('side', 'back'),
 }
 
