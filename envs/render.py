@@ -203,47 +203,57 @@ def _normalize(v):
   return v * jax.lax.rsqrt(jnp.maximum(_dot(v, v), 1e-20))[..., None]
 
 
-def _capsule_hits(ro, rd, a, b, radius):
-  """Ray parameter t of the first hit of rays [P, 3] with capsules [G] (segment a-b, radius).
+def _capsule_hits(origin, rd, a, b, radius, t_min):
+  """Ray parameter t [P, G] of the first hit of rays from one shared `origin` [3] along unit
+  directions rd [P, 3] with capsules [G] (segments a-b [G, 3], radius [G]), _FAR where a ray
+  misses or its entry lies at or before t_min (a scalar or [P, 1]).
 
-  Returns t [P, G], _FAR where a ray misses. `rd` must be unit length.
+  Every ray of a pass starts at the same point (the camera; the spot light for shadow rays,
+  cast towards the shaded points), so each product with the origin is one number per capsule
+  and only the terms with the direction are computed per ray.
   """
-  ba = (b - a)[None]                                  # [1, G, 3]
-  oa = ro[:, None, :] - a[None]                       # [P, G, 3]
+  ba, oa = b - a, origin - a                          # [G, 3]
+  baba, baoa, oaoa = _dot(ba, ba), _dot(ba, oa), _dot(oa, oa)
+  r2 = radius * radius
+  qc = baba * oaoa - baoa * baoa - r2 * baba          # [G]
   rd_ = rd[:, None, :]
-  baba = _dot(ba, ba)
-  bard = _dot(ba, rd_)
-  baoa = _dot(ba, oa)
-  rdoa = _dot(rd_, oa)
-  oaoa = _dot(oa, oa)
-  r2 = radius[None] ** 2
+  bard = _dot(rd_, ba[None])                          # [P, G]
+  rdoa = _dot(rd_, oa[None])
   qa = baba - bard * bard
   qb = baba * rdoa - baoa * bard
-  qc = baba * oaoa - baoa * baoa - r2 * baba
   disc = qb * qb - qa * qc
   t_body = (-qb - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(qa > 1e-12, qa, 1e-12)
   y = baoa + t_body * bard
   body_ok = (disc >= 0) & (y > 0) & (y < baba) & (qa > 1e-12)
-  # Otherwise the ray may hit one of the two end spheres.
-  oc = jnp.where((y <= 0)[..., None], oa, ro[:, None, :] - b[None])
-  sb = _dot(rd_, oc)
-  sc = _dot(oc, oc) - r2
+  # Otherwise the ray may hit one of the two end spheres: a's where y <= 0, else b's
+  # (origin - b = oa - ba, so rd . (origin - b) = rdoa - bard).
+  at_a = y <= 0
+  sb = jnp.where(at_a, rdoa, rdoa - bard)
+  sc = jnp.where(at_a, oaoa, oaoa - 2.0 * baoa + baba) - r2
   sdisc = sb * sb - sc
   t_cap = -sb - jnp.sqrt(jnp.maximum(sdisc, 0.0))
-  cap_ok = sdisc > 0
-  t = jnp.where(body_ok, t_body, jnp.where(cap_ok, t_cap, _FAR))
-  return jnp.where(t > 1e-4, t, _FAR)
+  t = jnp.where(body_ok, t_body, jnp.where(sdisc > 0, t_cap, _FAR))
+  return jnp.where(t > t_min, t, _FAR)
+
+
+def _nearest_capsule(origin, rd, a, b, radius, t_min):
+  """The nearest hit t [P] (_FAR for none) and its capsule's index [P]."""
+  t = _capsule_hits(origin, rd, a, b, radius, t_min)
+  return jnp.min(t, axis=-1), jnp.argmin(t, axis=-1)
+
+
+def _blocked(origin, rd, dist, a, b, radius, own):
+  """Whether a capsule other than `own` [P] (-1: none) is entered before `dist` [P] along
+  the rays."""
+  t = _capsule_hits(origin, rd, a, b, radius, 1e-4)
+  t = jnp.where(jnp.arange(radius.shape[0]) == own[:, None], _FAR, t)
+  return jnp.min(t, axis=-1) < dist - 1e-4
 
 
 def _capsule_normal(p, a, b, radius):
   ba = b - a
   h = jnp.clip(_dot(p - a, ba) / jnp.maximum(_dot(ba, ba), 1e-12), 0.0, 1.0)
   return (p - a - h[..., None] * ba) / radius[..., None]
-
-
-def _first_capsule(ro, rd, a, b, radius):
-  t = _capsule_hits(ro, rd, a, b, radius)
-  return jnp.min(t, axis=-1), jnp.argmin(t, axis=-1)
 
 
 def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_specular):
@@ -296,11 +306,12 @@ def _pixel_rays(scene: Scene, size: int, supersample: int):
 
 
 def _camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
-  """Primary ray origins and unit directions [P, 3] in the world, and the tracked COM."""
+  """The camera position [3], the primary rays' unit directions [P, 3] in the world, and the
+  tracked COM."""
   com = subtree_com[scene.track_body]
   dirs_cam, _ = _pixel_rays(scene, size, supersample)
   rd = dirs_cam @ scene.cam_mat.T
-  return jnp.broadcast_to(com + scene.cam_offset, rd.shape), rd, com
+  return com + scene.cam_offset, rd, com
 
 
 def _capsule_segments(scene: Scene, geom_xpos, geom_xmat):
@@ -322,26 +333,32 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
   a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
   radius = scene.capsule_radius
 
-  def occluded(points):
+  def occluded(points, own):
+    """1 where a capsule lies between points [P, 3] and the spot light. The shadow rays are
+    cast from the light towards the points, so that they share one origin. A point's own
+    capsule (`own` [P], -1 for the floor) is left out: a convex body shadows only its own
+    back faces, which the spot light does not reach anyway, and a ray from the light that
+    grazes the body would enter it just before the point through rounding."""
     if not options.shadows:
       return jnp.zeros(points.shape[:-1])
-    to_light = light_pos - points
-    dist = jnp.sqrt(_dot(to_light, to_light))
-    t = _capsule_hits(points, to_light / dist[..., None], a, b, radius)
-    return (jnp.min(t, axis=-1) < dist).astype(jnp.float32)
+    to_point = points - light_pos
+    dist = jnp.sqrt(_dot(to_point, to_point))
+    return _blocked(light_pos, to_point / dist[..., None], dist, a, b, radius,
+                    own).astype(jnp.float32)
 
-  def shade_capsules(ro_, rd_, t, idx):
-    p = ro_ + t[:, None] * rd_
+  def shade_capsules(p, rd_, idx):
     nrm = _capsule_normal(p, a[idx], b[idx], radius[idx])
     return _shade(scene, p, nrm, -rd_, scene.capsule_rgb[idx], scene.capsule_specular[idx],
-                  scene.capsule_shininess[idx], light_pos, head_dir, occluded(p))
+                  scene.capsule_shininess[idx], light_pos, head_dir, occluded(p, idx))
 
-  # Primary rays: capsules, then the floor, then the sky.
-  t_cap, idx = _first_capsule(ro, rd, a, b, radius)
-  t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[:, 2] / jnp.minimum(rd[:, 2], -1e-6), _FAR)
+  # The floor plane and its rectangle.
+  t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[2] / jnp.minimum(rd[:, 2], -1e-6), _FAR)
   pf = ro + t_floor[:, None] * rd
   on_floor = (t_floor < _FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
   t_floor = jnp.where(on_floor, t_floor, _FAR)
+
+  # Primary rays: capsules, then the floor, then the sky.
+  t_cap, idx = _nearest_capsule(ro, rd, a, b, radius, 1e-4)
   hit_cap = t_cap < t_floor
 
   # Each pixel shades one surface, the capsule or the floor it sees: one shadow ray and one
@@ -358,14 +375,17 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
   color = _shade(scene, p, nrm, -rd, pick(scene.capsule_rgb[idx], albedo),
                  pick(scene.capsule_specular[idx], scene.floor_specular),
                  pick(scene.capsule_shininess[idx], scene.floor_shininess),
-                 light_pos, head_dir, occluded(p))
+                 light_pos, head_dir, occluded(p, jnp.where(hit_cap, idx, -1)))
   if options.reflection:
-    rd_m = rd * jnp.array([1.0, 1.0, -1.0])
-    t_m, idx_m = _first_capsule(pf, rd_m, a, b, radius)
+    # A ray reflected at the floor sees what the straight ray from the camera sees of the
+    # walker mirrored in the floor plane (z = 0), beyond the floor: rays from the camera again.
+    flip = jnp.array([1.0, 1.0, -1.0])
+    t_m, idx_m = _nearest_capsule(ro, rd, a * flip, b * flip, radius, t_floor[:, None])
+    pm = (ro + t_m[:, None] * rd) * flip          # the real point the reflected ray meets
     # Where no capsule is mirrored the floor keeps its own colour (MuJoCo's frames show no sky
     # in the floor).
     floor_color = jnp.clip(color, 0.0, 1.0)
-    mirrored = jnp.clip(shade_capsules(pf, rd_m, t_m, idx_m), 0.0, 1.0)
+    mirrored = jnp.clip(shade_capsules(pm, rd * flip, idx_m), 0.0, 1.0)
     mirror = (~hit_cap & (t_m < _FAR))[:, None]
     color = jnp.where(mirror, (1.0 - scene.floor_reflectance) * floor_color
                       + scene.floor_reflectance * mirrored, color)
@@ -382,5 +402,5 @@ def silhouette(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtr
   size = options.image_size
   ro, rd, _ = _camera_rays(scene, size, 1, subtree_com)
   a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
-  t, _ = _first_capsule(ro, rd, a, b, scene.capsule_radius)
+  t, _ = _nearest_capsule(ro, rd, a, b, scene.capsule_radius, 1e-4)
   return (t < _FAR).reshape(size, size)
