@@ -93,26 +93,37 @@ def hlo_regions(text: str) -> dict:
   return {name: region(comp) for name, comp in comp_of.items()}
 
 
-def _kernel_op(event) -> str:
-  """The HLO instruction a device event ran for: the profiler's hlo_op argument where it has
-  one, else the kernel name (XLA names a fusion's kernel after the fusion, '.' as '_')."""
+def _kernel_ops(event) -> list:
+  """Names of the HLO instruction a device event may have run for, best first: the
+  profiler's hlo_op argument, then the kernel's own name (XLA names a fusion's kernel after
+  the fusion, '.' as '_'). Inside a CUDA graph hlo_op names the command buffer
+  ('command_buffer_1') and only the kernel name names the fusion."""
   args = event.get('args') or {}
-  return args.get('hlo_op') or args.get('long_name', '').split(' ')[0] or event.get('name', '')
+  return [n for n in (args.get('hlo_op'), event.get('name'), args.get('long_name', '').split(' ')[0]) if n]
 
 
-def by_region(events, regions: dict, updates: int = 1, missed: list | None = None) -> list:
-  """[(region, kernels per update, busy ms per update)], largest time first. Events whose
-  instruction is not in `regions` count as 'unattributed'; their (op, event) pairs are
-  appended to `missed` when it is given."""
+def by_region(events, regions: dict, updates: int = 1, missed: list | None = None,
+              module: str | None = None) -> list:
+  """[(region, kernels per update, busy ms per update)], largest time first. Events of
+  another program than `module` (the profiler's hlo_module, e.g. 'jit_update'; None: any)
+  count as 'other programs'; events whose instruction is not in `regions` as
+  'unattributed', and their (op, event) pairs are appended to `missed` when it is given."""
   alias = {k.replace('.', '_'): v for k, v in regions.items()}
   acc = collections.defaultdict(lambda: [0, 0.0])
   for e in events:
-    op = _kernel_op(e)
-    r = regions.get(op) or alias.get(op.replace('.', '_'))
+    ops = _kernel_ops(e)
+    hlo_module = (e.get('args') or {}).get('hlo_module')
+    r = None
+    if module and hlo_module and hlo_module != module:
+      r = 'other programs'
+    for op in ops:
+      if r is not None:
+        break
+      r = regions.get(op) or alias.get(op.replace('.', '_'))
     if r is None:
       r = 'unattributed'
       if missed is not None:
-        missed.append((op, e))
+        missed.append((ops[0] if ops else '', e))
     acc[r][0] += 1
     acc[r][1] += float(e.get('dur', 0.0))
   return sorted(((r, c / updates, t / updates / 1e3) for r, (c, t) in acc.items()),
@@ -152,6 +163,8 @@ def main(argv=None) -> int:
   p.add_argument('--top', type=int, default=25)
   p.add_argument('--device', default='/device:', help='process-name pattern of device events')
   p.add_argument('--hlo', default=None, help='optimised HLO text: kernels and time per loop')
+  p.add_argument('--module', default='jit_update',
+                 help="the traced program's hlo_module; kernels of others are counted apart")
   args = p.parse_args(argv)
   try:
     events = load_events(args.path, args.device)
@@ -160,7 +173,7 @@ def main(argv=None) -> int:
       with open(args.hlo) as f:
         names = hlo_regions(f.read())
       missed = []
-      regions = by_region(events, names, args.updates, missed)
+      regions = by_region(events, names, args.updates, missed, args.module)
   except (FileNotFoundError, ValueError) as e:
     print(f'trace_summary.py: {e}', file=sys.stderr)
     return 2

@@ -73,8 +73,14 @@ def test_trace_regions_from_hlo():
   events = [{'name': 'loop_add_fusion_3', 'dur': 2.0},                       # by kernel name
             {'name': 'sm90_gemm', 'dur': 10.0, 'args': {'hlo_op': 'gemm.7'}},  # by hlo_op
             {'name': 'sm90_gemm', 'dur': 10.0, 'args': {'hlo_op': 'gemm.7'}},
-            {'name': 'memcpy', 'dur': 1.0}]
-  rows = trace_summary.by_region(events, regions, updates=2)
+            {'name': 'memcpy', 'dur': 1.0},
+            # inside a CUDA graph hlo_op names the command buffer, the kernel name the fusion
+            {'name': 'fusion_5', 'dur': 4.0, 'args': {'hlo_op': 'command_buffer_1',
+                                                      'hlo_module': 'jit_update'}},
+            {'name': 'loop_slice_fusion', 'dur': 6.0, 'args': {'hlo_module': 'jit_squeeze'}}]
+  rows = trace_summary.by_region(events, regions, updates=2, module='jit_update')
   assert rows[0] == ('while.2 (x4)/while.9 (x8)', 1.0, pytest.approx(0.010))
   assert ('while.2 (x4)', 0.5, pytest.approx(0.001)) in rows
+  assert ('top', 0.5, pytest.approx(0.002)) in rows
+  assert ('other programs', 0.5, pytest.approx(0.003)) in rows
   assert ('unattributed', 0.5, pytest.approx(0.0005)) in rows

@@ -1,0 +1,96 @@
+"""Frames/s of two versions of the ray caster in one process, and how far their images differ.
+
+git show 91ef62d:envs/render.py > /tmp/render_old.py
+python benchmarks/render_ab.py --old /tmp/render_old.py --envs 4096 [--save ab.npz]
+
+Both render the same 64 walker poses (random joint angles and heights, MuJoCo's forward
+kinematics), tiled to --envs, jitted and vmapped, warm; the two are timed in turns, median of
+--repeats. --save writes the first 64 frames of each and the poses (geom_xpos, geom_xmat,
+subtree_com), to compare both against MuJoCo's renderer elsewhere.
+"""
+
+import argparse
+import importlib.util
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def load_module(path, name='render_old'):
+  spec = importlib.util.spec_from_file_location(name, path)
+  module = importlib.util.module_from_spec(spec)
+  sys.modules[name] = module          # dataclasses look their module up while it executes
+  spec.loader.exec_module(module)
+  return module
+
+
+def poses(model, count=64, seed=0):
+  import mujoco
+  import numpy as np
+  data = mujoco.MjData(model)
+  rng = np.random.default_rng(seed)
+  out = []
+  for _ in range(count):
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = model.qpos0 + rng.uniform(-0.5, 0.5, model.nq)
+    data.qpos[1] = rng.uniform(0.2, 1.2)           # rootz: on the floor to airborne
+    mujoco.mj_forward(model, data)
+    out.append((data.geom_xpos.copy(), data.geom_xmat.reshape(-1, 3, 3).copy(),
+                data.subtree_com.copy()))
+  return out
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--old', required=True, help='path of the other render.py')
+  p.add_argument('--envs', type=int, default=4096)
+  p.add_argument('--repeats', type=int, default=10)
+  p.add_argument('--save', default=None, metavar='NPZ')
+  args = p.parse_args(argv)
+  if not os.path.isfile(args.old):
+    p.error(f'--old {args.old}: no such file')
+  if args.envs < 64 or args.envs % 64:
+    p.error(f'--envs {args.envs}: must be a positive multiple of 64 (the poses are tiled)')
+  import jax
+  import jax.numpy as jnp
+  import mujoco
+  import numpy as np
+  from benchmarks.common import commit, compile_barrier, device_name, timing_lock
+  from envs import render as new
+  old = load_module(args.old)
+  model = mujoco.MjModel.from_xml_path(os.path.join(os.path.dirname(new.__file__), 'assets', 'walker.xml'))
+  ps = poses(model)
+  batch = [jnp.asarray(np.tile(np.stack([q[k] for q in ps]), (args.envs // 64,) + (1,) * ps[0][k].ndim))
+           for k in range(3)]
+  fns = {}
+  for name, module in (('old', old), ('new', new)):
+    options = module.RenderOptions()
+    scene = module.make_scene(model, options)
+    fn = jax.vmap(lambda *a, m=module, s=scene, o=options: m.render(s, o, *a))
+    fns[name] = jax.jit(fn).lower(*batch).compile()
+  compile_barrier()
+  with timing_lock():
+    images = {k: np.asarray(f(*batch)) for k, f in fns.items()}
+    times = {k: [] for k in fns}
+    for _ in range(args.repeats):
+      for k, f in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*batch))
+        times[k].append(time.perf_counter() - t0)
+  diff = np.abs(images['old'].astype(int) - images['new'].astype(int))
+  if args.save:
+    np.savez_compressed(args.save, old=images['old'][:64], new=images['new'][:64],
+                        geom_xpos=np.asarray(batch[0][:64]), geom_xmat=np.asarray(batch[1][:64]),
+                        subtree_com=np.asarray(batch[2][:64]))
+  print(json.dumps(dict(bench='render_ab', device=device_name(), commit=commit(), envs=args.envs,
+                        old=args.old, **{f'{k}_fps': round(args.envs / statistics.median(v))
+                                         for k, v in times.items()},
+                        max_diff=int(diff.max()), frac_pixels_over_8=float((diff.max(-1) > 8).mean()))))
+
+
+if __name__ == '__main__':
+  main()
