@@ -36,6 +36,9 @@ def main():
                  help="default: the env's (envs.make); 100 for MuJoCo's")
   p.add_argument('--ls-iterations', type=int, default=None,
                  help="default: the env's (envs.make); 50 for MuJoCo's")
+  p.add_argument('--matmul-precision', default=None,
+                 help="the env's float32 matmul precision (default: the env's, 'highest'); "
+                      "'none' for JAX's default (TF32 on GPUs)")
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
@@ -44,14 +47,17 @@ def main():
 
   solver = {k: v for k, v in (('solver_iterations', args.solver_iterations),
                               ('ls_iterations', args.ls_iterations)) if v is not None}
+  if args.matmul_precision is not None:
+    solver['matmul_precision'] = None if args.matmul_precision == 'none' else args.matmul_precision
   env = envs.make(args.env, **solver)
   dev, rev = device_name(), commit()
   base = dict(bench='env', env=args.env, device=dev, commit=rev,
               date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
               solver_iterations=int(env.mj_model.opt.iterations),
-              ls_iterations=int(env.mj_model.opt.ls_iterations))
+              ls_iterations=int(env.mj_model.opt.ls_iterations),
+              matmul_precision=str(env.matmul_precision))
   print(f'# device: {dev}  commit: {rev}  solver iterations {base["solver_iterations"]}, '
-        f'ls {base["ls_iterations"]}')
+        f'ls {base["ls_iterations"]}, matmul precision {base["matmul_precision"]}')
   print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
 
   def run_render(states):

@@ -15,6 +15,10 @@ one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
   the slowest one: on one H100, (10, 10) made physics about 10x faster than (100, 50), and
   (10, 3) made a 16-env agent step 1.54x faster than (10, 10).
   `solver_iterations=100, ls_iterations=50` restores MuJoCo's defaults.
+- Precision: physics, reward and pixels trace under `matmul_precision='highest'` (true float32
+  products). JAX's default on Ampere and later GPUs is TF32 for float32 matmuls, which MuJoCo
+  Playground found to break training (mujoco_playground issue 86); the CPU parity above holds
+  for float32 only. None leaves JAX's default.
 - Reward: dm_control's `walker` task formula (tolerance with gaussian and linear sigmoids),
   computed per control step at the post-step state and summed over `action_repeat`.
 - Episodes: reset as dm_control's `randomize_limited_and_rotational_joints` (limited hinges
@@ -29,6 +33,7 @@ one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Optional
 
@@ -48,6 +53,9 @@ _STAND_HEIGHT = 1.2
 _WALK_SPEED = 1.0
 _RUN_SPEED = 8.0
 TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
+
+# Float32 matmul precisions the env accepts (jax.default_matmul_precision's names).
+MATMUL_PRECISIONS = ('highest', 'float32', 'high', 'tensorfloat32', 'default', 'bfloat16')
 
 CONTROL_TIMESTEP = 0.025          # seconds per control step (dm_control's walker)
 TIME_LIMIT = 25.0                 # seconds per episode
@@ -88,19 +96,37 @@ def _subtree_linvel(data: mjx.Data) -> jax.Array:
   return data._impl.subtree_linvel  # pylint: disable=protected-access
 
 
+def _with_precision(method):
+  """Traces `method` under the env's float32 matmul precision (`matmul_precision`). The
+  setting is read while JAX traces, so it holds inside an outer jit too. On Ampere and later
+  GPUs JAX's default runs float32 products on TF32 tensor cores (10-bit mantissa), which the
+  CPU parity above never sees."""
+  @functools.wraps(method)
+  def wrapped(self, *args, **kwargs):
+    if self.matmul_precision is None:
+      return method(self, *args, **kwargs)
+    with jax.default_matmul_precision(self.matmul_precision):
+      return method(self, *args, **kwargs)
+  return wrapped
+
+
 class Walker(Env):
   """One walker world. Observation: uint8 image [size, size, 3]."""
 
   def __init__(self, task: str = 'walk', action_repeat: int = 2, image_size: int = 64,
                camera: str = 'side', shadows: bool = True, reflection: bool = True,
                supersample: int = 1, solver_iterations: Optional[int] = 10,
-               ls_iterations: Optional[int] = 4):
+               ls_iterations: Optional[int] = 4, matmul_precision: Optional[str] = 'highest'):
     if task not in TASK_SPEEDS:
       raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
     for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
                         ('supersample', supersample)):
       if not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f'{name} must be a positive integer, got {value!r}')
+    if matmul_precision is not None and matmul_precision not in MATMUL_PRECISIONS:
+      raise ValueError(f'matmul_precision must be None or one of {MATMUL_PRECISIONS}, '
+                       f'got {matmul_precision!r}')
+    self.matmul_precision = matmul_precision
     self.task = task
     self.action_repeat = int(action_repeat)
     self._move_speed = TASK_SPEEDS[task]
@@ -188,6 +214,7 @@ class Walker(Env):
 
   # -- pieces ------------------------------------------------------------------------------
 
+  @_with_precision
   def physics_step(self, data: mjx.Data, action: jax.Array):
     """`action_repeat` control steps of physics; returns the new data and the summed reward."""
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -201,6 +228,7 @@ class Walker(Env):
     data, rewards = jax.lax.scan(control_step, data, None, length=self.action_repeat)
     return data, jnp.sum(rewards)
 
+  @_with_precision
   def _reset_data(self, key: jax.Array) -> mjx.Data:
     k_lim, k_hinge = jax.random.split(key)
     qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
@@ -227,6 +255,7 @@ class Walker(Env):
     return walker_reward(data.xpos[torso, 2], data.xmat[torso, 2, 2],
                          _subtree_linvel(data)[torso, 0], self._move_speed)
 
+  @_with_precision
   def render(self, data: mjx.Data) -> jax.Array:
     return render_lib.render(self.scene, self.render_options, data.geom_xpos, data.geom_xmat,
                              data.subtree_com)

@@ -39,6 +39,7 @@ class EnvConfig:
   reflection: bool
   solver_iterations: int
   ls_iterations: int
+  matmul_precision: str        # the env's float32 matmuls: highest | default (TF32 on GPUs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +189,7 @@ CHOICES = {
     'model.kan.contraction': kan.CONTRACTIONS,
     'model.fastkan.contraction': kan.CONTRACTIONS,
     'env.camera': ('side', 'back'),
+    'env.matmul_precision': ('highest', 'default'),
 }
 
 
