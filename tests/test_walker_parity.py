@@ -1,5 +1,7 @@
 """The MJX walker against dm_control's walker: rewards, dynamics and the reset distribution."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,3 +146,21 @@ def test_make_errors():
     envs.make('walker_walk', action_repeat=0)
   with pytest.raises(ValueError, match='camera'):
     envs.make('walker_walk', camera='top')
+  with pytest.raises(ValueError, match='matmul_precision'):
+    envs.make('walker_walk', matmul_precision='tf32')
+
+
+def _dot_precisions(env, state):
+  jaxpr = str(jax.make_jaxpr(lambda s: env.step(s, jnp.zeros(env.action_size)))(state))
+  return re.findall(r'dot_general\[.*?precision=([^\n]*)', jaxpr, re.S)
+
+
+def test_env_matmuls_are_float32_on_every_device():
+  """Every matmul of a step (physics, reward, pixels) is traced at HIGHEST precision, which
+  keeps GPUs off TF32; matmul_precision=None leaves JAX's default."""
+  env = envs.make('walker_walk', image_size=8)
+  state = env.reset(jax.random.PRNGKey(0))
+  highest = _dot_precisions(env, state)
+  assert len(highest) > 50 and all('HIGHEST' in p for p in highest)
+  default = _dot_precisions(envs.make('walker_walk', image_size=8, matmul_precision=None), state)
+  assert len(default) == len(highest) and not any('HIGHEST' in p for p in default)
