@@ -150,9 +150,10 @@ def test_make_errors():
     envs.make('walker_walk', matmul_precision='tf32')
 
 
-def _dot_precisions(env, state):
+def _dots(env, state):
+  """The dot_general equations of one traced env step, as text."""
   jaxpr = str(jax.make_jaxpr(lambda s: env.step(s, jnp.zeros(env.action_size)))(state))
-  return re.findall(r'dot_general\[.*?precision=([^\n]*)', jaxpr, re.S)
+  return re.findall(r'dot_general\[(.*?)\n\s*\]', jaxpr, re.S)
 
 
 def test_env_matmuls_are_float32_on_every_device():
@@ -160,7 +161,7 @@ def test_env_matmuls_are_float32_on_every_device():
   keeps GPUs off TF32; matmul_precision=None leaves JAX's default."""
   env = envs.make('walker_walk', image_size=8)
   state = env.reset(jax.random.PRNGKey(0))
-  highest = _dot_precisions(env, state)
-  assert len(highest) > 50 and all('HIGHEST' in p for p in highest)
-  default = _dot_precisions(envs.make('walker_walk', image_size=8, matmul_precision=None), state)
-  assert len(default) == len(highest) and not any('HIGHEST' in p for p in default)
+  highest = _dots(env, state)
+  assert len(highest) > 50 and all('Precision.HIGHEST' in d for d in highest)
+  default = _dots(envs.make('walker_walk', image_size=8, matmul_precision=None), state)
+  assert len(default) == len(highest) and not any('HIGHEST' in d for d in default)
