@@ -310,7 +310,9 @@ def _camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
   tracked COM."""
   com = subtree_com[scene.track_body]
   dirs_cam, _ = _pixel_rays(scene, size, supersample)
-  rd = dirs_cam @ scene.cam_mat.T
+  # dirs_cam @ cam_mat.T written out: a matmul would run on TF32 tensor cores on GPUs.
+  m = scene.cam_mat
+  rd = dirs_cam[:, :1] * m[:, 0] + dirs_cam[:, 1:2] * m[:, 1] + dirs_cam[:, 2:] * m[:, 2]
   return com + scene.cam_offset, rd, com
 
 
