@@ -43,6 +43,9 @@ def main():
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
                       '(benchmarks/trace_summary.py DIR/SIZE_PART --updates 1)')
+  p.add_argument('--hlo', default=None, metavar='DIR',
+                 help="write each (size, part)'s optimised HLO to DIR/SIZE_PART.hlo.txt: what "
+                      "a trace's fusion names compute")
   args = p.parse_args()
 
   solver = {k: v for k, v in (('solver_iterations', args.solver_iterations),
@@ -94,6 +97,10 @@ def main():
     for part in args.parts:
       call_args = (states,) if part == 'render' else (states, jax.random.PRNGKey(1))
       runs.append((n, part, fns[part].lower(*call_args).compile(), call_args))
+      if args.hlo:
+        os.makedirs(args.hlo, exist_ok=True)
+        with open(os.path.join(args.hlo, f'{n}_{part}.hlo.txt'), 'w') as f:
+          f.write(runs[-1][2].as_text())
   n = args.latency_envs
   latency_args = (reset(jax.random.split(jax.random.PRNGKey(0), n)), jnp.zeros((n, env.action_size)))
   step = jax.jit(jax.vmap(env.step)).lower(*latency_args).compile()
