@@ -160,7 +160,7 @@ def test_env_matmuls_are_float32_on_every_device():
   """Every matmul of a step (physics, reward, pixels) is traced at HIGHEST precision, which
   keeps GPUs off TF32; matmul_precision=None leaves JAX's default."""
   env = envs.make('walker_walk', image_size=8)
-  state = env.reset(jax.random.PRNGKey(0))
+  state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))   # shapes suffice for tracing
   highest = _dots(env, state)
   assert len(highest) > 50 and all('Precision.HIGHEST' in d for d in highest)
   default = _dots(envs.make('walker_walk', image_size=8, matmul_precision=None), state)
