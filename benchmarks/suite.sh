@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The GPU measurements still open (BENCHMARKS.md, "Plan for the next GPU time"), as one
+# together.sh call: they compile side by side, then take turns on the device.
+#
+#   bash benchmarks/suite.sh LOGDIR [SECONDS]     # SECONDS: together.sh's time limit (default 420)
+#   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
+#
+# - the GPU's physics against dm_control: solver_parity.py --record, at 'highest' and at JAX's
+#   default (TF32), into LOGDIR/par_*.npz; compare them elsewhere with --compare;
+# - the 16-env step at both precisions (env.py);
+# - the render A/B against OLD_RENDER (a render.py of another commit; skipped when unset), with
+#   the frames saved to LOGDIR/render_ab.npz;
+# - ms per update of the variants never timed on a GPU, with the baseline beside them.
+# Afterwards, for instance: cd /tmp && tar czf $OUT/suite.tgz LOGDIR
+set -u
+logdir=${1:?usage: suite.sh LOGDIR [SECONDS]}
+seconds=${2:-420}
+mkdir -p "$logdir"
+M=XLA_PYTHON_CLIENT_MEM_FRACTION
+U="python benchmarks/update.py --repeats 20 --queue 20"
+E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
+P="python benchmarks/solver_parity.py --settings 10,4"
+cmds=("$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
+      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none")
+if [ -n "${OLD_RENDER:-}" ]; then
+  cmds+=("$M=0.03 python benchmarks/render_ab.py --old $OLD_RENDER --envs 1024 --save $logdir/render_ab.npz")
+fi
+if [ -z "${SMALL:-}" ]; then
+  cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs fkan_pred" "$M=0.07 $U --configs kan_ac"
+         "$M=0.12 $U --configs kan_vis" "$M=0.1 $U --configs fkan_vis"
+         "$M=0.07 $U --configs fkan_pred --set model.fastkan.contraction=per_basis"
+         "$M=0.07 $U --configs kan_ac --set model.kan.contraction=per_basis")
+fi
+XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
