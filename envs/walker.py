@@ -13,7 +13,8 @@ one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
   not (p99 3.6e-2 and 3.2e-2), so (10, 4) keeps one line-search iteration in hand. Under vmap
   every line-search iteration runs for every world, and the solver's while loop waits for
   the slowest one: on one H100, (10, 10) made physics about 10x faster than (100, 50), and
-  (10, 3) made a 16-env agent step 1.54x faster than (10, 10).
+  (10, 3) made a 16-env agent step 1.54x faster than (10, 10), and (10, 4) 1.41x (863 against
+  611 agent steps/s).
   `solver_iterations=100, ls_iterations=50` restores MuJoCo's defaults.
 - Precision: physics, reward and pixels trace under `matmul_precision='highest'` (true float32
   products). JAX's default on Ampere and later GPUs is TF32 for float32 matmuls, which MuJoCo
