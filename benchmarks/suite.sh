@@ -8,6 +8,8 @@
 # - the GPU's physics against dm_control: solver_parity.py --record, at 'highest' and at JAX's
 #   default (TF32), into LOGDIR/par_*.npz; compare them elsewhere with --compare;
 # - the 16-env step at both precisions (env.py);
+# - a trace of the render at 2048 envs with its HLO (which code its largest fusions hold),
+#   summarised into LOGDIR/render_trace.txt;
 # - the render A/B against OLD_RENDER (a render.py of another commit; skipped when unset), with
 #   the frames saved to LOGDIR/render_ab.npz;
 # - ms per update of the variants never timed on a GPU, with the baseline beside them.
@@ -21,7 +23,8 @@ U="python benchmarks/update.py --repeats 20 --queue 20"
 E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
 P="python benchmarks/solver_parity.py --settings 10,4"
 cmds=("$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
-      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none")
+      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none"
+      "$M=0.1 python benchmarks/env.py --sizes 2048 --parts render --repeats 3 --trace $logdir/et --hlo $logdir/eh && python benchmarks/trace_summary.py $logdir/et/2048_render --updates 1 --hlo $logdir/eh/2048_render.hlo.txt --module jit_run_render > $logdir/render_trace.txt")
 if [ -n "${OLD_RENDER:-}" ]; then
   cmds+=("$M=0.03 python benchmarks/render_ab.py --old $OLD_RENDER --envs 1024 --save $logdir/render_ab.npz")
 fi
