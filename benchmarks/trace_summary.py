@@ -1,6 +1,7 @@
 """Summarise a JAX profiler trace (the perfetto JSON that `update.py --trace` writes).
 
 python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [--updates 3] [--top 25] [--hlo FILE]
+python benchmarks/trace_summary.py - --hlo FILE --kernels      # the HLO alone, no trace
 
 Reads every *perfetto_trace.json.gz under the path. Device events are the complete ('X')
 events of processes named like /device:GPU. Prints per update: the kernel count, the busy time
@@ -13,6 +14,11 @@ With `--hlo` (the optimised HLO that `update.py --hlo` writes) each kernel is at
 loop of the program it runs in: the top level, or a while loop (nested loops named
 outer/inner) with its trip count. That splits one update's kernels and time between the
 posterior scan forward and backward, the imagination scan and the rest, in one trace.
+
+With `--kernels` (and `--hlo`, no trace) it counts from the HLO alone which instructions
+launch kernels, per loop (times its trip counts) and per scope of the JAX program that made
+them (their op_name, e.g. RSSM.post_step/RSSM.post_logits): what each part of an update costs
+in launches, on any machine the HLO was copied to.
 """
 
 from __future__ import annotations
@@ -93,6 +99,50 @@ def hlo_regions(text: str) -> dict:
   return {name: region(comp) for name, comp in comp_of.items()}
 
 
+_LAUNCH = re.compile(r'^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*.*?\s(fusion|custom-call|copy)\(')
+_FUSED_CALLEE = re.compile(r'\s(?:fusion|reduce|reduce-window|scatter|sort|map|select-and-scatter|all-reduce)\(.*?(?:calls|to_apply)=%?([\w.\-]+)')
+_OP_NAME = re.compile(r'op_name="([^"]+)"')
+_WRAPPERS = ('jit(', 'jvp(', 'transpose(', 'eval_jaxpr', 'checkpoint', 'vmap(', 'pjit', 'while', 'body',
+             'remat', 'custom_jvp', 'custom_vjp')
+
+
+def kernel_launches(text: str, scope_depth: int = 2) -> list:
+  """[(region, runs per program call, scope)] for each HLO instruction that launches a kernel
+  (a fusion, custom call or copy outside any fused computation), read from optimised HLO text
+  alone, no trace needed. `runs` multiplies the trip counts of the loops around it; `scope` is
+  the first `scope_depth` parts of its op_name with JAX's wrappers (jvp, transpose, ...) left
+  out, e.g. 'RSSM.post_step/RSSM.post_logits'."""
+  regions = hlo_regions(text)
+  fused = set(_FUSED_CALLEE.findall(text))
+  current, out = None, []
+  for line in text.splitlines():
+    m = _COMPUTATION.match(line)
+    if m and '=' not in line.split('{')[0].split('(')[0]:
+      current = m.group(1)
+      continue
+    m = _LAUNCH.match(line)
+    if not m or current in fused:
+      continue
+    region = regions.get(m.group(1), 'top')
+    runs = 1
+    for trip in re.findall(r'\(x(\d+)\)', region):
+      runs *= int(trip)
+    name = _OP_NAME.search(line)
+    parts = [p for p in (name.group(1) if name else '?').split('/')
+             if p and not p.startswith(_WRAPPERS)]
+    out.append((region, runs, '/'.join(parts[:scope_depth]) or '?'))
+  return out
+
+
+def kernel_table(launches, top: int = 25) -> tuple:
+  """Launches per program call by region, and the `top` scopes by launches per call."""
+  by_region, by_scope = collections.Counter(), collections.Counter()
+  for region, runs, scope in launches:
+    by_region[region] += runs
+    by_scope[(region, scope)] += runs
+  return by_region.most_common(), by_scope.most_common(top)
+
+
 def _kernel_ops(event) -> list:
   """Names of the HLO instruction a device event may have run for, best first: the
   profiler's hlo_op argument, then the kernel's own name (XLA names a fusion's kernel after
@@ -163,9 +213,28 @@ def main(argv=None) -> int:
   p.add_argument('--top', type=int, default=25)
   p.add_argument('--device', default='/device:', help='process-name pattern of device events')
   p.add_argument('--hlo', default=None, help='optimised HLO text: kernels and time per loop')
+  p.add_argument('--kernels', action='store_true',
+                 help='with --hlo and no trace: kernel launches per loop and per scope, from the HLO alone')
+  p.add_argument('--scope-depth', type=int, default=2, help='op_name parts that name a scope (--kernels)')
   p.add_argument('--module', default='jit_update',
                  help="the traced program's hlo_module; kernels of others are counted apart")
   args = p.parse_args(argv)
+  if args.kernels:
+    if not args.hlo:
+      p.error('--kernels reads the HLO: give --hlo FILE')
+    try:
+      with open(args.hlo) as f:
+        by_region, by_scope = kernel_table(kernel_launches(f.read(), args.scope_depth), args.top)
+    except FileNotFoundError as e:
+      print(f'trace_summary.py: {e}', file=sys.stderr)
+      return 2
+    print(f'{"launches":>9}  region (per program call)')
+    for region, n in by_region:
+      print(f'{n:>9,}  {region}')
+    print(f'\n{"launches":>9}  region: scope')
+    for (region, scope), n in by_scope:
+      print(f'{n:>9,}  {region}: {scope}')
+    return 0
   try:
     events = load_events(args.path, args.device)
     s = summarise(events, args.updates, args.top)

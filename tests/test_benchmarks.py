@@ -84,3 +84,30 @@ def test_trace_regions_from_hlo():
   assert ('top', 0.5, pytest.approx(0.002)) in rows
   assert ('other programs', 0.5, pytest.approx(0.003)) in rows
   assert ('unattributed', 0.5, pytest.approx(0.0005)) in rows
+
+
+def test_kernel_launches_from_hlo_alone():
+  launches = trace_summary.kernel_launches(HLO)
+  assert sorted((r, n) for r, n, _ in launches) == [
+      ('top', 1), ('while.2 (x4)', 4), ('while.2 (x4)/while.9 (x8)', 32)]
+  by_region, by_scope = trace_summary.kernel_table(launches)
+  assert by_region[0] == ('while.2 (x4)/while.9 (x8)', 32)
+  assert sum(n for _, n in by_region) == 37
+
+
+def test_kernel_table_cli(tmp_path, capsys):
+  path = tmp_path / 'u.hlo.txt'
+  path.write_text(HLO)
+  assert trace_summary.main(['-', '--hlo', str(path), '--kernels']) == 0
+  assert 'while.2 (x4)/while.9 (x8)' in capsys.readouterr().out
+  with pytest.raises(SystemExit):                     # --kernels needs the HLO
+    trace_summary.main(['-', '--kernels'])
+  assert trace_summary.main(['-', '--hlo', str(tmp_path / 'missing'), '--kernels']) == 2
+
+
+def test_kernel_launches_scope_drops_jax_wrappers():
+  hlo = HLO.replace('calls=%fused_add\n  ROOT %while.9',
+                    'calls=%fused_add, metadata={op_name="jit(update)/jvp(jvp())/while/body/'
+                    'RSSM.post_step/RSSM.core/add"}\n  ROOT %while.9')
+  scopes = {s for _, _, s in trace_summary.kernel_launches(hlo, scope_depth=2)}
+  assert 'RSSM.post_step/RSSM.core' in scopes
