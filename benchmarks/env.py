@@ -20,6 +20,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs
+from envs.walker import MATMUL_PRECISIONS
 from benchmarks.common import commit, device_name, device_trace, time_fn, timing_lock, write_jsonl
 
 
@@ -36,7 +37,7 @@ def main():
                  help="default: the env's (envs.make); 100 for MuJoCo's")
   p.add_argument('--ls-iterations', type=int, default=None,
                  help="default: the env's (envs.make); 50 for MuJoCo's")
-  p.add_argument('--matmul-precision', default=None,
+  p.add_argument('--matmul-precision', default=None, choices=('none',) + MATMUL_PRECISIONS,
                  help="the env's float32 matmul precision (default: the env's, 'highest'); "
                       "'none' for JAX's default (TF32 on GPUs)")
   p.add_argument('--out', default=None, help='append JSON lines here')

@@ -24,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs
+from envs.walker import MATMUL_PRECISIONS
 
 _PRECISION_NONE = 'none'
 
@@ -81,6 +82,7 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--settings', nargs='+', default=['100,50', '10,10', '4,8', '2,5'])
   p.add_argument('--matmul-precision', default='highest',
+                 choices=(_PRECISION_NONE,) + MATMUL_PRECISIONS,
                  help=f"the env's float32 matmul precision; '{_PRECISION_NONE}' for JAX's default")
   p.add_argument('--record', default=None, metavar='NPZ',
                  help="save MJX's side (no dm_control needed) for --compare elsewhere")
