@@ -102,8 +102,9 @@ def main():
         os.makedirs(args.hlo, exist_ok=True)
         with open(os.path.join(args.hlo, f'{n}_{part}.hlo.txt'), 'w') as f:
           f.write(runs[-1][2].as_text())
-  n = args.latency_envs
-  latency_args = (reset(jax.random.split(jax.random.PRNGKey(0), n)), jnp.zeros((n, env.action_size)))
+  latency_n = args.latency_envs
+  latency_args = (reset(jax.random.split(jax.random.PRNGKey(0), latency_n)),
+                  jnp.zeros((latency_n, env.action_size)))
   step = jax.jit(jax.vmap(env.step)).lower(*latency_args).compile()
 
   with timing_lock():
@@ -118,9 +119,9 @@ def main():
       for size, part, compiled, call_args in runs:
         with device_trace(os.path.join(args.trace, f'{size}_{part}')):
           jax.block_until_ready(compiled(*call_args))
-  n = args.latency_envs
-  print(f'latency of one agent step at {n} envs: {1e3 * med:.2f} ms')
-  write_jsonl(args.out, dict(base, part='step_latency', num_envs=n, median_s=med, times_s=times))
+  print(f'latency of one agent step at {latency_n} envs: {1e3 * med:.2f} ms')
+  write_jsonl(args.out, dict(base, part='step_latency', num_envs=latency_n, median_s=med,
+                             times_s=times))
 
 
 if __name__ == '__main__':

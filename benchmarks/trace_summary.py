@@ -59,20 +59,23 @@ _CALLEES = re.compile(r'(?:body|to_apply|calls|condition|true_computation|false_
 _TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"')
 
 
-def hlo_regions(text: str) -> dict:
-  """{instruction name: region} from optimised HLO text, where the region is 'top' or the
-  chain of while loops around the instruction, e.g. 'while.3 (x4)/while.9 (x8)'."""
-  comp_of, calls, loops = {}, collections.defaultdict(list), {}
+def _instruction_lines(text: str):
+  """(computation name, line) for every instruction line of optimised HLO text."""
   current = None
   for line in text.splitlines():
     m = _COMPUTATION.match(line)
     if m and '=' not in line.split('{')[0].split('(')[0]:
       current = m.group(1)
-      continue
-    m = _INSTRUCTION.match(line)
-    if not (m and current):
-      continue
-    name = m.group(1)
+    elif current and _INSTRUCTION.match(line):
+      yield current, line
+
+
+def hlo_regions(text: str) -> dict:
+  """{instruction name: region} from optimised HLO text, where the region is 'top' or the
+  chain of while loops around the instruction, e.g. 'while.3 (x4)/while.9 (x8)'."""
+  comp_of, calls, loops = {}, collections.defaultdict(list), {}
+  for current, line in _instruction_lines(text):
+    name = _INSTRUCTION.match(line).group(1)
     comp_of[name] = current
     is_while = re.search(r'=\s*[^=]*\bwhile\(', line) is not None
     if is_while:
@@ -114,12 +117,8 @@ def kernel_launches(text: str, scope_depth: int = 2) -> list:
   out, e.g. 'RSSM.post_step/RSSM.post_logits'."""
   regions = hlo_regions(text)
   fused = set(_FUSED_CALLEE.findall(text))
-  current, out = None, []
-  for line in text.splitlines():
-    m = _COMPUTATION.match(line)
-    if m and '=' not in line.split('{')[0].split('(')[0]:
-      current = m.group(1)
-      continue
+  out = []
+  for current, line in _instruction_lines(text):
     m = _LAUNCH.match(line)
     if not m or current in fused:
       continue
