@@ -152,7 +152,8 @@ class Agent:
     if name in ('encoder', 'decoder'):
       if mod.kind == 'cnn':
         kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel,
-                  cnn_channel_multiple=m.cnn.channel_multiple)
+                  cnn_channel_multiple=m.cnn.channel_multiple,
+                  cnn_decoder_subpixel=m.cnn.decoder_subpixel)
       if name == 'decoder':
         kw['image_shape'] = self.image_shape
         if mod.kind == 'cnn':

@@ -57,6 +57,7 @@ class CNNConfig:
   decoder_stoch_units: int     # the decoder's Linear on the stoch part (official: 2 x units)
   decoder_blocks: int          # groups of the decoder's block-linear map of deter
   channel_multiple: int        # convs pad channels to multiples of this (same values; speed)
+  decoder_subpixel: bool       # decoder's upsample + conv as one sub-pixel conv (same function)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,6 +323,9 @@ def _check_modules(cfg: Config):
   if cfg.model.cnn.channel_multiple < 1:
     raise ConfigError(f'model.cnn.channel_multiple: must be >= 1 (1: no padding), got '
                       f'{cfg.model.cnn.channel_multiple}')
+  if cfg.model.cnn.decoder_subpixel and cfg.model.cnn.kernel % 2 == 0:
+    raise ConfigError(f'model.cnn.kernel: must be odd with model.cnn.decoder_subpixel = true, '
+                      f'got {cfg.model.cnn.kernel}')
   if cfg.env.image_size % 2 ** len(cfg.model.cnn.mults):
     raise ConfigError(f'env.image_size ({cfg.env.image_size}) must be divisible by '
                       f'2^len(model.cnn.mults)')

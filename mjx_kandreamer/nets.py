@@ -96,27 +96,68 @@ class Conv(nn.Module):
   the convolution and the output is sliced back: the same values and gradients (the padded
   weights are constant zeros, not parameters), but GPU convolution libraries pick tensor-core
   kernels for channel counts like 8 where 3 (the RGB image in, the image out) gets generic ones.
+
+  With `upsample` the layer is the decoder's nearest-2x upsample followed by the conv,
+  computed in its sub-pixel form (`_subpixel_kernel`): one conv on the low-resolution input
+  with a 3x3 kernel (for k = 5) and 4x the output channels, then depth-to-space. The same
+  function of the same parameters; per output pixel 9 taps instead of 25, on a quarter of the
+  positions, and the upsampled image is never built (0.36x the FLOPs, forward and backward).
   """
   features: int
   kernel: int = 5
   dtype: Any = jnp.float32
   channel_multiple: int = 1
+  upsample: bool = False
 
   @nn.compact
   def __call__(self, x):
     k, cin, cout = self.kernel, x.shape[-1], self.features
     w = self.param('kernel', dreamer_init((0, 1, 2)), (k, k, cin, cout), jnp.float32)
     b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
+    if self.upsample:            # taps summed in float32, before the cast
+      w = _subpixel_kernel(w)
     x, w = x.astype(self.dtype), w.astype(self.dtype)
+    conv_out = w.shape[-1]
     m = self.channel_multiple
-    pad_in, pad_out = -cin % m, -cout % m
+    pad_in, pad_out = -cin % m, -conv_out % m
     if pad_in:
       x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad_in)])
     if pad_in or pad_out:
       w = jnp.pad(w, ((0, 0), (0, 0), (0, pad_in), (0, pad_out)))
     y = jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME',
-                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
-    return y[..., :cout] + b.astype(self.dtype)
+                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))[..., :conv_out]
+    if self.upsample:            # [N, H, W, (p, q, C)] -> [N, 2H, 2W, C]: phase p of row 2i + p
+      n, h, wd = y.shape[:3]
+      y = y.reshape(n, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * wd, cout)
+    return y + b.astype(self.dtype)
+
+
+def _subpixel_taps(kernel: int) -> np.ndarray:
+  """m [2, t, kernel] of 0/1: m[p, a, d] = 1 where tap d of a SAME conv `kernel` wide over a
+  nearest-2x upsampled axis, at output row 2i + p, reads source row i + a - t // 2. Tap d
+  reads upsampled row 2i + p + d - kernel // 2, that is source row i + (p + d - kernel // 2) // 2;
+  for an odd kernel the offsets are symmetric (t = 3 for 5, 5 for 7), so the result is a SAME
+  conv of the source."""
+  if kernel % 2 == 0:
+    raise ValueError(f'sub-pixel conv: the kernel size must be odd, got {kernel}')
+  half = kernel // 2
+  offsets = [[(p + d - half) // 2 for d in range(kernel)] for p in (0, 1)]
+  taps = 2 * max(max(o) for o in offsets) + 1
+  m = np.zeros((2, taps, kernel), np.float32)
+  for p in (0, 1):
+    for d, o in enumerate(offsets[p]):
+      m[p, o + taps // 2, d] = 1.0
+  return m
+
+
+def _subpixel_kernel(w):
+  """The [k, k, I, O] kernel of conv(upsample2(x)) as the [t, t, I, 4 O] kernel of a SAME conv
+  of x whose output channel (p, q, o) is output phase (p, q): the taps of each phase that read
+  the same source pixel summed (t = 3 for k = 5; zero padding of x matches that of the
+  upsampled image, so borders agree exactly)."""
+  m = jnp.asarray(_subpixel_taps(w.shape[0]))
+  sub = jnp.einsum('pad,qbe,deio->abipqo', m, m, w)
+  return sub.reshape(*sub.shape[:3], -1)
 
 
 def _max_pool2(x):
@@ -166,6 +207,7 @@ class ConvDecoder(nn.Module):
   stoch_units: int = 512
   blocks: int = 8
   channel_multiple: int = 1
+  subpixel: bool = True
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -192,12 +234,19 @@ class ConvDecoder(nn.Module):
     x = x0 + x1.reshape(-1, side, side, chans[0])
     x = nn.silu(RMSNorm(dtype=self.dtype, name='norm_in')(x))
     for i, c in enumerate(chans[1:]):
-      x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-      x = Conv(c, self.kernel, self.dtype, self.channel_multiple, name=f'conv{i}')(x)
+      x = self._upsample_conv(x, c, f'conv{i}')
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
-    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    x = Conv(self.image_shape[-1], self.kernel, self.dtype, self.channel_multiple, name='out')(x)
+    x = self._upsample_conv(x, self.image_shape[-1], 'out')
     return jax.nn.sigmoid(x.astype(jnp.float32)).reshape(*lead, *self.image_shape)
+
+  def _upsample_conv(self, x, features, name):
+    """Nearest-2x upsample, then Conv 5x5: in one sub-pixel conv (Conv's `upsample`) unless
+    `subpixel` is off."""
+    if self.subpixel:
+      return Conv(features, self.kernel, self.dtype, self.channel_multiple, upsample=True,
+                  name=name)(x)
+    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+    return Conv(features, self.kernel, self.dtype, self.channel_multiple, name=name)(x)
 
 
 class KANEncoder(nn.Module):
@@ -250,6 +299,7 @@ def _check(module, kind, width, depth, allowed):
 def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
                   *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
                   cnn_kernel: int = 5, cnn_channel_multiple: int = 1,
+                  cnn_decoder_subpixel: bool = True,
                   image_shape: Sequence[int] = (64, 64, 3),
                   deter: int | None = None, decoder_stoch_units: int = 512,
                   decoder_blocks: int = 8, grid_size: int | None = None,
@@ -301,6 +351,6 @@ def make_backbone(module: str, kind: str, width: int | None = None, depth: int |
     if deter is None:
       raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
     return ConvDecoder(deter, tuple(image_shape), cnn_depth, tuple(cnn_mults), cnn_kernel,
-                       decoder_stoch_units, decoder_blocks, cnn_channel_multiple, dtype=dtype,
-                       name=module)
+                       decoder_stoch_units, decoder_blocks, cnn_channel_multiple,
+                       cnn_decoder_subpixel, dtype=dtype, name=module)
   return KANDecoder(width, depth, kind, tuple(image_shape), kw, dtype=dtype, name=module)

@@ -73,6 +73,40 @@ def test_conv_matches_flax_and_channel_padding_changes_nothing():
   np.testing.assert_array_equal(nets._max_pool2(y), nn.max_pool(y, (2, 2), (2, 2)))
 
 
+@pytest.mark.parametrize('kernel,multiple', [(5, 1), (5, 8), (3, 1), (7, 1)])
+def test_subpixel_conv_is_upsample_then_conv(kernel, multiple):
+  """Conv(upsample=True) of x equals Conv of x nearest-2x upsampled (the direct form the
+  decoder had): values and gradients, borders included, same parameters."""
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 6, 5))
+  up = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+  direct = nets.Conv(3, kernel, channel_multiple=multiple)
+  sub = nets.Conv(3, kernel, channel_multiple=multiple, upsample=True)
+  p = direct.init(jax.random.PRNGKey(1), up)
+  p = jax.tree.map(lambda t: t + jax.random.normal(jax.random.PRNGKey(2), t.shape), p)
+  assert jax.tree.map(jnp.shape, sub.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)
+  loss = lambda f, x: lambda p, x_: jnp.sum(jnp.sin(f(p, x_)))
+  want = jax.value_and_grad(loss(direct.apply, up))(p, up)
+  got = jax.value_and_grad(loss(sub.apply, x))(p, x)
+  assert sub.apply(p, x).shape == (2, 12, 12, 3)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4), got, want)
+  # The taps: each of the k taps per axis and phase lands on exactly one source offset.
+  taps = nets._subpixel_taps(kernel)
+  np.testing.assert_array_equal(taps.sum(1), np.ones((2, kernel)))
+  with pytest.raises(ValueError, match='odd'):
+    nets._subpixel_taps(4)
+
+
+def test_cnn_decoder_subpixel_equals_direct():
+  """The decoder with its sub-pixel convs is the decoder with upsample + conv: same parameter
+  tree, same images (float32)."""
+  feat = jax.random.normal(jax.random.PRNGKey(0), (3, 64 + 32))
+  kw = dict(deter=64, image_shape=(32, 32, 3), depth=4, mults=(2, 2, 2), stoch_units=16, blocks=4)
+  direct, sub = nets.ConvDecoder(**kw, subpixel=False), nets.ConvDecoder(**kw, subpixel=True)
+  p = direct.init(jax.random.PRNGKey(1), feat)
+  assert jax.tree.map(jnp.shape, sub.init(jax.random.PRNGKey(1), feat)) == jax.tree.map(jnp.shape, p)
+  np.testing.assert_allclose(sub.apply(p, feat), direct.apply(p, feat), atol=1e-5)
+
+
 def test_cnn_decoder_needs_deter():
   with pytest.raises(ValueError, match='decoder.*deter'):
     nets.make_backbone('decoder', 'cnn')
