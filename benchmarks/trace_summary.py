@@ -106,7 +106,7 @@ _LAUNCH = re.compile(r'^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*.*?\s(fusion|custom-ca
 _FUSED_CALLEE = re.compile(r'\s(?:fusion|reduce|reduce-window|scatter|sort|map|select-and-scatter|all-reduce)\(.*?(?:calls|to_apply)=%?([\w.\-]+)')
 _OP_NAME = re.compile(r'op_name="([^"]+)"')
 _WRAPPERS = ('jit(', 'jvp(', 'transpose(', 'eval_jaxpr', 'checkpoint', 'vmap(', 'pjit', 'while', 'body',
-             'remat', 'custom_jvp', 'custom_vjp')
+             'remat', 'custom_jvp', 'custom_vjp', 'closed_call')
 
 
 def kernel_launches(text: str, scope_depth: int = 2) -> list:

@@ -108,6 +108,20 @@ def test_kernel_table_cli(tmp_path, capsys):
 def test_kernel_launches_scope_drops_jax_wrappers():
   hlo = HLO.replace('calls=%fused_add\n  ROOT %while.9',
                     'calls=%fused_add, metadata={op_name="jit(update)/jvp(jvp())/while/body/'
-                    'RSSM.post_step/RSSM.core/add"}\n  ROOT %while.9')
+                    'closed_call/RSSM.post_step/RSSM.core/add"}\n  ROOT %while.9')
   scopes = {s for _, _, s in trace_summary.kernel_launches(hlo, scope_depth=2)}
   assert 'RSSM.post_step/RSSM.core' in scopes
+
+
+def test_gpu_hlo_without_cuda_plugin_says_what_to_install(monkeypatch):
+  """Where JAX has no CUDA compiler (CI), gpu_hlo.py stops with the pip line to fix it; a bad
+  --target-config path is refused by name before anything is built."""
+  import importlib.util
+  from benchmarks import gpu_hlo
+  with pytest.raises(SystemExit) as e:
+    gpu_hlo.main(['--configs', 'smoke', '--target-config', '/nonexistent/target.txtpb'])
+  assert e.value.code == 2
+  if importlib.util.find_spec('jax_plugins') is not None:
+    pytest.skip('the CUDA plugin is installed here: gpu_hlo.py would compile')
+  with pytest.raises(SystemExit, match=r"pip install 'jax\[cuda12\]=="):
+    gpu_hlo.main(['--configs', 'smoke'])

@@ -1,0 +1,128 @@
+"""Compile a config's update for an H100 on a machine without a GPU, and count its kernels.
+
+python benchmarks/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
+python benchmarks/gpu_hlo.py --configs baseline --set model.cnn.decoder_subpixel=false
+XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
+
+XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
+compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
+would run, its fusions and loops included, so its kernel launches per loop and per scope
+(`trace_summary.kernel_launches`) can be counted here and levers compared before any GPU
+time is spent. What it cannot give: autotuning (gemm and convolution configurations are
+XLA's defaults, not the ones measured on the device) and any time. Checked against the
+H100's own HLO of the same update (BENCHMARKS.md): 1,856 / 1,544 / 1,256 launches in the
+posterior scan forward / top level / scan backward here, 1,856 / 1,548 / 1,256 there.
+
+Needs JAX's CUDA plugin beside a CPU jaxlib of the same version (`pip install -e '.[gpu]'`);
+no GPU, driver or CUDA install. The device description (`H100_SXM`) is the H100 80GB HBM3's:
+132 SMs, 50 MiB L2, compute capability 9.0; `--target-config FILE` takes another in the same
+text-proto form (xla.GpuTargetConfigProto).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# Before JAX starts: the CUDA plugin's start-up check of the driver fails where there is none,
+# and compiling needs no driver.
+os.environ.setdefault('JAX_SKIP_CUDA_CONSTRAINTS_CHECK', '1')
+
+H100_SXM = """
+gpu_device_info {
+  threads_per_block_limit: 1024
+  threads_per_warp: 32
+  shared_memory_per_block: 49152
+  shared_memory_per_core: 233472
+  threads_per_core_limit: 2048
+  core_count: 132
+  fpus_per_core: 128
+  block_dim_limit_x: 2147483647
+  block_dim_limit_y: 65535
+  block_dim_limit_z: 65535
+  memory_bandwidth: 3352320000000
+  l2_cache_size: 52428800
+  clock_rate_ghz: 1.98
+  device_memory_size: 84929347584
+  shared_memory_per_block_optin: 232448
+  cuda_compute_capability { major: 9 minor: 0 }
+  registers_per_core_limit: 65536
+  registers_per_block_limit: 65536
+}
+platform_name: "CUDA"
+dnn_version_info { major: 9 minor: 8 }
+runtime_version { major: 12 minor: 9 }
+device_description_str: "NVIDIA H100 80GB HBM3"
+"""
+
+
+def gpu_topology(target_config: str):
+  """A one-GPU topology of the described device, made without touching a GPU."""
+  from jax.experimental import topologies
+  try:
+    return topologies.get_topology_desc(platform='cuda', target_config=target_config,
+                                        topology='1x1x1')
+  except NotImplementedError as e:
+    import jax
+    raise SystemExit(f'gpu_hlo.py: no CUDA compiler in this JAX ({e}); install the plugin of the '
+                     f"same version: pip install 'jax[cuda12]=={jax.__version__}'") from None
+
+
+def compile_update(name: str, overrides, target_config: str) -> tuple:
+  """(optimised HLO text, compile seconds) of `agent.update` for config `name`, compiled
+  for the described GPU at the config's real sizes (benchmarks/update.py's batch)."""
+  import jax
+  from jax.experimental import topologies
+  from jax.sharding import NamedSharding, PartitionSpec
+  from benchmarks.update import fake_batch
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config
+  cfg = config.load(name, overrides)
+  agent = agent_lib.Agent(cfg, 6)
+  mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
+  on_gpu = NamedSharding(mesh, PartitionSpec())
+  shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k), k),
+                          jax.random.PRNGKey(0))
+  abstract = jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)
+  t0 = time.perf_counter()
+  compiled = jax.jit(agent.update, donate_argnums=0).lower(*abstract).compile()
+  return compiled.as_text(), time.perf_counter() - t0
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--configs', nargs='+', default=['baseline'])
+  p.add_argument('--set', dest='overrides', action='append', default=[])
+  p.add_argument('--out', default=None, metavar='DIR', help='write DIR/CONFIG.hlo.txt')
+  p.add_argument('--target-config', default=None, metavar='FILE',
+                 help='GpuTargetConfigProto text of the device (default: an H100 80GB HBM3)')
+  p.add_argument('--top', type=int, default=12, help='scopes to list per config')
+  p.add_argument('--scope-depth', type=int, default=2)
+  args = p.parse_args(argv)
+  target = H100_SXM
+  if args.target_config:
+    try:
+      with open(args.target_config) as f:
+        target = f.read()
+    except OSError as e:
+      p.error(f'--target-config: {e}')
+  from benchmarks.trace_summary import kernel_launches, kernel_table
+  for name in args.configs:
+    text, seconds = compile_update(name, args.overrides, target)
+    if args.out:
+      os.makedirs(args.out, exist_ok=True)
+      with open(os.path.join(args.out, f'{name}.hlo.txt'), 'w') as f:
+        f.write(text)
+    regions, scopes = kernel_table(kernel_launches(text, args.scope_depth), args.top)
+    print(json.dumps(dict(config=name, overrides=args.overrides,
+                          xla_flags=os.environ.get('XLA_FLAGS', ''), compile_s=round(seconds, 1),
+                          launches=sum(n for _, n in regions), regions=dict(regions))))
+    for (region, scope), n in scopes:
+      print(f'{n:>9,}  {region}: {scope}')
+
+
+if __name__ == '__main__':
+  main()
