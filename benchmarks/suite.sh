@@ -13,7 +13,8 @@
 # - the render A/B against OLD_RENDER (a render.py of another commit; skipped when unset), with
 #   the frames saved to LOGDIR/render_ab.npz;
 # - ms per update of the variants never timed on a GPU, with the baseline beside them, and two
-#   baseline levers: the decoder without its sub-pixel form, and cuBLAS for the gemms (no Triton).
+#   baseline levers: the decoder without its sub-pixel form, the per-tensor optimizer, and cuBLAS
+#   for the gemms (no Triton).
 # Afterwards, for instance: cd /tmp && tar czf $OUT/suite.tgz LOGDIR
 set -u
 logdir=${1:?usage: suite.sh LOGDIR [SECONDS]}
@@ -31,6 +32,7 @@ if [ -n "${OLD_RENDER:-}" ]; then
 fi
 if [ -z "${SMALL:-}" ]; then
   cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
+         "$M=0.07 $U --configs baseline --set optim.packed=false"
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"
          "$M=0.07 $U --configs fkan_pred" "$M=0.07 $U --configs kan_ac"
          "$M=0.12 $U --configs kan_vis" "$M=0.1 $U --configs fkan_vis"

@@ -134,8 +134,8 @@ class Agent:
       self.heads[name] = heads.Head(name, kw.pop('kind'), kw.pop('width'), kw.pop('depth'),
                                     n_out, scale, kw, self.dtype)
     o = cfg.optim
-    self.optimizer = optim.make_optimizer(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2,
-                                          pmin=o.agc_pmin)
+    make = optim.make_packed_optimizer if o.packed else optim.make_optimizer
+    self.optimizer = make(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2, pmin=o.agc_pmin)
 
   def _module_cfg(self, name):
     return getattr(self.cfg.model, 'continue_' if name == 'continue' else name)
@@ -354,7 +354,9 @@ class Agent:
     mix = jnp.where(state.updates % ac.slow_critic_every == 0, ac.slow_critic_rate, 0.0)
     slow = jax.tree_util.tree_map(lambda s, p: (1 - mix) * s + mix * p, state.slow_critic,
                                   params['critic'])
-    grad_norm = optax.global_norm(grads)
+    # Packed, the norm reuses the optimizer's packed gradients (XLA computes the pack once).
+    grad_norm = (jnp.linalg.norm(optim.pack(grads)) if self.cfg.optim.packed
+                 else optax.global_norm(grads))
     metrics = dict(metrics, **{'opt/grad_norm': grad_norm,
                                'opt/finite': jnp.isfinite(grad_norm) & jnp.isfinite(metrics['loss/total'])})
     return AgentState(params, slow, opt_state, retnorm, state.updates + 1), metrics, latents

@@ -141,6 +141,7 @@ class OptimConfig:
   eps: float
   beta1: float
   beta2: float
+  packed: bool                 # all tensors in one vector (optim.py; same updates)
 
 
 @dataclasses.dataclass(frozen=True)
