@@ -8,8 +8,8 @@
 # - the GPU's physics against dm_control: solver_parity.py --record, at 'highest' and at JAX's
 #   default (TF32), into LOGDIR/par_*.npz; compare them elsewhere with --compare;
 # - the 16-env step at both precisions (env.py);
-# - a trace of the render at 2048 envs with its HLO (which code its largest fusions hold),
-#   summarised into LOGDIR/render_trace.txt;
+# - with RENDER_TRACE=1, a trace of the render at 2048 envs with its HLO (which code its largest
+#   fusions hold), summarised into LOGDIR/render_trace.txt;
 # - the render A/B against OLD_RENDER (a render.py of another commit; skipped when unset), with
 #   the frames saved to LOGDIR/render_ab.npz;
 # - ms per update of the variants never timed on a GPU, with the baseline beside them, and two
@@ -25,8 +25,10 @@ U="python benchmarks/update.py --repeats 20 --queue 20"
 E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
 P="python benchmarks/solver_parity.py --settings 10,4"
 cmds=("$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
-      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none"
-      "$M=0.1 python benchmarks/env.py --sizes 2048 --parts render --repeats 3 --trace $logdir/et --hlo $logdir/eh && python benchmarks/trace_summary.py $logdir/et/2048_render --updates 1 --hlo $logdir/eh/2048_render.hlo.txt --module jit_run_render > $logdir/render_trace.txt")
+      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none")
+if [ -n "${RENDER_TRACE:-}" ]; then
+  cmds+=("$M=0.1 python benchmarks/env.py --sizes 2048 --parts render --repeats 3 --trace $logdir/et --hlo $logdir/eh && python benchmarks/trace_summary.py $logdir/et/2048_render --updates 1 --hlo $logdir/eh/2048_render.hlo.txt --module jit_run_render > $logdir/render_trace.txt")
+fi
 if [ -n "${OLD_RENDER:-}" ]; then
   cmds+=("$M=0.03 python benchmarks/render_ab.py --old $OLD_RENDER --envs 1024 --save $logdir/render_ab.npz")
 fi
@@ -36,7 +38,6 @@ if [ -z "${SMALL:-}" ]; then
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"
          "$M=0.07 $U --configs fkan_pred" "$M=0.07 $U --configs kan_ac"
          "$M=0.12 $U --configs kan_vis" "$M=0.1 $U --configs fkan_vis"
-         "$M=0.07 $U --configs fkan_pred --set model.fastkan.contraction=per_basis"
          "$M=0.07 $U --configs kan_ac --set model.kan.contraction=per_basis")
 fi
 XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
