@@ -197,7 +197,8 @@ class ConvDecoder(nn.Module):
   The (4, 4, C) seed image is the sum of a block-linear map of deter (`blocks` groups, each
   filling C / blocks channels) and Linear(stoch_units) -> RMSNorm -> SiLU -> Linear of the
   stoch part; then RMSNorm -> SiLU, stages of nearest-2x upsample + Conv 5x5 + RMSNorm + SiLU,
-  a last upsample and Conv 5x5 to 3 channels, sigmoid.
+  a last upsample and Conv 5x5 to 3 channels, sigmoid. With `subpixel` (the default) each
+  upsample + conv runs as one sub-pixel conv (Conv's `upsample`): the same function.
   """
   deter: int
   image_shape: Sequence[int] = (64, 64, 3)
