@@ -2,11 +2,15 @@
 
 git show 91ef62d:envs/render.py > /tmp/render_old.py
 python benchmarks/render_ab.py --old /tmp/render_old.py --envs 4096 [--save ab.npz]
+MUJOCO_GL=egl python benchmarks/render_ab.py --against-mujoco ab.npz    # elsewhere, afterwards
 
 Both render the same 64 walker poses (random joint angles and heights, MuJoCo's forward
 kinematics), tiled to --envs, jitted and vmapped, warm; the two are timed in turns, median of
 --repeats. --save writes the first 64 frames of each and the poses (geom_xpos, geom_xmat,
-subtree_com), to compare both against MuJoCo's renderer elsewhere.
+subtree_com). --against-mujoco reads such a file (from a GPU, say) on a machine with MuJoCo's
+renderer: it renders the same poses with MuJoCo (camera 0) and with this checkout's ray caster
+here, and prints for each set of frames the mean absolute error against MuJoCo (0-255) and the
+share of pixels more than 8/255 away from this machine's frames.
 """
 
 import argparse
@@ -28,7 +32,9 @@ def load_module(path, name='render_old'):
   return module
 
 
-def poses(model, count=64, seed=0):
+def poses(model, count=64, seed=0, each=None):
+  """[(geom_xpos, geom_xmat, subtree_com)] of `count` random walker poses; `each(data)` is
+  called on every pose's MjData (after forward kinematics) when given."""
   import mujoco
   import numpy as np
   data = mujoco.MjData(model)
@@ -39,18 +45,66 @@ def poses(model, count=64, seed=0):
     data.qpos[:] = model.qpos0 + rng.uniform(-0.5, 0.5, model.nq)
     data.qpos[1] = rng.uniform(0.2, 1.2)           # rootz: on the floor to airborne
     mujoco.mj_forward(model, data)
+    if each is not None:
+      each(data)
     out.append((data.geom_xpos.copy(), data.geom_xmat.reshape(-1, 3, 3).copy(),
                 data.subtree_com.copy()))
   return out
 
 
+def against_mujoco(path: str) -> dict:
+  """Saved frames (`--save`) against MuJoCo's renderer and this machine's ray caster, on the
+  same poses (checked against the saved ones)."""
+  import jax
+  import mujoco
+  import numpy as np
+  from envs import render
+  saved = np.load(path)
+  model = mujoco.MjModel.from_xml_path(os.path.join(os.path.dirname(render.__file__), 'assets', 'walker.xml'))
+  size = saved['new'].shape[1]
+  renderer, reference = mujoco.Renderer(model, size, size), []
+
+  def draw(data):
+    renderer.update_scene(data, camera=0)
+    reference.append(renderer.render().copy())
+  try:
+    ps = poses(model, count=saved['new'].shape[0], each=draw)
+  finally:
+    renderer.close()
+  pose_diff = float(np.abs(np.stack([q[0] for q in ps]) - saved['geom_xpos']).max())
+  if pose_diff > 1e-5:
+    raise ValueError(f'{path}: its poses are not those of poses() (max |geom_xpos diff| {pose_diff:.3g})')
+  options = render.RenderOptions()
+  scene = render.make_scene(model, options)
+  here = np.asarray(jax.jit(jax.vmap(lambda *a: render.render(scene, options, *a)))(
+      saved['geom_xpos'], saved['geom_xmat'], saved['subtree_com'])).astype(float)
+  reference = np.stack(reference).astype(float)
+  out = {}
+  for name, frames in (('saved old', saved['old']), ('saved new', saved['new']), ('here', here)):
+    frames = frames.astype(float)
+    mae = np.abs(frames - reference).mean(axis=(1, 2, 3))
+    out[name] = dict(mae_mean=round(float(mae.mean()), 3), mae_max=round(float(mae.max()), 3),
+                     frac_pixels_over_8_vs_here=float((np.abs(frames - here).max(-1) > 8).mean()))
+  return out
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument('--old', required=True, help='path of the other render.py')
+  p.add_argument('--old', default=None, help='path of the other render.py')
   p.add_argument('--envs', type=int, default=4096)
   p.add_argument('--repeats', type=int, default=10)
   p.add_argument('--save', default=None, metavar='NPZ')
+  p.add_argument('--against-mujoco', default=None, metavar='NPZ',
+                 help="compare a --save file's frames with MuJoCo's renderer (no timing)")
   args = p.parse_args(argv)
+  if args.against_mujoco:
+    if not os.path.isfile(args.against_mujoco):
+      p.error(f'--against-mujoco {args.against_mujoco}: no such file')
+    print(json.dumps(dict(bench='render_ab_vs_mujoco', file=args.against_mujoco,
+                          **against_mujoco(args.against_mujoco))))
+    return
+  if args.old is None:
+    p.error('--old is required (or --against-mujoco NPZ)')
   if not os.path.isfile(args.old):
     p.error(f'--old {args.old}: no such file')
   if args.envs < 64 or args.envs % 64:

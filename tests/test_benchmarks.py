@@ -125,3 +125,29 @@ def test_gpu_hlo_without_cuda_plugin_says_what_to_install(monkeypatch):
     pytest.skip('the CUDA plugin is installed here: gpu_hlo.py would compile')
   with pytest.raises(SystemExit, match=r"pip install 'jax\[cuda12\]=="):
     gpu_hlo.main(['--configs', 'smoke'])
+
+
+def test_render_ab_saves_frames_and_compares_them_with_mujoco(tmp_path, capsys):
+  """render_ab.py --save writes frames and poses; --against-mujoco reads them back and scores
+  them against MuJoCo's renderer and this machine's ray caster (the same render.py on both
+  sides here, so no pixel differs)."""
+  mujoco = pytest.importorskip('mujoco')
+  from benchmarks import render_ab
+  from envs import render
+  model = mujoco.MjModel.from_xml_path(render.__file__.replace('render.py', 'assets/walker.xml'))
+  try:
+    mujoco.Renderer(model, 8, 8).close()
+  except Exception as e:  # pragma: no cover - a machine without EGL
+    pytest.skip(f'MuJoCo renderer unavailable: {e}')
+  saved = tmp_path / 'ab.npz'
+  render_ab.main(['--old', render.__file__, '--envs', '64', '--repeats', '1', '--save', str(saved)])
+  assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['max_diff'] == 0
+  render_ab.main(['--against-mujoco', str(saved)])
+  result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  for name in ('saved old', 'saved new', 'here'):
+    assert result[name]['frac_pixels_over_8_vs_here'] == 0.0
+    assert 0 < result[name]['mae_mean'] <= 8 and result[name]['mae_max'] <= 12
+  with pytest.raises(SystemExit):
+    render_ab.main(['--against-mujoco', str(tmp_path / 'missing.npz')])
+  with pytest.raises(SystemExit):                 # neither --old nor --against-mujoco
+    render_ab.main([])
