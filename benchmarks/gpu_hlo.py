@@ -3,6 +3,7 @@
 python benchmarks/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
 python benchmarks/gpu_hlo.py --configs baseline --set model.cnn.decoder_subpixel=false
 XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
+python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -17,13 +18,20 @@ Needs JAX's CUDA plugin beside a CPU jaxlib of the same version (`pip install -e
 no GPU, driver or CUDA install. The device description (`H100_SXM`) is the H100 80GB HBM3's:
 132 SMs, 50 MiB L2, compute capability 9.0; `--target-config FILE` takes another in the same
 text-proto form (xla.GpuTargetConfigProto).
+
+With `--render N` it compiles the env's render of N frames (inside a loop, as benchmarks/env.py
+times it) and also lists each kernel of the loop body with the bytes it writes: the render is
+bound by its per-pixel intermediates, and this shows how many there are.
 """
 
 import argparse
 import json
 import os
+import re
 import sys
 import time
+
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # Before JAX starts: the CUDA plugin's start-up check of the driver fails where there is none,
@@ -92,6 +100,58 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   return compiled.as_text(), time.perf_counter() - t0
 
 
+def compile_render(envs_count: int, target_config: str) -> tuple:
+  """(optimised HLO text, compile seconds) of `envs_count` walker frames rendered in a loop of
+  two iterations over distinct poses (benchmarks/env.py's render part)."""
+  import jax
+  import jax.numpy as jnp
+  from jax.experimental import topologies
+  from jax.sharding import NamedSharding, PartitionSpec
+  import envs
+  env = envs.make('walker_walk')
+  mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
+  on_gpu = NamedSharding(mesh, PartitionSpec())
+  data = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count)
+                        ).pipeline_state
+  poses = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu)
+           for x in (data.geom_xpos, data.geom_xmat, data.subtree_com)]
+
+  def run(xpos, xmat, com):
+    frame = lambda a, b, c: env.render(data.replace(geom_xpos=a, geom_xmat=b, subtree_com=c))
+    def body(i, _):
+      images = jax.vmap(frame)(xpos + 1e-4 * i.astype(jnp.float32), xmat, com)
+      return i + 1, jnp.sum(images, dtype=jnp.int32)
+    return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=2)[1]
+  t0 = time.perf_counter()
+  compiled = jax.jit(run).lower(*poses).compile()
+  return compiled.as_text(), time.perf_counter() - t0
+
+
+_BYTES = {'pred': 1, 's8': 1, 'u8': 1, 'bf16': 2, 'f16': 2, 's32': 4, 'u32': 4, 'f32': 4}
+
+
+def written_bytes(line: str) -> int:
+  """Bytes of the result shape(s) of one HLO instruction line."""
+  result = line.split('=', 1)[1].split('(', 1)[0] if ' = (' not in line else \
+      line.split('=', 1)[1].split(') ', 1)[0]
+  total = 0
+  for dtype, dims in re.findall(r'\b(pred|s8|u8|bf16|f16|s32|u32|f32)\[([\d,]*)\]', result):
+    total += _BYTES[dtype] * int(np.prod([int(d) for d in dims.split(',') if d]))
+  return total
+
+
+def loop_kernels(text: str) -> list:
+  """[(instruction, bytes written)] of the kernels launched inside while loops."""
+  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
+  regions, fused = hlo_regions(text), set(_FUSED_CALLEE.findall(text))
+  out = []
+  for comp, line in _instruction_lines(text):
+    m = _LAUNCH.match(line)
+    if m and comp not in fused and regions.get(m.group(1), 'top') != 'top':
+      out.append((m.group(1), written_bytes(line)))
+  return out
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--configs', nargs='+', default=['baseline'])
@@ -99,6 +159,8 @@ def main(argv=None):
   p.add_argument('--out', default=None, metavar='DIR', help='write DIR/CONFIG.hlo.txt')
   p.add_argument('--target-config', default=None, metavar='FILE',
                  help='GpuTargetConfigProto text of the device (default: an H100 80GB HBM3)')
+  p.add_argument('--render', type=int, default=None, metavar='N',
+                 help="compile the env's render of N frames instead of the configs' updates")
   p.add_argument('--top', type=int, default=12, help='scopes to list per config')
   p.add_argument('--scope-depth', type=int, default=2)
   args = p.parse_args(argv)
@@ -110,6 +172,21 @@ def main(argv=None):
     except OSError as e:
       p.error(f'--target-config: {e}')
   from benchmarks.trace_summary import kernel_launches, kernel_table
+  if args.render is not None:
+    if args.render < 1:
+      p.error(f'--render {args.render}: must be >= 1')
+    text, seconds = compile_render(args.render, target)
+    if args.out:
+      os.makedirs(args.out, exist_ok=True)
+      with open(os.path.join(args.out, f'render_{args.render}.hlo.txt'), 'w') as f:
+        f.write(text)
+    kernels = loop_kernels(text)
+    print(json.dumps(dict(program='render', envs=args.render, compile_s=round(seconds, 1),
+                          kernels_per_frame_batch=len(kernels),
+                          mb_written_per_frame_batch=round(sum(b for _, b in kernels) / 1e6, 1))))
+    for name, written in kernels:
+      print(f'{written / 1e6:>9.1f} MB  {name}')
+    return
   for name in args.configs:
     text, seconds = compile_update(name, args.overrides, target)
     if args.out:

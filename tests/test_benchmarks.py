@@ -151,3 +151,13 @@ def test_render_ab_saves_frames_and_compares_them_with_mujoco(tmp_path, capsys):
     render_ab.main(['--against-mujoco', str(tmp_path / 'missing.npz')])
   with pytest.raises(SystemExit):                 # neither --old nor --against-mujoco
     render_ab.main([])
+
+
+def test_gpu_hlo_written_bytes_of_one_and_several_results():
+  from benchmarks import gpu_hlo
+  one = '  %loop_divide_fusion = f32[2048,4096,3]{2,1,0} fusion(%p.1, %p.2), kind=kLoop, calls=%f'
+  several = ('  %fusion.7 = (pred[2048,4096]{1,0}, f32[2048,4096]{1,0}, s32[2,3]{1,0}) '
+             'fusion(%a), kind=kLoop, calls=%g')
+  assert gpu_hlo.written_bytes(one) == 4 * 2048 * 4096 * 3
+  assert gpu_hlo.written_bytes(several) == 2048 * 4096 * (1 + 4) + 4 * 6
+  assert gpu_hlo.written_bytes('  ROOT %c = pred[] fusion(%x), kind=kLoop, calls=%h') == 1
