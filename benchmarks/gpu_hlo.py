@@ -78,19 +78,24 @@ def gpu_topology(target_config: str):
                      f"same version: pip install 'jax[cuda12]=={jax.__version__}'") from None
 
 
+def gpu_sharding(target_config: str):
+  """A sharding that places arrays on the described GPU (for abstract arguments)."""
+  from jax.experimental import topologies
+  from jax.sharding import NamedSharding, PartitionSpec
+  mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
+  return NamedSharding(mesh, PartitionSpec())
+
+
 def compile_update(name: str, overrides, target_config: str) -> tuple:
   """(optimised HLO text, compile seconds) of `agent.update` for config `name`, compiled
   for the described GPU at the config's real sizes (benchmarks/update.py's batch)."""
   import jax
-  from jax.experimental import topologies
-  from jax.sharding import NamedSharding, PartitionSpec
   from benchmarks.update import fake_batch
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
-  mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
-  on_gpu = NamedSharding(mesh, PartitionSpec())
+  on_gpu = gpu_sharding(target_config)
   shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k), k),
                           jax.random.PRNGKey(0))
   abstract = jax.tree_util.tree_map(
@@ -105,12 +110,9 @@ def compile_render(envs_count: int, target_config: str) -> tuple:
   two iterations over distinct poses (benchmarks/env.py's render part)."""
   import jax
   import jax.numpy as jnp
-  from jax.experimental import topologies
-  from jax.sharding import NamedSharding, PartitionSpec
   import envs
   env = envs.make('walker_walk')
-  mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
-  on_gpu = NamedSharding(mesh, PartitionSpec())
+  on_gpu = gpu_sharding(target_config)
   data = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count)
                         ).pipeline_state
   poses = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu)
@@ -132,8 +134,8 @@ _BYTES = {'pred': 1, 's8': 1, 'u8': 1, 'bf16': 2, 'f16': 2, 's32': 4, 'u32': 4, 
 
 def written_bytes(line: str) -> int:
   """Bytes of the result shape(s) of one HLO instruction line."""
-  result = line.split('=', 1)[1].split('(', 1)[0] if ' = (' not in line else \
-      line.split('=', 1)[1].split(') ', 1)[0]
+  rhs = line.split('=', 1)[1].strip()
+  result = rhs[1:rhs.index(')')] if rhs.startswith('(') else rhs.split(' ', 1)[0]
   total = 0
   for dtype, dims in re.findall(r'\b(pred|s8|u8|bf16|f16|s32|u32|f32)\[([\d,]*)\]', result):
     total += _BYTES[dtype] * int(np.prod([int(d) for d in dims.split(',') if d]))
