@@ -176,8 +176,6 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   from mjx_kandreamer import checkpoint, config, logger, loop, parallel, replay
   from mjx_kandreamer.agent import Agent
 
-  with open(os.path.join(logdir, 'config.json'), 'w') as f:
-    f.write(config.to_json(cfg))
   device = jax.devices()[0]
   frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
   total_iters = -(-cfg.run.steps // frames_per_iter)
@@ -238,11 +236,16 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   if resume:
     restored = ckpt.restore(state)
     if restored is None:
-      raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir}')
+      raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir} (the warnings '
+                       'above say why; a config whose state has another structure, such as '
+                       'other model sizes or optim.packed, cannot resume a run)')
     state, host, step = restored
     if mesh is not None:
       state = jax.device_put(state, shardings)
     print(f'resumed from checkpoint at {step:,} env frames', flush=True)
+  # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
+  with open(os.path.join(logdir, 'config.json'), 'w') as f:
+    f.write(config.to_json(cfg))
   first = (lambda t: jax.tree_util.tree_map(lambda x: x[0], t)) if n_seeds > 1 else (lambda t: t)
   counts = agent.param_counts(first(state.agent.params))
   fused = cfg.train.fuse_updates
