@@ -234,11 +234,12 @@ def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
   ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
   host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
   if resume:
-    restored = ckpt.restore(state)
+    try:
+      restored = ckpt.restore(state)
+    except checkpoint.StateMismatch as e:
+      raise SystemExit(f'train.py: --resume: {e}') from None
     if restored is None:
-      raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir} (the warnings '
-                       'above say why; a config whose state has another structure, such as '
-                       'other model sizes or optim.packed, cannot resume a run)')
+      raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir}')
     state, host, step = restored
     if mesh is not None:
       state = jax.device_put(state, shardings)

@@ -72,10 +72,9 @@ def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run,
   logdir = str(tmp_path / 'other')
   shutil.copytree(full_run, logdir)
   before = {name: open(os.path.join(logdir, name)).read() for name in ('config.json', 'metrics.jsonl')}
-  with pytest.warns(UserWarning, match='unreadable'):
-    with pytest.raises(SystemExit, match='no readable checkpoint.*another structure'):
-      train.main(TINY + ['--steps', '320', '--logdir', logdir, '--resume',
-                         '--set', 'optim.packed=false'])
+  with pytest.raises(SystemExit, match='another structure.*optim.packed'):
+    train.main(TINY + ['--steps', '320', '--logdir', logdir, '--resume',
+                       '--set', 'optim.packed=false'])
   for name, text in before.items():
     assert open(os.path.join(logdir, name)).read() == text, name
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
