@@ -8,8 +8,9 @@
 
 `make_optimizer` writes these as three optax transformations over the parameter tree: the
 readable reference. `make_packed_optimizer` computes the same on every tensor at once, the
-tensors packed end to end in one float32 vector (`pack`): its moments are two such vectors,
-the per-tensor norms one reduction over fixed-size chunks and a segment sum. On a GPU the
+tensors packed end to end in one float32 vector (`pack`): AGC's per-tensor norms are one
+reduction over fixed-size chunks and a segment sum, and LaProp and the learning rate are the
+same two transformations applied to that vector (two packed moment vectors). On a GPU the
 tree form runs a few kernels per tensor (90 tensors in the baseline: ~400 launches per update);
 the packed form a handful.
 """
@@ -123,22 +124,18 @@ def _leaf_of_chunk(like, chunk: int) -> np.ndarray:
   return np.repeat(np.arange(len(padded)), np.asarray(padded) // chunk)
 
 
-class PackedState(NamedTuple):
-  count: jax.Array   # updates done
-  mu: jax.Array      # LaProp's moments, packed
-  nu: jax.Array
-
-
 def make_packed_optimizer(lr: float, warmup: int, agc: float, eps: float, beta1: float,
                           beta2: float, pmin: float = 1e-3,
                           chunk: int = CHUNK) -> optax.GradientTransformation:
-  """`make_optimizer`'s AGC -> LaProp -> -lr(t) on the packed tensors: the same updates (up to
-  the order of float summation in the norms; tests/test_dists_optim.py), returned as a tree."""
-  schedule = optax.linear_schedule(0.0, lr, warmup) if warmup > 0 else (lambda _: lr)
+  """`make_optimizer` on the packed tensors: AGC with per-tensor norms of the packed vectors,
+  then the same LaProp and learning-rate transformations applied to the one vector (their
+  state is two packed moment vectors and the counts). The same updates up to the order of
+  float summation in the norms (tests/test_dists_optim.py), returned as a tree."""
+  schedule = optax.linear_schedule(0.0, lr, warmup) if warmup > 0 else lr
+  inner = optax.chain(scale_by_laprop(beta1, beta2, eps), optax.scale_by_learning_rate(schedule))
 
   def init(params):
-    zeros = jnp.zeros(sum(_sizes(params, chunk)[1]), jnp.float32)
-    return PackedState(jnp.zeros((), jnp.int32), zeros, zeros)
+    return inner.init(jnp.zeros(sum(_sizes(params, chunk)[1]), jnp.float32))
 
   def update(updates, state, params=None):
     if params is None:
@@ -147,12 +144,7 @@ def make_packed_optimizer(lr: float, warmup: int, agc: float, eps: float, beta1:
     limit = agc * jnp.maximum(pmin, tensor_norms(p, params, chunk))
     factor = 1.0 / jnp.maximum(1.0, tensor_norms(g, params, chunk) / limit)
     g = (g.reshape(-1, chunk) * factor[_leaf_of_chunk(params, chunk)][:, None]).reshape(-1)
-    count = state.count + 1
-    t = count.astype(jnp.float32)
-    nu = beta2 * state.nu + (1 - beta2) * jnp.square(g)
-    u = g / (jnp.sqrt(nu * (1.0 / (1.0 - beta2 ** t))) + eps)
-    mu = beta1 * state.mu + (1 - beta1) * u
-    step = -schedule(state.count) * (mu / (1.0 - beta1 ** t))
-    return unpack(step, updates, chunk), PackedState(count, mu, nu)
+    step, state = inner.update(g, state)
+    return unpack(step, updates, chunk), state
 
   return optax.GradientTransformation(init, update)

@@ -153,6 +153,6 @@ def test_packed_optimizer_equals_the_tree_optimizer():
     u_packed, s_packed = jax.jit(packed.update)(grads, s_packed, p_packed)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-9), u_packed, u_ref)
     p_ref, p_packed = optax.apply_updates(p_ref, u_ref), optax.apply_updates(p_packed, u_packed)
-  assert int(s_packed.count) == 5
+  assert int(s_packed[0].count) == 5                 # LaProp's count in the chain's state
   with pytest.raises(ValueError, match='params'):
     packed.update(grads, s_packed)
