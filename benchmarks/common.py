@@ -11,6 +11,20 @@ import time
 import jax
 
 
+def add_matmul_precision_flag(parser, default=None):
+  """--matmul-precision: the env's float32 matmul precision (envs.walker.MATMUL_PRECISIONS), or
+  'none' for JAX's default (TF32 on GPUs). Read it back with `matmul_precision_option`."""
+  from envs.walker import MATMUL_PRECISIONS
+  parser.add_argument('--matmul-precision', default=default, choices=('none',) + MATMUL_PRECISIONS,
+                      help="the env's float32 matmul precision (default: the env's, 'highest'); "
+                           "'none' for JAX's default (TF32 on GPUs)")
+
+
+def matmul_precision_option(value):
+  """The env's matmul_precision option for a --matmul-precision value ('none': None)."""
+  return None if value == 'none' else value
+
+
 def device_name() -> str:
   d = jax.devices()[0]
   kind = getattr(d, 'device_kind', d.platform)

@@ -20,8 +20,20 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs
-from envs.walker import MATMUL_PRECISIONS
-from benchmarks.common import commit, device_name, device_trace, time_fn, timing_lock, write_jsonl
+from benchmarks.common import (add_matmul_precision_flag, commit, device_name, device_trace,
+                               matmul_precision_option, time_fn, timing_lock, write_jsonl)
+
+
+def render_loop(env, states, length: int):
+  """`length` renders of every env's frame (states batched over envs) in one lax.scan: what
+  the render part times (gpu_hlo.py --render compiles the same)."""
+  def body(i, _):
+    data = states.pipeline_state
+    # A different pose each iteration so XLA cannot hoist the render out of the loop.
+    data = data.replace(geom_xpos=data.geom_xpos + 1e-4 * i.astype(jnp.float32))
+    # The sum over every pixel keeps XLA from computing only the pixels a slice would read.
+    return i + 1, jnp.sum(jax.vmap(env.render)(data), dtype=jnp.int32)
+  return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=length)[1]
 
 
 def main():
@@ -37,9 +49,7 @@ def main():
                  help="default: the env's (envs.make); 100 for MuJoCo's")
   p.add_argument('--ls-iterations', type=int, default=None,
                  help="default: the env's (envs.make); 50 for MuJoCo's")
-  p.add_argument('--matmul-precision', default=None, choices=('none',) + MATMUL_PRECISIONS,
-                 help="the env's float32 matmul precision (default: the env's, 'highest'); "
-                      "'none' for JAX's default (TF32 on GPUs)")
+  add_matmul_precision_flag(p)
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
@@ -52,7 +62,7 @@ def main():
   solver = {k: v for k, v in (('solver_iterations', args.solver_iterations),
                               ('ls_iterations', args.ls_iterations)) if v is not None}
   if args.matmul_precision is not None:
-    solver['matmul_precision'] = None if args.matmul_precision == 'none' else args.matmul_precision
+    solver['matmul_precision'] = matmul_precision_option(args.matmul_precision)
   env = envs.make(args.env, **solver)
   dev, rev = device_name(), commit()
   base = dict(bench='env', env=args.env, device=dev, commit=rev,
@@ -65,13 +75,7 @@ def main():
   print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
 
   def run_render(states):
-    def body(i, _):
-      data = states.pipeline_state
-      # A different pose each iteration so XLA cannot hoist the render out of the loop.
-      data = data.replace(geom_xpos=data.geom_xpos + 1e-4 * i.astype(jnp.float32))
-      # The sum over every pixel keeps XLA from computing only the pixels a slice would read.
-      return i + 1, jnp.sum(jax.vmap(env.render)(data), dtype=jnp.int32)
-    return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=args.scan)[1]
+    return render_loop(env, states, args.scan)
 
   def run_physics(states, key):
     def body(carry, k):

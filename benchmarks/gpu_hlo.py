@@ -107,25 +107,17 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
 
 def compile_render(envs_count: int, target_config: str) -> tuple:
   """(optimised HLO text, compile seconds) of `envs_count` walker frames rendered in a loop of
-  two iterations over distinct poses (benchmarks/env.py's render part)."""
+  two iterations over distinct poses (benchmarks/env.py's render part, `render_loop`)."""
   import jax
-  import jax.numpy as jnp
   import envs
+  from benchmarks.env import render_loop
   env = envs.make('walker_walk')
   on_gpu = gpu_sharding(target_config)
-  data = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count)
-                        ).pipeline_state
-  poses = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu)
-           for x in (data.geom_xpos, data.geom_xmat, data.subtree_com)]
-
-  def run(xpos, xmat, com):
-    frame = lambda a, b, c: env.render(data.replace(geom_xpos=a, geom_xmat=b, subtree_com=c))
-    def body(i, _):
-      images = jax.vmap(frame)(xpos + 1e-4 * i.astype(jnp.float32), xmat, com)
-      return i + 1, jnp.sum(images, dtype=jnp.int32)
-    return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=2)[1]
+  states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count))
+  abstract = jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), states)
   t0 = time.perf_counter()
-  compiled = jax.jit(run).lower(*poses).compile()
+  compiled = jax.jit(lambda s: render_loop(env, s, 2)).lower(abstract).compile()
   return compiled.as_text(), time.perf_counter() - t0
 
 

@@ -22,6 +22,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from envs.walker import XML_PATH
 
 
 def load_module(path, name='render_old'):
@@ -60,7 +61,7 @@ def against_mujoco(path: str) -> dict:
   import numpy as np
   from envs import render
   saved = np.load(path)
-  model = mujoco.MjModel.from_xml_path(os.path.join(os.path.dirname(render.__file__), 'assets', 'walker.xml'))
+  model = mujoco.MjModel.from_xml_path(XML_PATH)
   size = saved['new'].shape[1]
   renderer, reference = mujoco.Renderer(model, size, size), []
 
@@ -116,7 +117,7 @@ def main(argv=None):
   from benchmarks.common import commit, compile_barrier, device_name, timing_lock
   from envs import render as new
   old = load_module(args.old)
-  model = mujoco.MjModel.from_xml_path(os.path.join(os.path.dirname(new.__file__), 'assets', 'walker.xml'))
+  model = mujoco.MjModel.from_xml_path(XML_PATH)
   ps = poses(model)
   batch = [jnp.asarray(np.tile(np.stack([q[k] for q in ps]), (args.envs // 64,) + (1,) * ps[0][k].ndim))
            for k in range(3)]

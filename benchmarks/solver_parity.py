@@ -24,9 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs
-from envs.walker import MATMUL_PRECISIONS
-
-_PRECISION_NONE = 'none'
+from benchmarks.common import add_matmul_precision_flag, matmul_precision_option
 
 
 def rollout(iterations, ls_iterations, matmul_precision='highest', num_envs=8, num_steps=26,
@@ -81,9 +79,7 @@ def _row(name, e):
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--settings', nargs='+', default=['100,50', '10,10', '4,8', '2,5'])
-  p.add_argument('--matmul-precision', default='highest',
-                 choices=(_PRECISION_NONE,) + MATMUL_PRECISIONS,
-                 help=f"the env's float32 matmul precision; '{_PRECISION_NONE}' for JAX's default")
+  add_matmul_precision_flag(p, default='highest')
   p.add_argument('--record', default=None, metavar='NPZ',
                  help="save MJX's side (no dm_control needed) for --compare elsewhere")
   p.add_argument('--compare', default=None, metavar='NPZ', help='compare a --record file')
@@ -101,7 +97,7 @@ def main(argv=None):
       rec = {k: data[f'{s}/{k}'] for k in ('qpos', 'qvel', 'qacc_warmstart', 'action', 'after')}
       print(_row(s, compare(rec, meta['n_substeps'])), flush=True)
     return
-  precision = None if args.matmul_precision == _PRECISION_NONE else args.matmul_precision
+  precision = matmul_precision_option(args.matmul_precision)
   settings = []
   for s in args.settings:
     try:

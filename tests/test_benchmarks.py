@@ -134,7 +134,8 @@ def test_render_ab_saves_frames_and_compares_them_with_mujoco(tmp_path, capsys):
   mujoco = pytest.importorskip('mujoco')
   from benchmarks import render_ab
   from envs import render
-  model = mujoco.MjModel.from_xml_path(render.__file__.replace('render.py', 'assets/walker.xml'))
+  from envs.walker import XML_PATH
+  model = mujoco.MjModel.from_xml_path(XML_PATH)
   try:
     mujoco.Renderer(model, 8, 8).close()
   except Exception as e:  # pragma: no cover - a machine without EGL
