@@ -40,7 +40,7 @@ def make_env(cfg):
   return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size,
                    camera=e.camera, shadows=e.shadows, reflection=e.reflection,
                    solver_iterations=e.solver_iterations, ls_iterations=e.ls_iterations,
-                   matmul_precision=e.matmul_precision)
+                   matmul_precision=e.matmul_precision, render_backend=e.render_backend)
 
 
 def dry_run(cfg) -> dict:

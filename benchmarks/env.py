@@ -50,6 +50,8 @@ def main():
   p.add_argument('--ls-iterations', type=int, default=None,
                  help="default: the env's (envs.make); 50 for MuJoCo's")
   add_matmul_precision_flag(p)
+  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+                 help="envs.make's render_backend")
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
@@ -63,15 +65,16 @@ def main():
                               ('ls_iterations', args.ls_iterations)) if v is not None}
   if args.matmul_precision is not None:
     solver['matmul_precision'] = matmul_precision_option(args.matmul_precision)
-  env = envs.make(args.env, **solver)
+  env = envs.make(args.env, render_backend=args.render_backend, **solver)
   dev, rev = device_name(), commit()
   base = dict(bench='env', env=args.env, device=dev, commit=rev,
               date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
               solver_iterations=int(env.mj_model.opt.iterations),
               ls_iterations=int(env.mj_model.opt.ls_iterations),
-              matmul_precision=str(env.matmul_precision))
+              matmul_precision=str(env.matmul_precision), render_backend=args.render_backend)
   print(f'# device: {dev}  commit: {rev}  solver iterations {base["solver_iterations"]}, '
-        f'ls {base["ls_iterations"]}, matmul precision {base["matmul_precision"]}')
+        f'ls {base["ls_iterations"]}, matmul precision {base["matmul_precision"]}, '
+        f'render {args.render_backend}')
   print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
 
   def run_render(states):

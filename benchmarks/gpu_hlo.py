@@ -4,6 +4,7 @@ python benchmarks/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
 python benchmarks/gpu_hlo.py --configs baseline --set model.cnn.decoder_subpixel=false
 XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
 python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
+python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -105,13 +106,13 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   return compiled.as_text(), time.perf_counter() - t0
 
 
-def compile_render(envs_count: int, target_config: str) -> tuple:
+def compile_render(envs_count: int, target_config: str, backend: str = 'xla') -> tuple:
   """(optimised HLO text, compile seconds) of `envs_count` walker frames rendered in a loop of
   two iterations over distinct poses (benchmarks/env.py's render part, `render_loop`)."""
   import jax
   import envs
   from benchmarks.env import render_loop
-  env = envs.make('walker_walk')
+  env = envs.make('walker_walk', render_backend=backend)
   on_gpu = gpu_sharding(target_config)
   states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count))
   abstract = jax.tree_util.tree_map(
@@ -155,6 +156,8 @@ def main(argv=None):
                  help='GpuTargetConfigProto text of the device (default: an H100 80GB HBM3)')
   p.add_argument('--render', type=int, default=None, metavar='N',
                  help="compile the env's render of N frames instead of the configs' updates")
+  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+                 help="with --render: envs.make's render_backend")
   p.add_argument('--top', type=int, default=12, help='scopes to list per config')
   p.add_argument('--scope-depth', type=int, default=2)
   args = p.parse_args(argv)
@@ -169,13 +172,13 @@ def main(argv=None):
   if args.render is not None:
     if args.render < 1:
       p.error(f'--render {args.render}: must be >= 1')
-    text, seconds = compile_render(args.render, target)
+    text, seconds = compile_render(args.render, target, args.render_backend)
     if args.out:
       os.makedirs(args.out, exist_ok=True)
-      with open(os.path.join(args.out, f'render_{args.render}.hlo.txt'), 'w') as f:
+      with open(os.path.join(args.out, f'render_{args.render_backend}_{args.render}.hlo.txt'), 'w') as f:
         f.write(text)
     kernels = loop_kernels(text)
-    print(json.dumps(dict(program='render', envs=args.render, compile_s=round(seconds, 1),
+    print(json.dumps(dict(program='render', backend=args.render_backend, envs=args.render, compile_s=round(seconds, 1),
                           kernels_per_frame_batch=len(kernels),
                           mb_written_per_frame_batch=round(sum(b for _, b in kernels) / 1e6, 1))))
     for name, written in kernels:

@@ -2,6 +2,7 @@
 
 git show 91ef62d:envs/render.py > /tmp/render_old.py
 python benchmarks/render_ab.py --old /tmp/render_old.py --envs 4096 [--save ab.npz]
+python benchmarks/render_ab.py --old pallas --envs 4096     # envs/render_pallas.py's kernel as 'old'
 MUJOCO_GL=egl python benchmarks/render_ab.py --against-mujoco ab.npz    # elsewhere, afterwards
 
 Both render the same 64 walker poses (random joint angles and heights, MuJoCo's forward
@@ -91,7 +92,8 @@ def against_mujoco(path: str) -> dict:
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument('--old', default=None, help='path of the other render.py')
+  p.add_argument('--old', default=None,
+                 help="path of the other render.py, or 'pallas' for this checkout's Pallas kernel")
   p.add_argument('--envs', type=int, default=4096)
   p.add_argument('--repeats', type=int, default=10)
   p.add_argument('--save', default=None, metavar='NPZ')
@@ -106,7 +108,7 @@ def main(argv=None):
     return
   if args.old is None:
     p.error('--old is required (or --against-mujoco NPZ)')
-  if not os.path.isfile(args.old):
+  if args.old != 'pallas' and not os.path.isfile(args.old):
     p.error(f'--old {args.old}: no such file')
   if args.envs < 64 or args.envs % 64:
     p.error(f'--envs {args.envs}: must be a positive multiple of 64 (the poses are tiled)')
@@ -116,7 +118,13 @@ def main(argv=None):
   import numpy as np
   from benchmarks.common import commit, compile_barrier, device_name, timing_lock
   from envs import render as new
-  old = load_module(args.old)
+  if args.old == 'pallas':
+    import types
+    from envs import render_pallas
+    old = types.SimpleNamespace(RenderOptions=new.RenderOptions, make_scene=new.make_scene,
+                                render=render_pallas.render)
+  else:
+    old = load_module(args.old)
   model = mujoco.MjModel.from_xml_path(XML_PATH)
   ps = poses(model)
   batch = [jnp.asarray(np.tile(np.stack([q[k] for q in ps]), (args.envs // 64,) + (1,) * ps[0][k].ndim))

@@ -46,6 +46,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from envs import render as render_lib
+from envs import render_pallas
 
 XML_PATH = os.path.join(os.path.dirname(__file__), 'assets', 'walker.xml')
 
@@ -54,6 +55,10 @@ _STAND_HEIGHT = 1.2
 _WALK_SPEED = 1.0
 _RUN_SPEED = 8.0
 TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
+
+# How frames are drawn: 'xla', envs/render.py's array code; 'pallas', the same ray caster as one
+# Pallas kernel per pixel tile (envs/render_pallas.py; Triton on GPUs, interpret mode elsewhere).
+RENDER_BACKENDS = ('xla', 'pallas')
 
 # Float32 matmul precisions the env accepts (jax.default_matmul_precision's names).
 MATMUL_PRECISIONS = ('highest', 'float32', 'high', 'tensorfloat32', 'default', 'bfloat16')
@@ -117,7 +122,8 @@ class Walker(Env):
   def __init__(self, task: str = 'walk', action_repeat: int = 2, image_size: int = 64,
                camera: str = 'side', shadows: bool = True, reflection: bool = True,
                supersample: int = 1, solver_iterations: Optional[int] = 10,
-               ls_iterations: Optional[int] = 4, matmul_precision: Optional[str] = 'highest'):
+               ls_iterations: Optional[int] = 4, matmul_precision: Optional[str] = 'highest',
+               render_backend: str = 'xla'):
     if task not in TASK_SPEEDS:
       raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
     for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
@@ -127,6 +133,12 @@ class Walker(Env):
     if matmul_precision is not None and matmul_precision not in MATMUL_PRECISIONS:
       raise ValueError(f'matmul_precision must be None or one of {MATMUL_PRECISIONS}, '
                        f'got {matmul_precision!r}')
+    if render_backend not in RENDER_BACKENDS:
+      raise ValueError(f'render_backend must be one of {RENDER_BACKENDS}, got {render_backend!r}')
+    if render_backend == 'pallas' and supersample != 1:
+      raise ValueError(f"render_backend 'pallas' draws one ray per pixel; supersample is "
+                       f"{supersample} (use render_backend 'xla')")
+    self.render_backend = render_backend
     self.matmul_precision = matmul_precision
     self.task = task
     self.action_repeat = int(action_repeat)
@@ -258,5 +270,5 @@ class Walker(Env):
 
   @_with_precision
   def render(self, data: mjx.Data) -> jax.Array:
-    return render_lib.render(self.scene, self.render_options, data.geom_xpos, data.geom_xmat,
-                             data.subtree_com)
+    draw = render_pallas.render if self.render_backend == 'pallas' else render_lib.render
+    return draw(self.scene, self.render_options, data.geom_xpos, data.geom_xmat, data.subtree_com)

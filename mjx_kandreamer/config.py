@@ -40,6 +40,7 @@ class EnvConfig:
   solver_iterations: int
   ls_iterations: int
   matmul_precision: str        # the env's float32 matmuls: highest | default (TF32 on GPUs)
+  render_backend: str          # xla | pallas (envs/walker.RENDER_BACKENDS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +193,7 @@ CHOICES = {
     'model.fastkan.contraction': kan.CONTRACTIONS,
     'env.camera': ('side', 'back'),
     'env.matmul_precision': ('highest', 'default'),
+    'env.render_backend': ('xla', 'pallas'),
 }
 
 
