@@ -5,6 +5,8 @@
 #   bash benchmarks/suite.sh LOGDIR [SECONDS]     # SECONDS: together.sh's time limit (default 420)
 #   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
 #
+# - the Pallas render kernel against the XLA render (render_ab.py --old pallas, frames saved
+#   to LOGDIR/pallas_ab.npz) and in the 16-env step;
 # - the GPU's physics against dm_control: solver_parity.py --record, at 'highest' and at JAX's
 #   default (TF32), into LOGDIR/par_*.npz; compare them elsewhere with --compare;
 # - the 16-env step at both precisions (env.py);
@@ -24,8 +26,9 @@ M=XLA_PYTHON_CLIENT_MEM_FRACTION
 U="python benchmarks/update.py --repeats 20 --queue 20"
 E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
 P="python benchmarks/solver_parity.py --settings 10,4"
-cmds=("$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
-      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none")
+cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz"
+      "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
+      "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
 if [ -n "${RENDER_TRACE:-}" ]; then
   cmds+=("$M=0.1 python benchmarks/env.py --sizes 2048 --parts render --repeats 3 --trace $logdir/et --hlo $logdir/eh && python benchmarks/trace_summary.py $logdir/et/2048_render --updates 1 --hlo $logdir/eh/2048_render.hlo.txt --module jit_run_render > $logdir/render_trace.txt")
 fi

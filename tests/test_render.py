@@ -81,3 +81,36 @@ def test_render_options_change_the_image():
   assert np.any(full != flat)
   ss = envs.make('walker_walk', image_size=32, supersample=2).render(data)
   assert ss.shape == (32, 32, 3)
+
+
+@pytest.mark.parametrize('shadows,reflection', [(True, True), (False, False)])
+def test_pallas_kernel_draws_what_the_xla_render_draws(shadows, reflection):
+  # Interpret mode on the CPU runs the kernel's own code (the Triton form: tuples of [T]
+  # arrays, the unrolled capsule loops, host-side rays and sky), tile by tile.
+  kw = dict(image_size=32, shadows=shadows, reflection=reflection)
+  xla, pallas = envs.make('walker_walk', **kw), envs.make('walker_walk', render_backend='pallas', **kw)
+  # Reset poses: random joint angles (DMC's walker reset), the walker off the floor.
+  data = jax.jit(jax.vmap(xla._reset_data))(jax.random.split(jax.random.PRNGKey(5), 3))
+  ref = np.asarray(jax.jit(jax.vmap(xla.render))(data), np.int32)
+  out = np.asarray(jax.jit(jax.vmap(pallas.render))(data), np.int32)
+  assert out.shape == ref.shape == (3, 32, 32, 3)
+  diff = np.abs(out - ref)
+  # The same formulas in the same order; only rounding (fused multiply-adds) may differ.
+  assert diff.max() <= 1 and np.mean(diff > 0) < 0.005
+  assert len(np.unique(out.reshape(-1, 3), axis=0)) > 10
+
+
+def test_pallas_backend_rejects_what_it_cannot_draw():
+  with pytest.raises(ValueError, match='supersample'):
+    envs.make('walker_walk', image_size=16, supersample=2, render_backend='pallas')
+  with pytest.raises(ValueError, match="render_backend must be one of"):
+    envs.make('walker_walk', render_backend='opengl')
+  from envs import render_pallas
+  env = envs.make('walker_walk', image_size=16)
+  data = jax.jit(env._reset_data)(jax.random.PRNGKey(0))
+  with pytest.raises(ValueError, match='Scene.capsule_ids is traced'):
+    jax.jit(lambda scene: render_pallas.render(scene, env.render_options, data.geom_xpos,
+                                                data.geom_xmat, data.subtree_com))(env.scene)
+  with pytest.raises(ValueError, match='tile must be a power of two'):
+    render_pallas.render(env.scene, env.render_options, data.geom_xpos, data.geom_xmat,
+                         data.subtree_com, tile=100)
