@@ -15,6 +15,7 @@ share of pixels more than 8/255 away from this machine's frames.
 """
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -94,6 +95,10 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--old', default=None,
                  help="path of the other render.py, or 'pallas' for this checkout's Pallas kernel")
+  p.add_argument('--tile', type=int, default=None,
+                 help='with --old pallas: pixels per program (default render_pallas.TILE)')
+  p.add_argument('--num-warps', type=int, default=None,
+                 help='with --old pallas: warps per program (default render_pallas.NUM_WARPS)')
   p.add_argument('--envs', type=int, default=4096)
   p.add_argument('--repeats', type=int, default=10)
   p.add_argument('--save', default=None, metavar='NPZ')
@@ -108,6 +113,8 @@ def main(argv=None):
     return
   if args.old is None:
     p.error('--old is required (or --against-mujoco NPZ)')
+  if args.old != 'pallas' and (args.tile or args.num_warps):
+    p.error('--tile and --num-warps apply to --old pallas only')
   if args.old != 'pallas' and not os.path.isfile(args.old):
     p.error(f'--old {args.old}: no such file')
   if args.envs < 64 or args.envs % 64:
@@ -121,8 +128,10 @@ def main(argv=None):
   if args.old == 'pallas':
     import types
     from envs import render_pallas
+    kernel = dict(tile=args.tile or render_pallas.TILE,
+                  num_warps=args.num_warps or render_pallas.NUM_WARPS)
     old = types.SimpleNamespace(RenderOptions=new.RenderOptions, make_scene=new.make_scene,
-                                render=render_pallas.render)
+                                render=functools.partial(render_pallas.render, **kernel))
   else:
     old = load_module(args.old)
   model = mujoco.MjModel.from_xml_path(XML_PATH)
@@ -150,7 +159,8 @@ def main(argv=None):
                         geom_xpos=np.asarray(batch[0][:64]), geom_xmat=np.asarray(batch[1][:64]),
                         subtree_com=np.asarray(batch[2][:64]))
   print(json.dumps(dict(bench='render_ab', device=device_name(), commit=commit(), envs=args.envs,
-                        old=args.old, **{f'{k}_fps': round(args.envs / statistics.median(v))
+                        old=args.old, **(kernel if args.old == 'pallas' else {}),
+                        **{f'{k}_fps': round(args.envs / statistics.median(v))
                                          for k, v in times.items()},
                         max_diff=int(diff.max()), frac_pixels_over_8=float((diff.max(-1) > 8).mean()))))
 

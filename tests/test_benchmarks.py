@@ -152,6 +152,8 @@ def test_render_ab_saves_frames_and_compares_them_with_mujoco(tmp_path, capsys):
     render_ab.main(['--against-mujoco', str(tmp_path / 'missing.npz')])
   with pytest.raises(SystemExit):                 # neither --old nor --against-mujoco
     render_ab.main([])
+  with pytest.raises(SystemExit):                 # kernel options without the kernel
+    render_ab.main(['--old', render.__file__, '--tile', '128'])
 
 
 def test_gpu_hlo_written_bytes_of_one_and_several_results():
