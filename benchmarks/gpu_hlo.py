@@ -5,6 +5,7 @@ python benchmarks/gpu_hlo.py --configs baseline --set model.cnn.decoder_subpixel
 XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
 python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
 python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
+python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -23,6 +24,10 @@ text-proto form (xla.GpuTargetConfigProto).
 With `--render N` it compiles the env's render of N frames (inside a loop, as benchmarks/env.py
 times it) and also lists each kernel of the loop body with the bytes it writes: the render is
 bound by its per-pixel intermediates, and this shows how many there are.
+
+With `--ptxas` XLA dumps the PTX of every kernel it compiled and the CUDA assembler (ptxas, from
+the plugin's nvidia-cuda-nvcc package) reports each kernel's registers per thread and spills:
+what bounds a Pallas kernel's occupancy (65,536 registers per SM), known before any GPU time.
 """
 
 import argparse
@@ -122,6 +127,56 @@ def compile_render(envs_count: int, target_config: str, backend: str = 'xla') ->
   return compiled.as_text(), time.perf_counter() - t0
 
 
+_PTXAS_ENTRY = re.compile(r"Compiling entry function '([^']+)'")
+_PTXAS_SPILLS = re.compile(r'(\d+) bytes spill stores, (\d+) bytes spill loads')
+_PTXAS_REGISTERS = re.compile(r'Used (\d+) registers')
+
+
+def parse_ptxas(text: str) -> list:
+  """[{kernel, registers, spill_stores, spill_loads}] from `ptxas -v`'s report."""
+  out = []
+  for line in text.splitlines():
+    if m := _PTXAS_ENTRY.search(line):
+      out.append(dict(kernel=m.group(1), registers=None, spill_stores=0, spill_loads=0))
+    elif out and (m := _PTXAS_SPILLS.search(line)):
+      out[-1].update(spill_stores=int(m.group(1)), spill_loads=int(m.group(2)))
+    elif out and (m := _PTXAS_REGISTERS.search(line)):
+      out[-1]['registers'] = int(m.group(1))
+  return out
+
+
+def ptxas_path() -> str:
+  import importlib.util
+  import shutil
+  spec = importlib.util.find_spec('nvidia.cuda_nvcc')
+  if spec is not None and spec.submodule_search_locations:
+    path = os.path.join(list(spec.submodule_search_locations)[0], 'bin', 'ptxas')
+    if os.path.isfile(path):
+      return path
+  path = shutil.which('ptxas')
+  if path is None:
+    raise SystemExit("gpu_hlo.py --ptxas: no ptxas (pip install nvidia-cuda-nvcc-cu12, which "
+                     "jax[cuda12] brings, or put CUDA's bin on PATH)")
+  return path
+
+
+def ptxas_reports(dump_dir: str) -> list:
+  """Registers and spills of every kernel in the PTX files XLA dumped into `dump_dir`."""
+  import subprocess
+  ptxas, out = ptxas_path(), []
+  for name in sorted(os.listdir(dump_dir)):
+    if not name.endswith('.ptx'):
+      continue
+    path = os.path.join(dump_dir, name)
+    with open(path) as f:
+      target = re.search(r'^\.target\s+(\w+)', f.read(), re.M)
+    arch = target.group(1) if target else 'sm_90'
+    run = subprocess.run([ptxas, f'-arch={arch}', '-v', path, '-o', os.devnull],
+                         capture_output=True, text=True)
+    out += parse_ptxas(run.stderr)
+  return out
+
+
 _BYTES = {'pred': 1, 's8': 1, 'u8': 1, 'bf16': 2, 'f16': 2, 's32': 4, 'u32': 4, 'f32': 4}
 
 
@@ -158,7 +213,9 @@ def main(argv=None):
                  help="compile the env's render of N frames instead of the configs' updates")
   p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
                  help="with --render: envs.make's render_backend")
-  p.add_argument('--top', type=int, default=12, help='scopes to list per config')
+  p.add_argument('--ptxas', action='store_true',
+                 help="report every compiled kernel's registers per thread and spills (ptxas -v)")
+  p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
   p.add_argument('--scope-depth', type=int, default=2)
   args = p.parse_args(argv)
   target = H100_SXM
@@ -168,7 +225,21 @@ def main(argv=None):
         target = f.read()
     except OSError as e:
       p.error(f'--target-config: {e}')
+  dump_dir = None
+  if args.ptxas:
+    import tempfile
+    ptxas_path()                                   # fail before compiling, not after
+    dump_dir = tempfile.mkdtemp(prefix='gpu_hlo_ptx_')
+    os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + f' --xla_dump_to={dump_dir}').strip()
   from benchmarks.trace_summary import kernel_launches, kernel_table
+
+  def report_ptxas():
+    if dump_dir is None:
+      return
+    kernels = sorted(ptxas_reports(dump_dir), key=lambda k: -(k['registers'] or 0))
+    print(f'# ptxas: {len(kernels)} kernels; most registers per thread first (PTX in {dump_dir})')
+    for k in kernels[:args.top]:
+      print(f"{k['registers']:>5} registers  {k['spill_stores']:>5} B spilled  {k['kernel']}")
   if args.render is not None:
     if args.render < 1:
       p.error(f'--render {args.render}: must be >= 1')
@@ -183,6 +254,7 @@ def main(argv=None):
                           mb_written_per_frame_batch=round(sum(b for _, b in kernels) / 1e6, 1))))
     for name, written in kernels:
       print(f'{written / 1e6:>9.1f} MB  {name}')
+    report_ptxas()
     return
   for name in args.configs:
     text, seconds = compile_update(name, args.overrides, target)
@@ -196,6 +268,7 @@ def main(argv=None):
                           launches=sum(n for _, n in regions), regions=dict(regions))))
     for (region, scope), n in scopes:
       print(f'{n:>9,}  {region}: {scope}')
+  report_ptxas()
 
 
 if __name__ == '__main__':

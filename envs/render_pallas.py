@@ -34,7 +34,7 @@ from jax.experimental import pallas as pl
 from envs import render as render_lib
 
 _FAR = render_lib._FAR
-TILE = 256         # pixels per program: 2 per thread at 4 warps, few enough registers to spill none
+TILE = 128         # pixels per program: one per thread at 4 warps (156 registers, no spills: gpu_hlo.py --ptxas)
 NUM_WARPS = 4
 
 

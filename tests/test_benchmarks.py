@@ -164,3 +164,20 @@ def test_gpu_hlo_written_bytes_of_one_and_several_results():
   assert gpu_hlo.written_bytes(one) == 4 * 2048 * 4096 * 3
   assert gpu_hlo.written_bytes(several) == 2048 * 4096 * (1 + 4) + 4 * 6
   assert gpu_hlo.written_bytes('  ROOT %c = pred[] fusion(%x), kind=kLoop, calls=%h') == 1
+
+
+def test_gpu_hlo_parses_ptxas_reports():
+  from benchmarks import gpu_hlo
+  text = """ptxas info    : 0 bytes gmem
+ptxas info    : Compiling entry function 'walker_render' for 'sm_90a'
+ptxas info    : Function properties for walker_render
+    72 bytes stack frame, 72 bytes spill stores, 64 bytes spill loads
+ptxas info    : Used 255 registers, used 0 barriers, 72 bytes cumulative stack size
+ptxas info    : Compiling entry function 'loop_add_fusion' for 'sm_90'
+ptxas info    : Function properties for loop_add_fusion
+    0 bytes stack frame, 0 bytes spill stores, 0 bytes spill loads
+ptxas info    : Used 18 registers, used 0 barriers
+"""
+  assert gpu_hlo.parse_ptxas(text) == [
+      dict(kernel='walker_render', registers=255, spill_stores=72, spill_loads=64),
+      dict(kernel='loop_add_fusion', registers=18, spill_stores=0, spill_loads=0)]
