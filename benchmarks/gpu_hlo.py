@@ -6,6 +6,7 @@ XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --conf
 python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
 python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
 python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
+python benchmarks/gpu_hlo.py --kan-branch fastkan --rows 15360   # one KAN branch, both XLA forms
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -190,6 +191,35 @@ def written_bytes(line: str) -> int:
   return total
 
 
+def compile_kan_branch(kind: str, rows: int, target_config: str) -> dict:
+  """{form: optimised HLO text} of one KAN or FastKAN branch (benchmarks/fused_kan.py's
+  shapes: 2560 inputs, the first Table A1 width), forward + backward, bf16 operands, in its
+  einsum form (the basis [N, D, J] materialised) and its per-basis form (`impl='xla'`)."""
+  import jax
+  import jax.numpy as jnp
+  from benchmarks.fused_kan import KINDS
+  weight_shape, einsum_form, fused_form, widths, _ = KINDS[kind]
+  inputs, outputs, bf16 = 2560, widths[0], jnp.bfloat16
+  forms = {'einsum': lambda x, w: einsum_form(x, w, bf16),
+           'per_basis': lambda x, w: fused_form(x, w, bf16, False, None, 'xla')}
+  on_gpu = gpu_sharding(target_config)
+  shapes = [(rows, inputs), weight_shape(inputs, outputs), (rows, outputs)]
+  abstract = [jax.ShapeDtypeStruct(s, jnp.float32, sharding=on_gpu) for s in shapes]
+  out = {}
+  for name, f in forms.items():
+    loss = lambda x, w, dy, f=f: jnp.sum(f(x, w).astype(jnp.float32) * dy)
+    out[name] = jax.jit(jax.value_and_grad(loss, (0, 1))).lower(*abstract).compile().as_text()
+  return out
+
+
+def program_kernels(text: str) -> list:
+  """[(instruction, bytes written)] of every kernel the program launches (each once)."""
+  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines
+  fused = set(_FUSED_CALLEE.findall(text))
+  return [(m.group(1), written_bytes(line)) for comp, line in _instruction_lines(text)
+          if comp not in fused and (m := _LAUNCH.match(line))]
+
+
 def loop_kernels(text: str) -> list:
   """[(instruction, bytes written)] of the kernels launched inside while loops."""
   from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
@@ -213,6 +243,9 @@ def main(argv=None):
                  help="compile the env's render of N frames instead of the configs' updates")
   p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
                  help="with --render: envs.make's render_backend")
+  p.add_argument('--kan-branch', default=None, choices=['fastkan', 'kan'],
+                 help="compile one KAN branch's two XLA forms (fused_kan.py's shapes) instead")
+  p.add_argument('--rows', type=int, default=15360, help='with --kan-branch: rows (batch)')
   p.add_argument('--ptxas', action='store_true',
                  help="report every compiled kernel's registers per thread and spills (ptxas -v)")
   p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
@@ -240,6 +273,18 @@ def main(argv=None):
     print(f'# ptxas: {len(kernels)} kernels; most registers per thread first (PTX in {dump_dir})')
     for k in kernels[:args.top]:
       print(f"{k['registers']:>5} registers  {k['spill_stores']:>5} B spilled  {k['kernel']}")
+  if args.kan_branch is not None:
+    if args.rows < 1:
+      p.error(f'--rows {args.rows}: must be >= 1')
+    for form, text in compile_kan_branch(args.kan_branch, args.rows, target).items():
+      kernels = program_kernels(text)
+      print(json.dumps(dict(program='kan_branch', kind=args.kan_branch, form=form, rows=args.rows,
+                            kernels=len(kernels),
+                            mb_written=round(sum(b for _, b in kernels) / 1e6, 1))))
+      for name, written in sorted(kernels, key=lambda k: -k[1])[:args.top]:
+        print(f'{written / 1e6:>9.1f} MB  {name}')
+    report_ptxas()
+    return
   if args.render is not None:
     if args.render < 1:
       p.error(f'--render {args.render}: must be >= 1')

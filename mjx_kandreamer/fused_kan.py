@@ -247,7 +247,7 @@ def _per_basis_bwd(basis, dtype, res, dy):
   for j in range(basis.count):
     b, slope = basis.value_and_grad(x32, j)
     dws.append(jnp.dot(b.astype(dtype).T, dy_c, preferred_element_type=jnp.float32))
-    dx = dx + slope * jnp.dot(dy_c, w[j].astype(dtype).T, preferred_element_type=jnp.float32)
+    dx = dx + slope * jnp.dot(dy_c, w[j].astype(dtype).T, preferred_element_type=dtype)
   return dx.astype(x.dtype), jnp.stack(dws).astype(w.dtype)
 
 
