@@ -220,6 +220,20 @@ def program_kernels(text: str) -> list:
           if comp not in fused and (m := _LAUNCH.match(line))]
 
 
+def written_per_region(text: str) -> dict:
+  """{region: bytes its kernels write per program call} (loops times their trip counts):
+  a floor under the program's HBM traffic, which reads at least as much again."""
+  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
+  regions, fused, out = hlo_regions(text), set(_FUSED_CALLEE.findall(text)), {}
+  for comp, line in _instruction_lines(text):
+    m = _LAUNCH.match(line)
+    if m and comp not in fused:
+      region = regions.get(m.group(1), 'top')
+      runs = int(np.prod([int(t) for t in re.findall(r'\(x(\d+)\)', region)]))
+      out[region] = out.get(region, 0) + runs * written_bytes(line)
+  return out
+
+
 def loop_kernels(text: str) -> list:
   """[(instruction, bytes written)] of the kernels launched inside while loops."""
   from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
@@ -310,7 +324,9 @@ def main(argv=None):
     regions, scopes = kernel_table(kernel_launches(text, args.scope_depth), args.top)
     print(json.dumps(dict(config=name, overrides=args.overrides,
                           xla_flags=os.environ.get('XLA_FLAGS', ''), compile_s=round(seconds, 1),
-                          launches=sum(n for _, n in regions), regions=dict(regions))))
+                          launches=sum(n for _, n in regions), regions=dict(regions),
+                          mb_written={k: round(v / 1e6, 1)
+                                      for k, v in written_per_region(text).items()})))
     for (region, scope), n in scopes:
       print(f'{n:>9,}  {region}: {scope}')
   report_ptxas()

@@ -181,3 +181,11 @@ ptxas info    : Used 18 registers, used 0 barriers
   assert gpu_hlo.parse_ptxas(text) == [
       dict(kernel='walker_render', registers=255, spill_stores=72, spill_loads=64),
       dict(kernel='loop_add_fusion', registers=18, spill_stores=0, spill_loads=0)]
+
+
+def test_gpu_hlo_bytes_written_per_region_count_trip_counts():
+  from benchmarks import gpu_hlo
+  # Each kernel writes f32[4] (16 bytes): once at the top, 4 times in while.2, 32 in while.9.
+  assert gpu_hlo.written_per_region(HLO) == {
+      'top': 16, 'while.2 (x4)': 4 * 16, 'while.2 (x4)/while.9 (x8)': 32 * 16}
+  assert len(gpu_hlo.program_kernels(HLO)) == 3
