@@ -26,7 +26,7 @@ M=XLA_PYTHON_CLIENT_MEM_FRACTION
 U="python benchmarks/update.py --repeats 20 --queue 20"
 E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
 P="python benchmarks/solver_parity.py --settings 10,4"
-cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 256 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 64 --num-warps 2"
+cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 256 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 64 --num-warps 2 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --skip-empty-reflection"
       "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
       "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
 if [ -n "${RENDER_TRACE:-}" ]; then

@@ -152,7 +152,7 @@ def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_spe
                for ld, d, ls in zip(light_diffuse, diffuse, light_specular))
 
 
-def _kernel(sc: dict, shadows: bool, reflection: bool,
+def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bool,
             frame_ref, rdx_ref, rdy_ref, rdz_ref, skyr_ref, skyg_ref, skyb_ref,
             r_ref, g_ref, b_ref):
   """One tile of one frame. frame_ref: [1 + 2G, 3] flattened: the tracked COM, then each
@@ -231,15 +231,25 @@ def _kernel(sc: dict, shadows: bool, reflection: bool,
     flip = lambda u: (u[0], u[1], -u[2])
     mirrored_segments = [(flip(a), flip(b)) for a, b in segments]
     t_m, idx_m, cap_m = _nearest(ro, rd, mirrored_segments, radii, t_floor, per_capsule)
-    pm = flip(_add(ro, _scale(rd, t_m)))
-    rd_m = flip(rd)
-    mirrored = _clip01(shade(pm, capsule_normal(pm, cap_m['a'], cap_m['b'], cap_m['radius']),
-                             _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
-                             cap_m['shininess'], occluded(pm, idx_m)))
-    refl = sc['floor_reflectance']
     mirror = ~hit_cap & (t_m < _FAR)
-    color = _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)),
-                   color)
+
+    def reflect(color):
+      pm = flip(_add(ro, _scale(rd, t_m)))
+      rd_m = flip(rd)
+      mirrored = _clip01(shade(pm, capsule_normal(pm, cap_m['a'], cap_m['b'], cap_m['radius']),
+                               _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
+                               cap_m['shininess'], occluded(pm, idx_m)))
+      refl = sc['floor_reflectance']
+      return _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)),
+                    color)
+    if skip_empty_reflection:
+      # Most tiles see no mirrored capsule: those skip its shading and shadow ray (the same
+      # colours either way; one branch per program, so no divergence within a tile). It
+      # costs registers: 205 instead of 156 at 128 pixels and 4 warps (gpu_hlo.py --ptxas).
+      any_mirror = jnp.max(mirror.astype(jnp.float32)) > 0    # jnp.any: no Triton lowering
+      color = jax.lax.cond(any_mirror, reflect, lambda c: c, color)
+    else:
+      color = reflect(color)
 
   sky = (skyr_ref[...], skyg_ref[...], skyb_ref[...])
   color = _clip01(_where(hit_cap | on_floor, color, sky))
@@ -248,9 +258,12 @@ def _kernel(sc: dict, shadows: bool, reflection: bool,
 
 
 def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos, geom_xmat,
-           subtree_com, *, tile: int = TILE, num_warps: int = NUM_WARPS):
+           subtree_com, *, tile: int = TILE, num_warps: int = NUM_WARPS,
+           skip_empty_reflection: bool = False):
   """render.render, as one Pallas kernel: uint8 [size, size, 3] of one world (vmap it for
-  many: the pallas_call's batching rule adds the frames to its grid)."""
+  many: the pallas_call's batching rule adds the frames to its grid). `tile` pixels per
+  program, `num_warps` per program; `skip_empty_reflection`: tiles that see no mirrored
+  capsule branch past its shading (same frames; for the GPU A/B)."""
   if options.supersample != 1:
     raise ValueError(f"render backend 'pallas' draws one ray per pixel; "
                      f'RenderOptions.supersample is {options.supersample} (use backend "xla")')
@@ -268,7 +281,8 @@ def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos
   frame_spec = pl.BlockSpec(frame.shape, lambda i: (0,))
   pixel_spec = pl.BlockSpec((tile,), lambda i: (i,))
   out_shape = [jax.ShapeDtypeStruct((pixels,), jnp.uint8)] * 3
-  kernel = functools.partial(_kernel, sc, options.shadows, options.reflection)
+  kernel = functools.partial(_kernel, sc, options.shadows, options.reflection,
+                             skip_empty_reflection)
 
   def call(interpret):
     extra = {} if interpret else {'compiler_params': _triton_params(num_warps)}

@@ -94,6 +94,12 @@ def test_pallas_kernel_draws_what_the_xla_render_draws(shadows, reflection):
   ref = np.asarray(jax.jit(jax.vmap(xla.render))(data), np.int32)
   out = np.asarray(jax.jit(jax.vmap(pallas.render))(data), np.int32)
   assert out.shape == ref.shape == (3, 32, 32, 3)
+  if reflection:     # tiles that see no mirrored capsule may skip it: the same frames
+    from envs import render_pallas
+    skip = jax.vmap(lambda d: render_pallas.render(
+        pallas.scene, pallas.render_options, d.geom_xpos, d.geom_xmat, d.subtree_com,
+        skip_empty_reflection=True))
+    np.testing.assert_array_equal(np.asarray(jax.jit(skip)(data), np.int32), out)
   diff = np.abs(out - ref)
   # The same formulas in the same order; only rounding (fused multiply-adds) may differ.
   assert diff.max() <= 1 and np.mean(diff > 0) < 0.005
