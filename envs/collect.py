@@ -69,6 +69,8 @@ def main(argv=None):
   p.add_argument('--policy', default='random', choices=POLICIES)
   p.add_argument('--action-repeat', type=int, default=2)
   p.add_argument('--image-size', type=int, default=64)
+  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+                 help="envs.make's render_backend ('pallas': one kernel per pixel tile, for GPUs)")
   p.add_argument('--seed', type=int, default=0)
   p.add_argument('--out', required=True, help='.npz file to write')
   args = p.parse_args(argv)
@@ -79,7 +81,8 @@ def main(argv=None):
   if not os.access(out_dir, os.W_OK):
     p.error(f'--out: cannot write to {out_dir}')
 
-  env = envs.make(args.env, action_repeat=args.action_repeat, image_size=args.image_size)
+  env = envs.make(args.env, action_repeat=args.action_repeat, image_size=args.image_size,
+                  render_backend=args.render_backend)
   policy = make_policy(args.policy, env.action_size)
   records, resets, seconds = collect(env, policy, args.num_envs, args.steps, args.seed)
   episode_returns = records.pop('episode_return')[records['is_last']]
