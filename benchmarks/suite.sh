@@ -4,6 +4,9 @@
 #
 #   bash benchmarks/suite.sh LOGDIR [SECONDS]     # SECONDS: together.sh's time limit (default 420)
 #   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
+#   SHORT=1 bash benchmarks/suite.sh LOGDIR 400   # a short call: the Pallas render A/Bs, the
+#                                                 # 4096-env render, physics and step with it,
+#                                                 # and the baseline update with its two levers
 #
 # - the Pallas render kernel against the XLA render (render_ab.py --old pallas, frames saved
 #   to LOGDIR/pallas_ab.npz) and in the 16-env step;
@@ -29,6 +32,15 @@ P="python benchmarks/solver_parity.py --settings 10,4"
 cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 256 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 64 --num-warps 2 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --skip-empty-reflection"
       "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
       "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
+if [ -n "${SHORT:-}" ]; then
+  R="python benchmarks/render_ab.py --old pallas --envs 4096"
+  cmds=("$M=0.05 $R --save $logdir/pallas_ab.npz && $M=0.05 $R --tile 256 && $M=0.05 $R --skip-empty-reflection"
+        "$M=0.05 python benchmarks/env.py --sizes 4096 --parts render physics step --repeats 3 --render-backend pallas"
+        "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
+        "$M=0.1 $U --configs baseline --set optim.packed=false")
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
+  exit $?
+fi
 if [ -n "${RENDER_TRACE:-}" ]; then
   cmds+=("$M=0.1 python benchmarks/env.py --sizes 2048 --parts render --repeats 3 --trace $logdir/et --hlo $logdir/eh && python benchmarks/trace_summary.py $logdir/et/2048_render --updates 1 --hlo $logdir/eh/2048_render.hlo.txt --module jit_run_render > $logdir/render_trace.txt")
 fi
