@@ -51,6 +51,7 @@ if [ -z "${SMALL:-}" ]; then
   cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
          "$M=0.07 $U --configs baseline --set optim.packed=false"
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"
+         "XLA_FLAGS=--xla_gpu_enable_split_k_autotuning=false $M=0.07 $U --configs baseline"
          "$M=0.07 $U --configs fkan_pred" "$M=0.07 $U --configs kan_ac"
          "$M=0.12 $U --configs kan_vis" "$M=0.1 $U --configs fkan_vis"
          "$M=0.07 $U --configs kan_ac --set model.kan.contraction=per_basis")
