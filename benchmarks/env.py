@@ -20,6 +20,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs
+from envs.walker import RENDER_BACKENDS
 from benchmarks.common import (add_matmul_precision_flag, commit, device_name, device_trace,
                                matmul_precision_option, time_fn, timing_lock, write_jsonl)
 
@@ -50,7 +51,7 @@ def main():
   p.add_argument('--ls-iterations', type=int, default=None,
                  help="default: the env's (envs.make); 50 for MuJoCo's")
   add_matmul_precision_flag(p)
-  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+  p.add_argument('--render-backend', default='xla', choices=RENDER_BACKENDS,
                  help="envs.make's render_backend")
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',

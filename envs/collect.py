@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs.walker import RENDER_BACKENDS
 
 POLICIES = ('random', 'zero', 'sine')
 
@@ -69,7 +70,7 @@ def main(argv=None):
   p.add_argument('--policy', default='random', choices=POLICIES)
   p.add_argument('--action-repeat', type=int, default=2)
   p.add_argument('--image-size', type=int, default=64)
-  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+  p.add_argument('--render-backend', default='xla', choices=RENDER_BACKENDS,
                  help="envs.make's render_backend ('pallas': one kernel per pixel tile, for GPUs)")
   p.add_argument('--seed', type=int, default=0)
   p.add_argument('--out', required=True, help='.npz file to write')

@@ -120,3 +120,9 @@ def test_pallas_backend_rejects_what_it_cannot_draw():
   with pytest.raises(ValueError, match='tile must be a power of two'):
     render_pallas.render(env.scene, env.render_options, data.geom_xpos, data.geom_xmat,
                          data.subtree_com, tile=100)
+
+
+def test_config_knows_the_render_backends_the_env_has():
+  from envs.walker import RENDER_BACKENDS
+  from mjx_kandreamer import config
+  assert config.CHOICES['env.render_backend'] == RENDER_BACKENDS
