@@ -126,3 +126,8 @@ def test_config_knows_the_render_backends_the_env_has():
   from envs.walker import RENDER_BACKENDS
   from mjx_kandreamer import config
   assert config.CHOICES['env.render_backend'] == RENDER_BACKENDS
+  import train
+  cfg = config.load('smoke', ['env.render_backend="pallas"'])
+  assert train.make_env(cfg).render_backend == 'pallas'          # the key reaches the env
+  with pytest.raises(config.ConfigError, match='env.render_backend'):
+    config.load('smoke', ['env.render_backend="opengl"'])
