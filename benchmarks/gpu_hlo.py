@@ -212,38 +212,34 @@ def compile_kan_branch(kind: str, rows: int, target_config: str) -> dict:
   return out
 
 
+def _launches(text: str):
+  """(instruction, region, bytes written) of every kernel-launching instruction, in order."""
+  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
+  regions, fused = hlo_regions(text), set(_FUSED_CALLEE.findall(text))
+  for comp, line in _instruction_lines(text):
+    m = _LAUNCH.match(line)
+    if m and comp not in fused:
+      yield m.group(1), regions.get(m.group(1), 'top'), written_bytes(line)
+
+
 def program_kernels(text: str) -> list:
   """[(instruction, bytes written)] of every kernel the program launches (each once)."""
-  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines
-  fused = set(_FUSED_CALLEE.findall(text))
-  return [(m.group(1), written_bytes(line)) for comp, line in _instruction_lines(text)
-          if comp not in fused and (m := _LAUNCH.match(line))]
+  return [(name, written) for name, _, written in _launches(text)]
 
 
 def written_per_region(text: str) -> dict:
   """{region: bytes its kernels write per program call} (loops times their trip counts):
   a floor under the program's HBM traffic, which reads at least as much again."""
-  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
-  regions, fused, out = hlo_regions(text), set(_FUSED_CALLEE.findall(text)), {}
-  for comp, line in _instruction_lines(text):
-    m = _LAUNCH.match(line)
-    if m and comp not in fused:
-      region = regions.get(m.group(1), 'top')
-      runs = int(np.prod([int(t) for t in re.findall(r'\(x(\d+)\)', region)]))
-      out[region] = out.get(region, 0) + runs * written_bytes(line)
+  out = {}
+  for _, region, written in _launches(text):
+    runs = int(np.prod([int(t) for t in re.findall(r'\(x(\d+)\)', region)]))
+    out[region] = out.get(region, 0) + runs * written
   return out
 
 
 def loop_kernels(text: str) -> list:
   """[(instruction, bytes written)] of the kernels launched inside while loops."""
-  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
-  regions, fused = hlo_regions(text), set(_FUSED_CALLEE.findall(text))
-  out = []
-  for comp, line in _instruction_lines(text):
-    m = _LAUNCH.match(line)
-    if m and comp not in fused and regions.get(m.group(1), 'top') != 'top':
-      out.append((m.group(1), written_bytes(line)))
-  return out
+  return [(name, written) for name, region, written in _launches(text) if region != 'top']
 
 
 def main(argv=None):
