@@ -94,7 +94,9 @@ def test_pallas_kernel_draws_what_the_xla_render_draws(shadows, reflection):
   ref = np.asarray(jax.jit(jax.vmap(xla.render))(data), np.int32)
   out = np.asarray(jax.jit(jax.vmap(pallas.render))(data), np.int32)
   assert out.shape == ref.shape == (3, 32, 32, 3)
-  if reflection:     # tiles that see no mirrored capsule may skip it: the same frames
+  # Tiles that see no mirrored capsule may skip it: the same frames. Of these poses' 24
+  # tiles, 2 show the reflection (frame 1's lowest), so both branches run.
+  if reflection:
     from envs import render_pallas
     skip = jax.vmap(lambda d: render_pallas.render(
         pallas.scene, pallas.render_options, d.geom_xpos, d.geom_xmat, d.subtree_com,
