@@ -213,12 +213,18 @@ def _capsule_hits(origin, rd, a, b, radius, t_min):
   and only the terms with the direction are computed per ray.
   """
   ba, oa = b - a, origin - a                          # [G, 3]
-  baba, baoa, oaoa = _dot(ba, ba), _dot(ba, oa), _dot(oa, oa)
-  r2 = radius * radius
-  qc = baba * oaoa - baoa * baoa - r2 * baba          # [G]
   rd_ = rd[:, None, :]
-  bard = _dot(rd_, ba[None])                          # [P, G]
-  rdoa = _dot(rd_, oa[None])
+  return capsule_entry(_dot(ba, ba), _dot(ba, oa), _dot(oa, oa), radius * radius,
+                       _dot(rd_, ba[None]), _dot(rd_, oa[None]), t_min)
+
+
+def capsule_entry(baba, baoa, oaoa, r2, bard, rdoa, t_min):
+  """The ray-capsule solve from the ray's and the capsule's dot products, elementwise (so both
+  this module's [P, G] arrays and render_pallas.py's per-capsule tiles use it): with
+  ba = b - a, oa = origin - a and rd the unit direction, baba = ba.ba, baoa = ba.oa,
+  oaoa = oa.oa, r2 = radius^2, bard = rd.ba, rdoa = rd.oa. Returns t of the first entry,
+  _FAR where the ray misses or enters at or before t_min."""
+  qc = baba * oaoa - baoa * baoa - r2 * baba
   qa = baba - bard * bard
   qb = baba * rdoa - baoa * bard
   disc = qb * qb - qa * qc

@@ -104,24 +104,8 @@ def _clip01(u):
 def _capsule_hit(origin, rd, a, b, radius, t_min):
   """render._capsule_hits for one capsule: origin, a, b scalar 3-tuples, rd a [T] 3-tuple."""
   ba, oa = _sub(b, a), _sub(origin, a)
-  baba, baoa, oaoa = _dot(ba, ba), _dot(ba, oa), _dot(oa, oa)
-  r2 = radius * radius
-  qc = baba * oaoa - baoa * baoa - r2 * baba
-  bard = _dot(rd, ba)
-  rdoa = _dot(rd, oa)
-  qa = baba - bard * bard
-  qb = baba * rdoa - baoa * bard
-  disc = qb * qb - qa * qc
-  t_body = (-qb - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(qa > 1e-12, qa, 1e-12)
-  y = baoa + t_body * bard
-  body_ok = (disc >= 0) & (y > 0) & (y < baba) & (qa > 1e-12)
-  at_a = y <= 0
-  sb = jnp.where(at_a, rdoa, rdoa - bard)
-  sc = jnp.where(at_a, oaoa, oaoa - 2.0 * baoa + baba) - r2
-  sdisc = sb * sb - sc
-  t_cap = -sb - jnp.sqrt(jnp.maximum(sdisc, 0.0))
-  t = jnp.where(body_ok, t_body, jnp.where(sdisc > 0, t_cap, _FAR))
-  return jnp.where(t > t_min, t, _FAR)
+  return render_lib.capsule_entry(_dot(ba, ba), _dot(ba, oa), _dot(oa, oa), radius * radius,
+                                  _dot(rd, ba), _dot(rd, oa), t_min)
 
 
 def _nearest(origin, rd, segments, radii, t_min, carried):
@@ -257,6 +241,13 @@ def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bo
     ref[...] = (c * 255.0 + 0.5).astype(jnp.uint8)
 
 
+def check_options(options: render_lib.RenderOptions):
+  """Raises ValueError for render options the kernel does not draw (supersampling)."""
+  if options.supersample != 1:
+    raise ValueError(f"render backend 'pallas' draws one ray per pixel; supersample is "
+                     f"{options.supersample} (use the 'xla' backend)")
+
+
 def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos, geom_xmat,
            subtree_com, *, tile: int = TILE, num_warps: int = NUM_WARPS,
            skip_empty_reflection: bool = False):
@@ -264,9 +255,7 @@ def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos
   many: the pallas_call's batching rule adds the frames to its grid). `tile` pixels per
   program, `num_warps` per program; `skip_empty_reflection`: tiles that see no mirrored
   capsule branch past its shading (same frames; for the GPU A/B)."""
-  if options.supersample != 1:
-    raise ValueError(f"render backend 'pallas' draws one ray per pixel; "
-                     f'RenderOptions.supersample is {options.supersample} (use backend "xla")')
+  check_options(options)
   if tile < 32 or tile & (tile - 1):
     raise ValueError(f'tile must be a power of two >= 32 (Triton block), got {tile}')
   size = options.image_size

@@ -135,9 +135,6 @@ class Walker(Env):
                        f'got {matmul_precision!r}')
     if render_backend not in RENDER_BACKENDS:
       raise ValueError(f'render_backend must be one of {RENDER_BACKENDS}, got {render_backend!r}')
-    if render_backend == 'pallas' and supersample != 1:
-      raise ValueError(f"render_backend 'pallas' draws one ray per pixel; supersample is "
-                       f"{supersample} (use render_backend 'xla')")
     self.render_backend = render_backend
     self.matmul_precision = matmul_precision
     self.task = task
@@ -154,6 +151,8 @@ class Walker(Env):
     self.render_options = render_lib.RenderOptions(
         image_size=int(image_size), camera=camera, shadows=shadows, reflection=reflection,
         supersample=int(supersample))
+    if render_backend == 'pallas':
+      render_pallas.check_options(self.render_options)
     self.scene = render_lib.make_scene(self.mj_model, self.render_options)
 
     m = self.mj_model
