@@ -31,6 +31,7 @@ import optax
 
 from mjx_kandreamer import dists, heads, optim
 from mjx_kandreamer import rssm as rssm_lib
+from mjx_kandreamer import rssm_fused
 from mjx_kandreamer.config import Config
 from mjx_kandreamer.nets import make_backbone
 
@@ -240,6 +241,10 @@ class Agent:
   def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
     """rssm.observe with the config's scan options (unroll, gradient mode, merged layers)."""
     t = self.cfg.train
+    if t.observe_impl != 'autodiff':
+      return rssm_fused.observe_fused(self.rssm, {'params': rssm_params}, start, prev_actions,
+                                      embed, is_first, key, unroll=t.observe_unroll,
+                                      impl=t.observe_impl)
     return rssm_lib.observe(self.rssm, {'params': rssm_params}, start, prev_actions, embed,
                             is_first, key, unroll=t.observe_unroll,
                             batched_param_grads=t.observe_param_grads == 'batched',

@@ -157,6 +157,7 @@ class TrainConfig:
   imagine_unroll: int
   observe_param_grads: str     # "scan" (plain autodiff) | "batched" (rssm.observe says why)
   observe_merge_layers: bool   # RSSM.post_step_merged in the posterior scan (rssm.py says why)
+  observe_impl: str            # "autodiff" (rssm.observe) | "manual" | "pallas" (rssm_fused.py)
   fuse_updates: bool           # updates inside the jitted loop (GPU); false: host-driven (CPU)
 
 
@@ -194,6 +195,7 @@ CHOICES = {
     'env.camera': ('side', 'back'),
     'env.matmul_precision': ('highest', 'default'),
     'env.render_backend': ('xla', 'pallas'),
+    'train.observe_impl': ('autodiff', 'manual', 'pallas'),
 }
 
 
@@ -343,6 +345,9 @@ def _check_modules(cfg: Config):
   if cfg.train.observe_param_grads not in ('scan', 'batched'):
     raise ConfigError(f'train.observe_param_grads: {cfg.train.observe_param_grads!r} is not '
                       "one of 'scan', 'batched'")
+  if cfg.train.observe_impl != 'autodiff' and cfg.model.obs_layers != 1:
+    raise ConfigError(f'train.observe_impl {cfg.train.observe_impl!r} computes one posterior '
+                      f'layer; model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
   for k in ('observe_unroll', 'imagine_unroll'):
     if getattr(cfg.train, k) < 1:
       raise ConfigError(f'train.{k}: must be >= 1')

@@ -189,3 +189,23 @@ def test_paper_parameter_counts(variant):
   assert abs(total - target) / target <= (0.005 if variant == 'baseline' else 0.01), total
   if variant == 'baseline':
     assert total == 10_494_158
+
+
+@pytest.mark.parametrize('impl', ['manual'])
+def test_observe_impl_gives_the_autodiff_update(impl, walker_frames):
+  # train.observe_impl changes how the posterior scan is differentiated, not what the update
+  # computes: the same losses, gradient norm and parameters after one update (float32 smoke
+  # sizes; the optimizer's first steps move parameters little, the gradient norm shows more).
+  tiny = ('train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3', 'run.video_every=0')
+  out = {}
+  for name in ('autodiff', impl):
+    cfg = _smoke('baseline', *tiny, f'train.observe_impl={name}')
+    agent = agent_lib.Agent(cfg, 6)
+    state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
+    out[name] = jax.jit(agent.update)(state, _batch(cfg, walker_frames), jax.random.PRNGKey(1))
+  (s_ref, m_ref, _), (s_new, m_new, _) = out['autodiff'], out[impl]
+  for k in m_ref:
+    if k.startswith('loss/') or k == 'opt/grad_norm':
+      np.testing.assert_allclose(m_new[k], m_ref[k], rtol=1e-5, err_msg=k)
+  for r, n in zip(jax.tree_util.tree_leaves(s_ref.params), jax.tree_util.tree_leaves(s_new.params)):
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-6)

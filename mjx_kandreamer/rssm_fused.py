@@ -1,0 +1,311 @@
+"""The posterior scan with a hand-written backward recurrence (`observe_fused`).
+
+Autodiff of `rssm.observe` puts a step's whole transposed graph into the backward loop, and
+XLA runs each posterior step as ~29 GPU kernels forward and ~20 backward (BENCHMARKS.md,
+"Kernels per posterior step"): the update's ~3,100 smallest launches. Here the step is written
+out as its few matrix products and their elementwise prologues and epilogues, forward
+(`forward_step`, which also returns what the backward needs) and backward (`backward_step`,
+the chain rule written by hand). What runs in each sequential step is only what the
+recurrence needs:
+
+- forward: the step itself, from (h, z) to (h', z', posterior logits);
+- backward: the cotangents of (h, z) from those of (h', z', logits); nothing else.
+
+Everything that is not sequential is computed over all B x T steps at once, as in
+`rssm._scan_with_batched_param_grads`: the embeddings' share of the posterior layer before the
+scan, and after the backward scan one vjp of `RSSM.post_step` over all rows, with each step's
+total output cotangent, for the gradients of the parameters, the action features and the
+embeddings. The same function and gradient as `rssm.observe` (tests/test_rssm_fused.py), up
+to rounding: the products accumulate in float32, and the first posterior layer adds its two
+halves (h' W_h + e W_e) before rounding.
+
+`forward_step` and `backward_step` are the reference forms of the Pallas kernels in
+`rssm_pallas.py` (`impl="pallas"`); `impl="manual"` runs them as XLA array code.
+Scope: one posterior layer (model.obs_layers = 1, the paper's value).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mjx_kandreamer import rssm as rssm_lib
+
+IMPLS = ('manual', 'pallas')
+EPS = 1e-4          # RMSNorm's (kan.RMSNorm)
+
+
+class Dims(NamedTuple):
+  deter: int
+  hidden: int
+  stoch: int
+  classes: int
+  blocks: int
+  unimix: float
+  dtype: Any
+
+
+class StepWeights(NamedTuple):
+  """The posterior step's parameters, arranged for its products (matrices in the compute
+  dtype, vectors in float32)."""
+  w_in: jax.Array     # [D, H]       deter input layer
+  b_in: jax.Array     # [H]
+  s_in: jax.Array     # [H]          its RMSNorm scale
+  w_s: jax.Array      # [S*C, H]     stoch input layer
+  b_s: jax.Array
+  s_s: jax.Array
+  w_h: jax.Array      # [G, D/G + 3H, D/G]  block-diagonal hidden layer
+  b_h: jax.Array      # [D]
+  s_c: jax.Array      # [D]          core RMSNorm scale
+  w_g: jax.Array      # [G, D/G, 3D/G]      block-diagonal gates
+  b_g: jax.Array      # [3D]  (per group: reset, candidate, update)
+  w_p: jax.Array      # [D, H]       posterior layer, the h' rows
+  s_p: jax.Array      # [H]
+  w_o: jax.Array      # [H, S*C]     posterior logits
+  b_o: jax.Array      # [S*C]
+
+
+class Residuals(NamedTuple):
+  """What a step keeps for its backward, per row (float32)."""
+  keep: jax.Array     # [R, 1]   1 - is_first
+  h_in: jax.Array     # [R, D]   h after the reset
+  a_in: jax.Array     # [R, H]   deter input layer before its norm
+  a_st: jax.Array     # [R, H]   stoch input layer before its norm
+  u: jax.Array        # [R, D]   core hidden layer before its norm
+  gates: jax.Array    # [R, G, 3D/G] gate pre-activations
+  p: jax.Array        # [R, H]   posterior layer before its norm
+  logits: jax.Array   # [R, S, C]
+
+
+def dims_of(rssm: rssm_lib.RSSM) -> Dims:
+  if rssm.obs_layers != 1:
+    raise ValueError(f'train.observe_impl manual/pallas computes one posterior layer; '
+                     f'model.obs_layers is {rssm.obs_layers}')
+  return Dims(rssm.deter, rssm.hidden, rssm.stoch, rssm.classes, rssm.blocks, rssm.unimix,
+              rssm.dtype)
+
+
+def step_weights(params, dims: Dims) -> StepWeights:
+  """StepWeights from RSSM parameters ({'params': ...} or the inner dict)."""
+  p = params.get('params', params)
+  dt, f32 = dims.dtype, jnp.float32
+  dense = lambda m: p[m]['linear']['dense']
+  post = dense('post_layers_0')
+  return StepWeights(
+      dense('in_deter')['kernel'].astype(dt), dense('in_deter')['bias'].astype(f32),
+      p['in_deter']['norm']['scale'].astype(f32),
+      dense('in_stoch')['kernel'].astype(dt), dense('in_stoch')['bias'].astype(f32),
+      p['in_stoch']['norm']['scale'].astype(f32),
+      p['core_hidden']['kernel'].astype(dt), p['core_hidden']['bias'].astype(f32),
+      p['core_norm']['scale'].astype(f32),
+      p['core_gates']['kernel'].astype(dt), p['core_gates']['bias'].astype(f32),
+      post['kernel'][:dims.deter].astype(dt), p['post_layers_0']['norm']['scale'].astype(f32),
+      p['post_out']['dense']['kernel'].astype(dt), p['post_out']['dense']['bias'].astype(f32))
+
+
+def embed_projection(params, embed, dims: Dims):
+  """e W_e + b of the posterior layer, float32, for any leading shape."""
+  p = params.get('params', params)['post_layers_0']['linear']['dense']
+  return _mm(embed, p['kernel'][dims.deter:].astype(dims.dtype), dims.dtype) + p['bias']
+
+
+# ------------------------------------------------------------------ arithmetic pieces
+
+def _mm(x, w, dt):
+  """x @ w with operands in the compute dtype, accumulated in float32."""
+  return jnp.matmul(x.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+
+
+def _norm_silu(a, scale):
+  """silu(RMSNorm(a) * scale) in float32 (the hidden layers' epilogue)."""
+  n = a * jax.lax.rsqrt(jnp.mean(jnp.square(a), -1, keepdims=True) + EPS) * scale
+  return n * jax.nn.sigmoid(n)
+
+
+def _norm_silu_bwd(a, scale, dy):
+  """The cotangent of `a` in y = _norm_silu(a, scale), from that of y.
+  n = s a r with r = (mean(a^2) + eps)^-1/2: da = r q - a r^3 mean(q a), q = s dn."""
+  r = jax.lax.rsqrt(jnp.mean(jnp.square(a), -1, keepdims=True) + EPS)
+  n = a * r * scale
+  sig = jax.nn.sigmoid(n)
+  q = dy * sig * (1.0 + n * (1.0 - sig)) * scale
+  return r * q - a * r ** 3 * jnp.mean(q * a, -1, keepdims=True)
+
+
+def _blocks(x, g):
+  return x.reshape(*x.shape[:-1], g, x.shape[-1] // g)
+
+
+def _gru(gates, h_in, g):
+  """h' from the gate pre-activations [R, G, 3D/G] (reset, candidate, update per group)."""
+  reset, cand, update = jnp.split(gates, 3, -1)
+  flat = lambda t: t.reshape(*t.shape[:-2], -1)
+  reset, cand, update = jax.nn.sigmoid(flat(reset)), flat(cand), jax.nn.sigmoid(flat(update) - 1.0)
+  cand = jnp.tanh(reset * cand)
+  return update * cand + (1.0 - update) * h_in
+
+
+def _gru_bwd(gates, h_in, dh_new, g):
+  """Cotangents of (gates [R, G, 3D/G], h_in) from that of h'."""
+  reset, cand, update = jnp.split(gates, 3, -1)
+  flat = lambda t: t.reshape(*t.shape[:-2], -1)
+  pre_c = flat(cand)
+  r, u = jax.nn.sigmoid(flat(reset)), jax.nn.sigmoid(flat(update) - 1.0)
+  c = jnp.tanh(r * pre_c)
+  d_pre = dh_new * u * (1.0 - c * c)                     # through tanh(r * pre_c)
+  d_reset = d_pre * pre_c * r * (1.0 - r)
+  d_cand = d_pre * r
+  d_update = dh_new * (c - h_in) * u * (1.0 - u)
+  d_gates = jnp.concatenate([_blocks(d_reset, g), _blocks(d_cand, g), _blocks(d_update, g)], -1)
+  return d_gates, dh_new * (1.0 - u)
+
+
+def _sample(logits, gumbel, unimix):
+  """Unimix probabilities and the straight-through one-hot sample, as dists.py computes them."""
+  probs = jax.nn.softmax(logits, -1)
+  probs = (1.0 - unimix) * probs + unimix / logits.shape[-1]
+  onehot = jax.nn.one_hot(jnp.argmax(jnp.log(probs) + gumbel, -1), logits.shape[-1],
+                          dtype=jnp.float32)
+  return onehot + probs - probs                          # the value of onehot + p - sg(p)
+
+
+# ------------------------------------------------------------------ one step, both ways
+
+def forward_step(w: StepWeights, dims: Dims, deter, stoch, keep, action_feat, embed_proj, gumbel):
+  """One posterior step: (h', z' [R, S, C], logits [R, S, C], Residuals).
+  keep = 1 - is_first [R, 1]; action_feat = RSSM.action_features of the previous action
+  (already zero where is_first); embed_proj = embed_projection(embed); gumbel [R, S, C]."""
+  d, g, dt = dims.deter, dims.blocks, dims.dtype
+  h_in = deter * keep
+  z_in = stoch.reshape(stoch.shape[0], -1) * keep
+  a_in = _mm(h_in, w.w_in, dt) + w.b_in
+  a_st = _mm(z_in, w.w_s, dt) + w.b_s
+  x = jnp.concatenate([_norm_silu(a_in, w.s_in), _norm_silu(a_st, w.s_s),
+                       action_feat.astype(jnp.float32)], -1)
+  x = jnp.broadcast_to(x[:, None, :], (x.shape[0], g, x.shape[-1]))
+  inp = jnp.concatenate([_blocks(h_in, g), x], -1).astype(dt)
+  u = jnp.einsum('rgi,gio->rgo', inp, w.w_h, preferred_element_type=jnp.float32)
+  u = u.reshape(-1, d) + w.b_h
+  v = _blocks(_norm_silu(u, w.s_c), g).astype(dt)
+  gates = jnp.einsum('rgi,gio->rgo', v, w.w_g, preferred_element_type=jnp.float32)
+  gates = gates + w.b_g.reshape(g, -1)
+  deter_new = _gru(gates, h_in, g)
+  p = _mm(deter_new, w.w_p, dt) + embed_proj
+  logits = _mm(_norm_silu(p, w.s_p), w.w_o, dt) + w.b_o
+  logits = logits.reshape(-1, dims.stoch, dims.classes)
+  stoch_new = _sample(logits, gumbel, dims.unimix)
+  return deter_new, stoch_new, logits, Residuals(keep, h_in, a_in, a_st, u, gates, p, logits)
+
+
+def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, d_logits):
+  """Cotangents of the step's (deter, stoch) inputs from those of its (h', z', logits)
+  outputs: the recurrence's share of the chain rule, and nothing else."""
+  d, g, dt = dims.deter, dims.blocks, dims.dtype
+  h = dims.hidden
+  f32 = jnp.float32
+  tr = lambda m: jnp.swapaxes(m, -1, -2)
+  # z' = onehot + p - sg(p), p = (1 - unimix) softmax(logits) + unimix / C
+  sm = jax.nn.softmax(res.logits, -1)
+  gp = (1.0 - dims.unimix) * d_stoch
+  d_log = sm * (gp - jnp.sum(sm * gp, -1, keepdims=True)) + d_logits
+  d_pf = _mm(d_log.reshape(d_log.shape[0], -1), tr(w.w_o), dt)
+  d_p = _norm_silu_bwd(res.p, w.s_p, d_pf)
+  d_new = d_deter + _mm(d_p, tr(w.w_p), dt)
+  d_gates, d_h = _gru_bwd(res.gates, res.h_in, d_new, g)
+  d_v = jnp.einsum('rgo,gio->rgi', d_gates.astype(dt), w.w_g, preferred_element_type=f32)
+  d_u = _blocks(_norm_silu_bwd(res.u, w.s_c, d_v.reshape(-1, d)), g).astype(dt)
+  d_inp = jnp.einsum('rgo,gio->rgi', d_u, w.w_h, preferred_element_type=f32)
+  d_h = d_h + d_inp[..., :d // g].reshape(-1, d)
+  d_x = jnp.sum(d_inp[..., d // g:], 1)
+  d_a_in = _norm_silu_bwd(res.a_in, w.s_in, d_x[:, :h])
+  d_a_st = _norm_silu_bwd(res.a_st, w.s_s, d_x[:, h:2 * h])
+  d_h = d_h + _mm(d_a_in, tr(w.w_in), dt)
+  d_z = _mm(d_a_st, tr(w.w_s), dt).reshape(d_stoch.shape)
+  return d_h * res.keep, d_z * res.keep[..., None]
+
+
+# ------------------------------------------------------------------ the scan
+
+def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
+                  is_first, key, unroll: int = 1, impl: str = 'manual', pallas_options=None):
+  """rssm.observe's outputs (states [B, T], posterior and prior logits [B, T, S, C], the last
+  state) with the step of `impl`: 'manual' (forward_step / backward_step as array code) or
+  'pallas' (rssm_pallas's kernels). The same sampling noise as rssm.observe for the same key."""
+  if impl not in IMPLS:
+    raise ValueError(f'train.observe_impl: {impl!r} is not one of {IMPLS}')
+  dims = dims_of(rssm)
+  swap = lambda x: jnp.swapaxes(x, 0, 1)
+  b, t = is_first.shape
+  gumbel = rssm.latent_noise(key, (t, b))
+  keep = 1.0 - is_first.astype(jnp.float32)[..., None]
+  action_feat = rssm.apply(params, prev_actions * keep, method=rssm_lib.RSSM.action_features)
+  if impl == 'pallas':
+    from mjx_kandreamer import rssm_pallas
+    fwd_step, bwd_step = rssm_pallas.step_functions(dims, **(pallas_options or {}))
+  else:
+    fwd_step, bwd_step = forward_step, backward_step
+  run = _posterior_scan(rssm, dims, fwd_step, bwd_step, unroll)
+  last, (states, post) = run(params, start, swap(action_feat), swap(embeds), swap(is_first), gumbel)
+  states = jax.tree_util.tree_map(swap, states)
+  prior = rssm.apply(params, states.deter, method=rssm_lib.RSSM.prior_logits)
+  return states, swap(post), prior, last
+
+
+def _posterior_scan(rssm, dims: Dims, fwd_step, bwd_step, unroll: int):
+  """run(params, start, action_feat, embeds, is_first, gumbel), all time-major, returning
+  (last state, (states, posterior logits)); its vjp is the hand-written one below."""
+  Step = rssm_lib.RSSMState
+
+  def forward(params, start, a, e, f, g):
+    w = step_weights(params, dims)
+    e_proj = embed_projection(params, e, dims)
+    keep = 1.0 - f.astype(jnp.float32)[..., None]
+
+    def body(state, inputs):
+      a_t, e_t, k_t, g_t = inputs
+      deter, stoch, logits, res = fwd_step(w, dims, state.deter, state.stoch, k_t, a_t, e_t, g_t)
+      new = Step(deter, stoch)
+      return new, (new, logits, res)
+    last, (states, post, res) = jax.lax.scan(body, start, (a, e_proj, keep, g), unroll=unroll)
+    return last, (states, post), res
+
+  @jax.custom_vjp
+  def run(params, start, a, e, f, g):
+    return forward(params, start, a, e, f, g)[:2]
+
+  def run_fwd(params, start, a, e, f, g):
+    last, out, res = forward(params, start, a, e, f, g)
+    return (last, out), (params, start, out[0], res, a, e, f, g)
+
+  def run_bwd(saved, ct):
+    params, start, states, res, a, e, f, g = saved
+    ct_last, (ct_states, ct_post) = ct
+    w = step_weights(params, dims)
+
+    def body(carry, inputs):
+      d_deter, d_stoch = carry                        # from the step after this one
+      res_t, cd_t, cs_t, cp_t = inputs
+      d_deter, d_stoch = d_deter + cd_t, d_stoch + cs_t   # this step's total output cotangents
+      d_h, d_z = bwd_step(w, dims, res_t, d_deter, d_stoch, cp_t)
+      return (d_h, d_z), (d_deter, d_stoch)
+    carry0 = (ct_last.deter, ct_last.stoch)
+    (d_h0, d_z0), (d_deter, d_stoch) = jax.lax.scan(
+        body, carry0, (res, ct_states.deter, ct_states.stoch, ct_post), reverse=True,
+        unroll=unroll)
+    # The parameters', actions' and embeddings' shares: one vjp of the plain step over all
+    # T x B rows, with each step's total output cotangent.
+    prev = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[None], s[:-1]], 0),
+                                  start, states)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    step = lambda p, a_, e_: rssm.apply(p, prev_flat, a_, e_, flat(f), flat(g),
+                                        method=rssm_lib.RSSM.post_step)
+    prev_flat = jax.tree_util.tree_map(flat, prev)
+    _, vjp = jax.vjp(step, params, flat(a), flat(e))
+    d_params, d_a, d_e = vjp((Step(flat(d_deter), flat(d_stoch)), flat(ct_post)))
+    unflat = lambda x, like: x.reshape(like.shape)
+    return (d_params, Step(d_h0, d_z0), unflat(d_a, a), unflat(d_e, e), None, None)
+
+  run.defvjp(run_fwd, run_bwd)
+  return run
