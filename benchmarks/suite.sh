@@ -37,7 +37,8 @@ if [ -n "${SHORT:-}" ]; then
   cmds=("$M=0.05 $R --save $logdir/pallas_ab.npz && $M=0.05 $R --tile 256 && $M=0.05 $R --skip-empty-reflection"
         "$M=0.05 python benchmarks/env.py --sizes 4096 --parts render physics step --repeats 3 --render-backend pallas"
         "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
-        "$M=0.1 $U --configs baseline --set optim.packed=false")
+        "$M=0.1 $U --configs baseline --set optim.packed=false"
+        "$M=0.1 $U --configs baseline --set train.observe_impl=manual")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi
@@ -48,7 +49,8 @@ if [ -n "${OLD_RENDER:-}" ]; then
   cmds+=("$M=0.03 python benchmarks/render_ab.py --old $OLD_RENDER --envs 1024 --save $logdir/render_ab.npz")
 fi
 if [ -z "${SMALL:-}" ]; then
-  cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
+  cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set train.observe_impl=manual"
+         "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
          "$M=0.07 $U --configs baseline --set optim.packed=false"
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"
          "XLA_FLAGS=--xla_gpu_enable_split_k_autotuning=false $M=0.07 $U --configs baseline"
