@@ -38,7 +38,8 @@ if [ -n "${SHORT:-}" ]; then
         "$M=0.05 python benchmarks/env.py --sizes 4096 --parts render physics step --repeats 3 --render-backend pallas"
         "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
         "$M=0.1 $U --configs baseline --set optim.packed=false"
-        "$M=0.1 $U --configs baseline --set train.observe_impl=manual")
+        "$M=0.1 $U --configs baseline --set train.observe_impl=manual"
+        "$M=0.1 $U --configs baseline --set train.observe_impl=pallas")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi
@@ -50,6 +51,7 @@ if [ -n "${OLD_RENDER:-}" ]; then
 fi
 if [ -z "${SMALL:-}" ]; then
   cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set train.observe_impl=manual"
+         "$M=0.07 $U --configs baseline --set train.observe_impl=pallas"
          "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
          "$M=0.07 $U --configs baseline --set optim.packed=false"
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"

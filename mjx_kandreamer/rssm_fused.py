@@ -20,13 +20,15 @@ to rounding: the products accumulate in float32, and the first posterior layer a
 halves (h' W_h + e W_e) before rounding.
 
 `forward_step` and `backward_step` are the reference forms of the Pallas kernels in
-`rssm_pallas.py` (`impl="pallas"`); `impl="manual"` runs them as XLA array code.
+`rssm_pallas.py` (`impl="pallas"`); `impl="manual"` runs them as XLA array code. A step
+implementation (`StepImpl`) may carry more than the state between steps: the Pallas one
+carries the products of h' and z' that the next step's input layers start from.
 Scope: one posterior layer (model.obs_layers = 1, the paper's value).
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -228,6 +230,26 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
 
 # ------------------------------------------------------------------ the scan
 
+class StepImpl(NamedTuple):
+  """How the scan runs a step. `prepare(w, dims)` arranges the weights once, outside the scan;
+  the carry may hold more than the state (cached products); `forward` returns (carry,
+  RSSMState, logits, Residuals) and `backward` is backward_step's contract."""
+  prepare: Callable
+  init: Callable          # (kw, dims, RSSMState) -> carry
+  forward: Callable       # (kw, dims, carry, keep, action_feat, embed_proj, gumbel)
+  backward: Callable      # (kw, dims, Residuals, d_deter, d_stoch, d_logits) -> (d_h, d_z)
+
+
+def _manual_forward(w, dims, state, keep, action_feat, embed_proj, gumbel):
+  deter, stoch, logits, res = forward_step(w, dims, state.deter, state.stoch, keep, action_feat,
+                                           embed_proj, gumbel)
+  new = rssm_lib.RSSMState(deter, stoch)
+  return new, new, logits, res
+
+
+MANUAL = StepImpl(lambda w, dims: w, lambda w, dims, state: state, _manual_forward, backward_step)
+
+
 def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
                   is_first, key, unroll: int = 1, impl: str = 'manual', pallas_options=None):
   """rssm.observe's outputs (states [B, T], posterior and prior logits [B, T, S, C], the last
@@ -243,32 +265,33 @@ def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_a
   action_feat = rssm.apply(params, prev_actions * keep, method=rssm_lib.RSSM.action_features)
   if impl == 'pallas':
     from mjx_kandreamer import rssm_pallas
-    fwd_step, bwd_step = rssm_pallas.step_functions(dims, **(pallas_options or {}))
+    step = rssm_pallas.step_impl(dims, **(pallas_options or {}))
   else:
-    fwd_step, bwd_step = forward_step, backward_step
-  run = _posterior_scan(rssm, dims, fwd_step, bwd_step, unroll)
+    step = MANUAL
+  run = _posterior_scan(rssm, dims, step, unroll)
   last, (states, post) = run(params, start, swap(action_feat), swap(embeds), swap(is_first), gumbel)
   states = jax.tree_util.tree_map(swap, states)
   prior = rssm.apply(params, states.deter, method=rssm_lib.RSSM.prior_logits)
   return states, swap(post), prior, last
 
 
-def _posterior_scan(rssm, dims: Dims, fwd_step, bwd_step, unroll: int):
+def _posterior_scan(rssm, dims: Dims, step: StepImpl, unroll: int):
   """run(params, start, action_feat, embeds, is_first, gumbel), all time-major, returning
   (last state, (states, posterior logits)); its vjp is the hand-written one below."""
   Step = rssm_lib.RSSMState
 
   def forward(params, start, a, e, f, g):
-    w = step_weights(params, dims)
+    kw = step.prepare(step_weights(params, dims), dims)
     e_proj = embed_projection(params, e, dims)
     keep = 1.0 - f.astype(jnp.float32)[..., None]
 
-    def body(state, inputs):
+    def body(carry, inputs):
       a_t, e_t, k_t, g_t = inputs
-      deter, stoch, logits, res = fwd_step(w, dims, state.deter, state.stoch, k_t, a_t, e_t, g_t)
-      new = Step(deter, stoch)
-      return new, (new, logits, res)
-    last, (states, post, res) = jax.lax.scan(body, start, (a, e_proj, keep, g), unroll=unroll)
+      carry, new, logits, res = step.forward(kw, dims, carry, k_t, a_t, e_t, g_t)
+      return carry, (new, logits, res)
+    carry0 = step.init(kw, dims, start)
+    _, (states, post, res) = jax.lax.scan(body, carry0, (a, e_proj, keep, g), unroll=unroll)
+    last = jax.tree_util.tree_map(lambda s: s[-1], states)
     return last, (states, post), res
 
   @jax.custom_vjp
@@ -282,13 +305,13 @@ def _posterior_scan(rssm, dims: Dims, fwd_step, bwd_step, unroll: int):
   def run_bwd(saved, ct):
     params, start, states, res, a, e, f, g = saved
     ct_last, (ct_states, ct_post) = ct
-    w = step_weights(params, dims)
+    kw = step.prepare(step_weights(params, dims), dims)
 
     def body(carry, inputs):
       d_deter, d_stoch = carry                        # from the step after this one
       res_t, cd_t, cs_t, cp_t = inputs
       d_deter, d_stoch = d_deter + cd_t, d_stoch + cs_t   # this step's total output cotangents
-      d_h, d_z = bwd_step(w, dims, res_t, d_deter, d_stoch, cp_t)
+      d_h, d_z = step.backward(kw, dims, res_t, d_deter, d_stoch, cp_t)
       return (d_h, d_z), (d_deter, d_stoch)
     carry0 = (ct_last.deter, ct_last.stoch)
     (d_h0, d_z0), (d_deter, d_stoch) = jax.lax.scan(
@@ -299,10 +322,10 @@ def _posterior_scan(rssm, dims: Dims, fwd_step, bwd_step, unroll: int):
     prev = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[None], s[:-1]], 0),
                                   start, states)
     flat = lambda x: x.reshape(-1, *x.shape[2:])
-    step = lambda p, a_, e_: rssm.apply(p, prev_flat, a_, e_, flat(f), flat(g),
-                                        method=rssm_lib.RSSM.post_step)
     prev_flat = jax.tree_util.tree_map(flat, prev)
-    _, vjp = jax.vjp(step, params, flat(a), flat(e))
+    step_fn = lambda p, a_, e_: rssm.apply(p, prev_flat, a_, e_, flat(f), flat(g),
+                                           method=rssm_lib.RSSM.post_step)
+    _, vjp = jax.vjp(step_fn, params, flat(a), flat(e))
     d_params, d_a, d_e = vjp((Step(flat(d_deter), flat(d_stoch)), flat(ct_post)))
     unflat = lambda x, like: x.reshape(like.shape)
     return (d_params, Step(d_h0, d_z0), unflat(d_a, a), unflat(d_e, e), None, None)

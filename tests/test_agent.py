@@ -191,12 +191,14 @@ def test_paper_parameter_counts(variant):
     assert total == 10_494_158
 
 
-@pytest.mark.parametrize('impl', ['manual'])
+@pytest.mark.parametrize('impl', ['manual', 'pallas'])
 def test_observe_impl_gives_the_autodiff_update(impl, walker_frames):
   # train.observe_impl changes how the posterior scan is differentiated, not what the update
   # computes: the same losses, gradient norm and parameters after one update (float32 smoke
   # sizes; the optimizer's first steps move parameters little, the gradient norm shows more).
   tiny = ('train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3', 'run.video_every=0')
+  if impl == 'pallas':       # sizes Triton can block: deter / blocks 32, hidden 32, classes 16
+    tiny += ('model.blocks=2', 'model.classes=16')
   out = {}
   for name in ('autodiff', impl):
     cfg = _smoke('baseline', *tiny, f'train.observe_impl={name}')

@@ -1,5 +1,6 @@
-"""The posterior scan with a hand-written backward (rssm_fused.py): the same values and
-gradients as autodiff of rssm.observe, resets mid-sequence and a live start state included."""
+"""The posterior scan with a hand-written backward (rssm_fused.py) and its steps as Pallas
+kernels (rssm_pallas.py, interpret mode here): the same values and gradients as autodiff of
+rssm.observe, resets mid-sequence and a live start state included."""
 
 import jax
 import jax.numpy as jnp
@@ -7,15 +8,18 @@ import numpy as np
 import pytest
 
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer import rssm_fused
+from mjx_kandreamer import rssm_fused, rssm_pallas
 
 D, H, S, C, G, A, E = 16, 8, 4, 3, 4, 2, 5
+# Sizes the Triton kernels can block (powers of two >= 16): deter / blocks 32, hidden 16,
+# classes 16; with small tiles, so that every kernel runs on several programs.
+PALLAS_SIZES = dict(D=64, H=16, S=4, C=16, G=2)
+PALLAS_OPTIONS = dict(core_tile=16, post_tile=16, post_k_split=4, latents_per_program=2)
 
 
-@pytest.fixture(scope='module')
-def model():
-  net = rssm_lib.RSSM(deter=D, hidden=H, stoch=S, classes=C, blocks=G)
-  state = rssm_lib.RSSMState(jnp.zeros((2, D)), jnp.zeros((2, S, C)))
+def _make(d, h, s, c, g):
+  net = rssm_lib.RSSM(deter=d, hidden=h, stoch=s, classes=c, blocks=g)
+  state = rssm_lib.RSSMState(jnp.zeros((2, d)), jnp.zeros((2, s, c)))
   params = net.init(jax.random.PRNGKey(0), state, jnp.zeros((2, A)), jnp.zeros((2, E)),
                     jnp.zeros((2,), bool), jax.random.PRNGKey(1))
   # Non-zero biases and norm scales, so that every term of the backward is exercised.
@@ -25,19 +29,31 @@ def model():
   return net, jax.tree_util.tree_unflatten(tree, leaves)
 
 
-def _inputs(b, t):
+@pytest.fixture(scope='module')
+def model():
+  return _make(D, H, S, C, G)
+
+
+@pytest.fixture(scope='module')
+def pallas_model():
+  return _make(*(PALLAS_SIZES[k] for k in 'DHSCG'))
+
+
+def _inputs(net, b, t):
+  d, s, c = net.deter, net.stoch, net.classes
   acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
   embs = jax.random.normal(jax.random.PRNGKey(6), (b, t, E))
   # Row 0 starts from the given state (no reset at t = 0); rows reset mid-sequence.
   first = jnp.zeros((b, t), bool).at[1:, 0].set(True).at[0, 3].set(True).at[2, 4].set(True)
-  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, D)),
-                             jax.nn.one_hot(jax.random.randint(jax.random.PRNGKey(8), (b, S), 0, C), C))
+  start = rssm_lib.RSSMState(jax.random.normal(jax.random.PRNGKey(7), (b, d)),
+                             jax.nn.one_hot(jax.random.randint(jax.random.PRNGKey(8), (b, s), 0, c), c))
   return acts, embs, first, start
 
 
 def _loss_fn(net, first, impl):
   b, t = first.shape
-  shapes = [(b, t, D), (b, t, S, C), (b, t, S, C), (b, t, S, C), (b, D), (b, S, C)]
+  d, s, c = net.deter, net.stoch, net.classes
+  shapes = [(b, t, d), (b, t, s, c), (b, t, s, c), (b, t, s, c), (b, d), (b, s, c)]
   w = [jax.random.normal(jax.random.PRNGKey(10 + i), s) for i, s in enumerate(shapes)]
 
   def loss(p, e, a, s0):
@@ -45,7 +61,7 @@ def _loss_fn(net, first, impl):
       out = rssm_lib.observe(net, p, s0, a, e, first, jax.random.PRNGKey(9), unroll=2)
     else:
       out = rssm_fused.observe_fused(net, p, s0, a, e, first, jax.random.PRNGKey(9), unroll=2,
-                                     impl=impl)
+                                     impl=impl, pallas_options=PALLAS_OPTIONS if impl == 'pallas' else None)
     states, post, prior, last = out
     value = (jnp.sum(states.deter * w[0]) + jnp.sum(states.stoch * w[1]) + jnp.sum(post * w[2])
              + jnp.sum(jnp.tanh(prior) * w[3]) + jnp.sum(last.deter * w[4])
@@ -55,7 +71,7 @@ def _loss_fn(net, first, impl):
 
 
 def _compare(net, params, impl, b=3, t=6, atol=2e-5):
-  acts, embs, first, start = _inputs(b, t)
+  acts, embs, first, start = _inputs(net, b, t)
   (v_ref, out_ref), g_ref = _loss_fn(net, first, 'autodiff')(params, embs, acts, start)
   (v_new, out_new), g_new = _loss_fn(net, first, impl)(params, embs, acts, start)
   for r, n in zip(jax.tree_util.tree_leaves(out_ref), jax.tree_util.tree_leaves(out_new)):
@@ -74,6 +90,47 @@ def _compare(net, params, impl, b=3, t=6, atol=2e-5):
 def test_manual_backward_equals_autodiff(model):
   net, params = model
   _compare(net, params, 'manual')
+
+
+def test_pallas_steps_equal_autodiff(pallas_model):
+  # Values and gradients through the five kernels (interpret mode), 3 rows padded to 16.
+  net, params = pallas_model
+  _compare(net, params, 'pallas', b=3, t=5)
+
+
+def test_pallas_forward_equals_the_manual_step(pallas_model):
+  # Kernel by kernel the same arithmetic as forward_step: its outputs and residuals agree.
+  net, params = pallas_model
+  dims = rssm_fused.dims_of(net)
+  impl = rssm_pallas.step_impl(dims, **PALLAS_OPTIONS)
+  w = rssm_fused.step_weights(params, dims)
+  kw = impl.prepare(w, dims)
+  r = 5
+  ks = jax.random.split(jax.random.PRNGKey(4), 6)
+  state = rssm_lib.RSSMState(jax.random.normal(ks[0], (r, dims.deter)),
+                             jax.nn.one_hot(jax.random.randint(ks[1], (r, dims.stoch), 0, dims.classes), dims.classes))
+  keep = jnp.array([[1.0], [0.0], [1.0], [1.0], [0.0]])
+  a_feat = jax.random.normal(ks[2], (r, dims.hidden))
+  e_proj = jax.random.normal(ks[3], (r, dims.hidden))
+  gumbel = jax.random.gumbel(ks[4], (r, dims.stoch, dims.classes))
+  ref = rssm_fused.forward_step(w, dims, state.deter, state.stoch, keep, a_feat, e_proj, gumbel)
+  carry, new, logits, res = jax.jit(lambda c: impl.forward(kw, dims, c, keep, a_feat, e_proj, gumbel))(
+      impl.init(kw, dims, state))
+  got = (new.deter, new.stoch, logits, res)
+  for n, rf in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
+    np.testing.assert_allclose(n, rf, rtol=1e-5, atol=1e-5)
+  assert carry.state.deter.shape == (16, dims.deter)       # the carry keeps its padded rows
+
+
+def test_pallas_sizes_are_checked(model):
+  net, _ = model                       # deter / blocks = 4, hidden = 8: not Triton blocks
+  with pytest.raises(ValueError, match='model.deter / model.blocks'):
+    rssm_pallas.step_impl(rssm_fused.dims_of(net))
+  dims = rssm_fused.dims_of(_make(*(PALLAS_SIZES[k] for k in 'DHSCG'))[0])
+  with pytest.raises(ValueError, match='core_tile'):
+    rssm_pallas.step_impl(dims, core_tile=64)
+  with pytest.raises(ValueError, match='post_k_split'):
+    rssm_pallas.step_impl(dims, post_tile=16, post_k_split=3)
 
 
 def test_backward_step_is_the_vjp_of_forward_step(model):
@@ -108,7 +165,7 @@ def test_backward_step_is_the_vjp_of_forward_step(model):
 
 def test_bad_impl_and_layers_are_named(model):
   net, params = model
-  acts, embs, first, start = _inputs(2, 3)
+  acts, embs, first, start = _inputs(net, 2, 3)
   with pytest.raises(ValueError, match='train.observe_impl'):
     rssm_fused.observe_fused(net, params, start, acts, embs, first, jax.random.PRNGKey(0),
                              impl='cuda')
