@@ -237,7 +237,10 @@ class StepImpl(NamedTuple):
   prepare: Callable
   init: Callable          # (kw, dims, RSSMState) -> carry
   forward: Callable       # (kw, dims, carry, keep, action_feat, embed_proj, gumbel)
-  backward: Callable      # (kw, dims, Residuals, d_deter, d_stoch, d_logits) -> (d_h, d_z)
+  backward: Callable      # (kw, dims, residuals, d_next, taps) -> (d_prev, totals), where
+                          # d_next = (d_h', d_z') from the next step, taps = the cotangents of
+                          # this step's (h', z', logits) outputs, totals = d_next + taps[:2]
+                          # and d_prev = (d_h, d_z) as backward_step returns them
 
 
 def _manual_forward(w, dims, state, keep, action_feat, embed_proj, gumbel):
@@ -247,7 +250,13 @@ def _manual_forward(w, dims, state, keep, action_feat, embed_proj, gumbel):
   return new, new, logits, res
 
 
-MANUAL = StepImpl(lambda w, dims: w, lambda w, dims, state: state, _manual_forward, backward_step)
+def _manual_backward(w, dims, res, d_next, taps):
+  total = (d_next[0] + taps[0], d_next[1] + taps[1])
+  return backward_step(w, dims, res, *total, taps[2]), total
+
+
+MANUAL = StepImpl(lambda w, dims: w, lambda w, dims, state: state, _manual_forward,
+                  _manual_backward)
 
 
 def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
@@ -307,12 +316,10 @@ def _posterior_scan(rssm, dims: Dims, step: StepImpl, unroll: int):
     ct_last, (ct_states, ct_post) = ct
     kw = step.prepare(step_weights(params, dims), dims)
 
-    def body(carry, inputs):
-      d_deter, d_stoch = carry                        # from the step after this one
-      res_t, cd_t, cs_t, cp_t = inputs
-      d_deter, d_stoch = d_deter + cd_t, d_stoch + cs_t   # this step's total output cotangents
-      d_h, d_z = step.backward(kw, dims, res_t, d_deter, d_stoch, cp_t)
-      return (d_h, d_z), (d_deter, d_stoch)
+    def body(d_next, inputs):                         # d_next: from the step after this one
+      res_t, *taps = inputs
+      d_prev, totals = step.backward(kw, dims, res_t, d_next, taps)
+      return d_prev, totals                           # totals: this step's output cotangents
     carry0 = (ct_last.deter, ct_last.stoch)
     (d_h0, d_z0), (d_deter, d_stoch) = jax.lax.scan(
         body, carry0, (res, ct_states.deter, ct_states.stoch, ct_post), reverse=True,

@@ -25,12 +25,14 @@ in Pallas' interpret mode (slow; for tests), chosen per lowering platform with
 
 Triton's blocks need power-of-two sides of at least 16 for matrix products: deter / blocks,
 hidden and classes must be such (the paper's 256, 256, 16 are); rows are padded to 16.
-The backward is rssm_fused.backward_step (array code) for now.
+The backward recurrence is six kernels more (`_backward`, rssm_fused.backward_step's
+arithmetic): 11 kernels per posterior step, forward and backward, against XLA's ~49.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -48,7 +50,9 @@ class Options(NamedTuple):
   core_tile: int = 32          # columns per core_hidden / gates program
   post_tile: int = 64          # columns per post_in program
   post_k_split: int = 4        # K slices of post_in (partial products summed by the readers)
-  latents_per_program: int = 4  # post_head
+  latents_per_program: int = 4  # post_head and head_bwd
+  bwd_tile: int = 64           # columns per post_bwd / hidden_x_bwd / inputs_bwd program
+  k_chunk: int = 64            # K per product in the kernels that loop over K (registers)
   num_warps: int = 4
 
 
@@ -59,6 +63,24 @@ class KernelWeights(NamedTuple):
   w_hs: jax.Array     # [G, H, D/G]    rows of the stoch features
   w_ha: jax.Array     # [G, H, D/G]    rows of the action features
   w_pin: jax.Array    # [D, 2H]        [W_post (h' rows) | W_in]
+  w_x: jax.Array      # [2H, D]        the hidden layer's deter and stoch feature rows, with
+                      #                all groups side by side: the backward's x cotangent is
+                      #                one product over D
+
+
+class KernelResiduals(NamedTuple):
+  """What a kernel step keeps for its backward (rows padded to R; float32)."""
+  keep: jax.Array     # [R]
+  h_in: jax.Array     # [R, D]
+  a_in: jax.Array     # [R, H]
+  a_st: jax.Array     # [R, H]
+  u: jax.Array        # [R, D]
+  ssq: jax.Array      # [G * D/G/core_tile, R] the core norm's partial sums of squares
+  g_r: jax.Array      # [R, D]   gate pre-activations, flat over (group, unit)
+  g_c: jax.Array
+  g_u: jax.Array
+  p: jax.Array        # [R, H]
+  logits: jax.Array   # [R, S*C]
 
 
 class Carry(NamedTuple):
@@ -81,15 +103,20 @@ def check_dims(dims: rssm_fused.Dims, options: Options):
                        f'(a Triton block side); it is {value}')
   o = options
   for name, value, whole in (('core_tile', o.core_tile, d // g), ('post_tile', o.post_tile, 2 * h),
-                             ('latents_per_program', o.latents_per_program, s)):
+                             ('latents_per_program', o.latents_per_program, s),
+                             ('bwd_tile', o.bwd_tile, math.gcd(d, 2 * h, s * c))):
     if value < 1 or value & (value - 1) or whole % value:
       raise ValueError(f'rssm_pallas option {name} must be a power of two dividing {whole}, '
                        f'got {value}')
   if o.post_k_split < 1 or o.post_k_split & (o.post_k_split - 1) or d % o.post_k_split:
     raise ValueError(f'rssm_pallas option post_k_split must be a power of two dividing '
                      f'model.deter ({d}), got {o.post_k_split}')
-  if o.core_tile < 16 or o.post_tile < 16:
-    raise ValueError('rssm_pallas options core_tile and post_tile must be >= 16 (Triton blocks)')
+  if o.k_chunk < 16 or o.k_chunk & (o.k_chunk - 1) or (d // g) % o.k_chunk or (d // o.post_k_split) % o.k_chunk:
+    raise ValueError(f'rssm_pallas option k_chunk must be a power of two >= 16 dividing '
+                     f'model.deter / model.blocks and model.deter / post_k_split, got {o.k_chunk}')
+  if min(o.core_tile, o.post_tile, o.bwd_tile) < 16:
+    raise ValueError('rssm_pallas options core_tile, post_tile and bwd_tile must be >= 16 '
+                     '(Triton blocks)')
   if h % (s // o.latents_per_program):
     raise ValueError(f'rssm_pallas: model.hidden ({h}) must divide into model.stoch / '
                      f'latents_per_program = {s // o.latents_per_program} programs')
@@ -99,11 +126,17 @@ def step_impl(dims: rssm_fused.Dims, **options) -> rssm_fused.StepImpl:
   opts = Options(**options)
   check_dims(dims, opts)
   return rssm_fused.StepImpl(functools.partial(_prepare, opts), functools.partial(_init, opts),
-                             functools.partial(_forward, opts), _backward)
+                             functools.partial(_forward, opts), functools.partial(_backward, opts))
 
 
-def _backward(kw: 'KernelWeights', dims, res, d_deter, d_stoch, d_logits):
-  return rssm_fused.backward_step(kw.w, dims, res, d_deter, d_stoch, d_logits)
+def to_residuals(res: KernelResiduals, dims, rows: int) -> rssm_fused.Residuals:
+  """The kernels' residuals in forward_step's form (for comparing the two)."""
+  g = dims.blocks
+  cut = lambda x: x[:rows]
+  gates = jnp.concatenate([x.reshape(x.shape[0], g, -1) for x in (res.g_r, res.g_c, res.g_u)], -1)
+  logits = res.logits.reshape(-1, dims.stoch, dims.classes)
+  return rssm_fused.Residuals(cut(res.keep)[:, None], cut(res.h_in), cut(res.a_in),
+                              cut(res.a_st), cut(res.u), cut(gates), cut(res.p), cut(logits))
 
 
 # ------------------------------------------------------------------ outside the scan
@@ -112,8 +145,9 @@ def _prepare(opts, w: rssm_fused.StepWeights, dims) -> KernelWeights:
   d, h, g = dims.deter, dims.hidden, dims.blocks
   dg = d // g
   w_h = w.w_h
+  w_x = jnp.transpose(w_h[:, dg:dg + 2 * h], (1, 0, 2)).reshape(2 * h, d)
   return KernelWeights(w, w_h[:, :dg], w_h[:, dg:dg + h], w_h[:, dg + h:dg + 2 * h],
-                       w_h[:, dg + 2 * h:], jnp.concatenate([w.w_p, w.w_in], 1))
+                       w_h[:, dg + 2 * h:], jnp.concatenate([w.w_p, w.w_in], 1), w_x)
 
 
 def _rows(b):
@@ -138,6 +172,15 @@ def _init(opts, kw: KernelWeights, dims, state: rssm_lib.RSSMState) -> Carry:
 
 
 # ------------------------------------------------------------------ kernels
+
+def _dot_over_k(k_total, chunk, operands, out_shape, trans_b=False):
+  """sum_k dot(a_k, b_k) over K in chunks: `operands(ds)` gives (a, b) for the K slice ds.
+  Loading all of K at once spills registers (gpu_hlo.py --ptxas), so loop over it."""
+  def body(k, acc):
+    a, b = operands(pl.ds(pl.multiple_of(k * chunk, chunk), chunk))
+    return acc + pl_triton.dot(a, b, trans_b=trans_b)
+  return jax.lax.fori_loop(0, k_total // chunk, body, jnp.zeros(out_shape, jnp.float32))
+
 
 def _norm_silu(a, scale):
   n = a * jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS) * scale
@@ -172,15 +215,22 @@ def _core_hidden_kernel(dims, tile, deter_ref, keep_ref, df_ref, sf_ref, af_ref,
   h_in_ref[...] = deter_ref[:, pl.ds(j * tile, tile)] * keep
 
 
-def _gates_kernel(dims, u_ref, ssq_ref, s_c_ref, w_r_ref, w_c_ref, w_u_ref, b_r_ref, b_c_ref,
-                  b_u_ref, h_in_ref, h_new_ref, g_r_ref, g_c_ref, g_u_ref):
+def _gates_kernel(dims, chunk, u_ref, ssq_ref, s_c_ref, w_r_ref, w_c_ref, w_u_ref, b_r_ref,
+                  b_c_ref, b_u_ref, h_in_ref, h_new_ref, g_r_ref, g_c_ref, g_u_ref):
   dt = dims.dtype
-  mean_sq = jnp.sum(ssq_ref[...], axis=0) / dims.deter                 # [R]
-  n = u_ref[...] * jax.lax.rsqrt(mean_sq + EPS)[:, None] * s_c_ref[...][None, :]
-  v = (n * jax.nn.sigmoid(n)).astype(dt)
-  g_r = pl_triton.dot(v, w_r_ref[...]) + b_r_ref[...][None, :]
-  g_c = pl_triton.dot(v, w_c_ref[...]) + b_c_ref[...][None, :]
-  g_u = pl_triton.dot(v, w_u_ref[...]) + b_u_ref[...][None, :]
+  r, tile = h_new_ref.shape
+  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+
+  def body(k, acc):
+    ds = pl.ds(pl.multiple_of(k * chunk, chunk), chunk)
+    n = u_ref[:, ds] * rr * s_c_ref[ds][None, :]
+    v = (n * jax.nn.sigmoid(n)).astype(dt)
+    return tuple(a + pl_triton.dot(v, w[ds, :]) for a, w in zip(acc, (w_r_ref, w_c_ref, w_u_ref)))
+  zero = jnp.zeros((r, tile), jnp.float32)
+  g_r, g_c, g_u = jax.lax.fori_loop(0, u_ref.shape[1] // chunk, body, (zero, zero, zero))
+  g_r += b_r_ref[...][None, :]
+  g_c += b_c_ref[...][None, :]
+  g_u += b_u_ref[...][None, :]
   g_r_ref[...], g_c_ref[...], g_u_ref[...] = g_r, g_c, g_u
   reset = jax.nn.sigmoid(g_r)
   cand = jnp.tanh(reset * g_c)
@@ -188,8 +238,10 @@ def _gates_kernel(dims, u_ref, ssq_ref, s_c_ref, w_r_ref, w_c_ref, w_u_ref, b_r_
   h_new_ref[...] = update * cand + (1.0 - update) * h_in_ref[...]
 
 
-def _post_in_kernel(dims, h_ref, w_ref, out_ref):
-  out_ref[...] = pl_triton.dot(h_ref[...].astype(dims.dtype), w_ref[...])
+def _post_in_kernel(dims, chunk, h_ref, w_ref, out_ref):
+  out_ref[...] = _dot_over_k(h_ref.shape[1], chunk,
+                             lambda ds: (h_ref[:, ds].astype(dims.dtype), w_ref[ds, :]),
+                             out_ref.shape)
 
 
 def _post_head_kernel(dims, lpp, dparts_ref, e_ref, s_p_ref, w_o_ref, b_o_ref, gumbel_ref,
@@ -275,7 +327,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
   gate_w = lambda k: pl.BlockSpec((None, dg, tile), lambda gi, j: (gi, 0, k * nt + j))
   gate_b = lambda k: pl.BlockSpec((tile,), lambda gi, j: (gi * 3 * nt + k * nt + j,))
   deter, g_r, g_c, g_u = _call(
-      functools.partial(_gates_kernel, dims), 'rssm_gates', (g, nt),
+      functools.partial(_gates_kernel, dims, opts.k_chunk), 'rssm_gates', (g, nt),
       [pl.BlockSpec((r, dg), lambda gi, j: (0, gi)), full((g * nt, r)),
        pl.BlockSpec((dg,), lambda gi, j: (gi,)), gate_w(0), gate_w(1), gate_w(2),
        gate_b(0), gate_b(1), gate_b(2), tile_spec],
@@ -284,7 +336,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
 
   dk = d // ks
   deter_parts = _call(
-      functools.partial(_post_in_kernel, dims), 'rssm_post_in', (2 * h // tp, ks),
+      functools.partial(_post_in_kernel, dims, opts.k_chunk), 'rssm_post_in', (2 * h // tp, ks),
       [pl.BlockSpec((r, dk), lambda n, k: (0, k)), pl.BlockSpec((dk, tp), lambda n, k: (k, n))],
       pl.BlockSpec((None, r, tp), lambda n, k: (k, 0, n)), sds((ks, r, 2 * h), f32),
       nw, deter, kw.w_pin)
@@ -304,7 +356,195 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
   logits = logits.reshape(r, s, c)
   new_carry = Carry(rssm_lib.RSSMState(deter, stoch), deter_parts, stoch_parts)
   rows = lambda x: x[:b]
-  gates = jnp.concatenate([x.reshape(r, g, dg) for x in (g_r, g_c, g_u)], -1)
-  res = rssm_fused.Residuals(keep.astype(f32), rows(h_in), rows(a_in), rows(a_st), rows(u),
-                             rows(gates), rows(p), rows(logits))
+  res = KernelResiduals(keep_r, h_in, a_in, a_st, u, ssq, g_r, g_c, g_u, p,
+                        logits.reshape(r, s * c))
   return new_carry, rssm_lib.RSSMState(rows(deter), rows(stoch)), rows(logits), res
+
+
+# ------------------------------------------------------------------ backward kernels
+# rssm_fused.backward_step, split where a program needs what others compute: the softmax's
+# cotangent over all latents (head), the posterior norm's row (post), the core norm's row
+# (gates -> hidden), the sum over groups of the input features' cotangent (hidden_x), the
+# input norms' rows (inputs).
+
+def _norm_silu_bwd(a, scale, dy):
+  r = jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS)
+  n = a * r * scale
+  sig = jax.nn.sigmoid(n)
+  q = dy * sig * (1.0 + n * (1.0 - sig)) * scale
+  return r * q - a * (r * r * r) * jnp.mean(q * a, axis=-1, keepdims=True)
+
+
+def _head_bwd_kernel(dims, lpp, logits_ref, dnext_ref, tap_z_ref, tap_l_ref, w_o_ref,
+                     total_ref, parts_ref):
+  c, dt, mix = dims.classes, dims.dtype, dims.unimix
+  part = None
+  for l in range(lpp):
+    cols = pl.ds(l * c, c)
+    total = dnext_ref[:, cols] + tap_z_ref[:, cols]
+    total_ref[:, cols] = total
+    logits = logits_ref[:, cols]
+    e = jnp.exp(logits - jnp.max(logits, axis=1, keepdims=True))
+    sm = e / jnp.sum(e, axis=1, keepdims=True)
+    gp = (1.0 - mix) * total                      # z' = onehot + p - sg(p): dp = dz'
+    d_logits = sm * (gp - jnp.sum(sm * gp, axis=1, keepdims=True)) + tap_l_ref[:, cols]
+    term = pl_triton.dot(d_logits.astype(dt), w_o_ref[:, cols], trans_b=True)
+    part = term if part is None else part + term
+  parts_ref[...] = part
+
+
+def _post_bwd_kernel(dims, parts_ref, p_ref, s_p_ref, w_p_ref, dnext_ref, tap_ref, g_r_ref,
+                     g_c_ref, g_u_ref, h_in_ref, total_ref, d_r_ref, d_c_ref, d_u_ref, d_h_ref):
+  dt = dims.dtype
+  d_p = _norm_silu_bwd(p_ref[...], s_p_ref[...][None, :], jnp.sum(parts_ref[...], axis=0))
+  total = dnext_ref[...] + tap_ref[...]
+  total_ref[...] = total
+  d_new = total + pl_triton.dot(d_p.astype(dt), w_p_ref[...], trans_b=True)
+  g_c = g_c_ref[...]
+  reset = jax.nn.sigmoid(g_r_ref[...])
+  cand = jnp.tanh(reset * g_c)
+  update = jax.nn.sigmoid(g_u_ref[...] - 1.0)
+  d_pre = d_new * update * (1.0 - cand * cand)
+  d_r_ref[...] = d_pre * g_c * reset * (1.0 - reset)
+  d_c_ref[...] = d_pre * reset
+  d_u_ref[...] = d_new * (cand - h_in_ref[...]) * update * (1.0 - update)
+  d_h_ref[...] = d_new * (1.0 - update)
+
+
+def _gates_bwd_kernel(dims, d_r_ref, d_c_ref, d_u_ref, w_r_ref, w_c_ref, w_u_ref, u_ref,
+                      ssq_ref, s_c_ref, q_ref, qu_ref):
+  dt = dims.dtype
+  d_v = pl_triton.dot(d_r_ref[...].astype(dt), w_r_ref[...], trans_b=True)
+  d_v += pl_triton.dot(d_c_ref[...].astype(dt), w_c_ref[...], trans_b=True)
+  d_v += pl_triton.dot(d_u_ref[...].astype(dt), w_u_ref[...], trans_b=True)
+  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+  u = u_ref[...]
+  scale = s_c_ref[...][None, :]
+  n = u * rr * scale
+  sig = jax.nn.sigmoid(n)
+  q = d_v * sig * (1.0 + n * (1.0 - sig)) * scale
+  q_ref[...] = q
+  qu_ref[...] = jnp.sum(q * u, axis=1)
+
+
+def _core_norm_bwd(dims, q, u, ssq_ref, qu_ref):
+  """d_u = r q - u r^3 mean(q u) over the whole core row, from the partial sums."""
+  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+  mean_qu = (jnp.sum(qu_ref[...], axis=0) / dims.deter)[:, None]
+  return rr * q - u * (rr * rr * rr) * mean_qu
+
+
+def _hidden_h_bwd_kernel(dims, tile, chunk, q_ref, u_ref, ssq_ref, qu_ref, w_hh_ref, d_hd_ref,
+                         d_uo_ref, d_hp_ref):
+  dt = dims.dtype
+  i = pl.program_id(1)
+  operands = lambda ds: (_core_norm_bwd(dims, q_ref[:, ds], u_ref[:, ds], ssq_ref,
+                                        qu_ref).astype(dt), w_hh_ref[:, ds])
+  d_hp_ref[...] = d_hd_ref[...] + _dot_over_k(q_ref.shape[1], chunk, operands, d_hp_ref.shape,
+                                              trans_b=True)
+  cols = pl.ds(i * tile, tile)
+  d_uo_ref[...] = _core_norm_bwd(dims, q_ref[:, cols], u_ref[:, cols], ssq_ref,
+                                 qu_ref).astype(d_uo_ref.dtype)
+
+
+def _hidden_x_bwd_kernel(chunk, d_u_ref, w_x_ref, d_x_ref):
+  d_x_ref[...] = _dot_over_k(d_u_ref.shape[1], chunk, lambda ds: (d_u_ref[:, ds], w_x_ref[:, ds]),
+                             d_x_ref.shape, trans_b=True)
+
+
+def _inputs_bwd_kernel(dims, n_deter, d_x_ref, a_in_ref, a_st_ref, s_in_ref, s_s_ref, keep_ref,
+                       w_in_ref, w_s_ref, d_hp_ref, d_h_ref, d_z_ref):
+  h, dt = dims.hidden, dims.dtype
+  n = pl.program_id(0)
+  keep = keep_ref[...][:, None]
+
+  @pl.when(n < n_deter)
+  def _():
+    d_a_in = _norm_silu_bwd(a_in_ref[...], s_in_ref[...][None, :], d_x_ref[:, pl.ds(0, h)])
+    d_h = d_hp_ref[...] + pl_triton.dot(d_a_in.astype(dt), w_in_ref[...], trans_b=True)
+    d_h_ref[...] = d_h * keep
+
+  @pl.when(n >= n_deter)
+  def _():
+    d_a_st = _norm_silu_bwd(a_st_ref[...], s_s_ref[...][None, :], d_x_ref[:, pl.ds(h, h)])
+    d_z_ref[...] = pl_triton.dot(d_a_st.astype(dt), w_s_ref[...], trans_b=True) * keep
+
+
+def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_next, taps):
+  """rssm_fused.StepImpl.backward: rssm_fused.backward_step's arithmetic as six kernels."""
+  b = taps[0].shape[0]
+  d, h, s, c, g, dt = dims.deter, dims.hidden, dims.stoch, dims.classes, dims.blocks, dims.dtype
+  r = res.h_in.shape[0]
+  dg, tile = d // g, opts.core_tile
+  nt = dg // tile
+  lpp = opts.latents_per_program
+  np_, lc, sc = s // lpp, lpp * c, s * c
+  tb = opts.bwd_tile
+  w = kw.w
+  f32 = jnp.float32
+  nw = opts.num_warps
+  full = lambda shape: pl.BlockSpec(shape, lambda *_: (0,) * len(shape))
+  sds = jax.ShapeDtypeStruct
+  flat = lambda x: _pad(x.reshape(b, -1).astype(f32), r)
+  d_deter, d_stoch = flat(d_next[0]), flat(d_next[1])
+  tap_deter, tap_stoch, tap_logits = flat(taps[0]), flat(taps[1]), flat(taps[2])
+
+  lat = pl.BlockSpec((r, lc), lambda i: (0, i))
+  total_stoch, d_pf_parts = _call(
+      functools.partial(_head_bwd_kernel, dims, lpp), 'rssm_head_bwd', (np_,),
+      [lat, lat, lat, lat, pl.BlockSpec((h, lc), lambda i: (0, i))],
+      [lat, pl.BlockSpec((None, r, h), lambda i: (i, 0, 0))],
+      [sds((r, sc), f32), sds((np_, r, h), f32)],
+      nw, res.logits, d_stoch, tap_stoch, tap_logits, w.w_o)
+
+  col = pl.BlockSpec((r, tb), lambda n: (0, n))
+  total_deter, d_gr, d_gc, d_gu, d_hd = _call(
+      functools.partial(_post_bwd_kernel, dims), 'rssm_post_bwd', (d // tb,),
+      [full((np_, r, h)), full((r, h)), full((h,)), pl.BlockSpec((tb, h), lambda n: (n, 0)),
+       col, col, col, col, col, col],
+      [col] * 5, [sds((r, d), f32)] * 5,
+      nw, d_pf_parts, res.p, w.s_p, w.w_p, d_deter, tap_deter, res.g_r, res.g_c, res.g_u,
+      res.h_in)
+
+  group = pl.BlockSpec((r, dg), lambda gi, j: (0, gi))
+  tile_spec = pl.BlockSpec((r, tile), lambda gi, j: (0, gi * nt + j))
+  gate_w = lambda k: pl.BlockSpec((None, tile, dg), lambda gi, j: (gi, j, k))
+  q, qu = _call(
+      functools.partial(_gates_bwd_kernel, dims), 'rssm_gates_bwd', (g, nt),
+      [group, group, group, gate_w(0), gate_w(1), gate_w(2), tile_spec, full((g * nt, r)),
+       pl.BlockSpec((tile,), lambda gi, j: (gi * nt + j,))],
+      [tile_spec, pl.BlockSpec((None, r), lambda gi, j: (gi * nt + j, 0))],
+      [sds((r, d), f32), sds((g * nt, r), f32)],
+      nw, d_gr, d_gc, d_gu, w.w_g, w.w_g, w.w_g, res.u, res.ssq, w.s_c)
+
+  d_u, d_hp = _call(
+      functools.partial(_hidden_h_bwd_kernel, dims, tile, opts.k_chunk), 'rssm_hidden_h_bwd', (g, nt),
+      [group, group, full((g * nt, r)), full((g * nt, r)),
+       pl.BlockSpec((None, tile, dg), lambda gi, j: (gi, j, 0)), tile_spec],
+      [tile_spec, tile_spec], [sds((r, d), dt), sds((r, d), f32)],
+      nw, q, res.u, res.ssq, qu, kw.w_hh, d_hd)
+
+  d_x = _call(
+      functools.partial(_hidden_x_bwd_kernel, opts.k_chunk), 'rssm_hidden_x_bwd', (2 * h // tb,),
+      [full((r, d)), pl.BlockSpec((tb, d), lambda n: (n, 0))],
+      pl.BlockSpec((r, tb), lambda n: (0, n)), sds((r, 2 * h), f32),
+      nw, d_u, kw.w_x)
+
+  nd = d // tb
+  deter_block = lambda n: jnp.minimum(n, nd - 1)
+  stoch_block = lambda n: jnp.maximum(n - nd, 0)
+  d_h, d_z = _call(
+      functools.partial(_inputs_bwd_kernel, dims, nd), 'rssm_inputs_bwd', (nd + sc // tb,),
+      [full((r, 2 * h)), full((r, h)), full((r, h)), full((h,)), full((h,)), full((r,)),
+       pl.BlockSpec((tb, h), lambda n: (deter_block(n), 0)),
+       pl.BlockSpec((tb, h), lambda n: (stoch_block(n), 0)),
+       pl.BlockSpec((r, tb), lambda n: (0, deter_block(n)))],
+      [pl.BlockSpec((r, tb), lambda n: (0, deter_block(n))),
+       pl.BlockSpec((r, tb), lambda n: (0, stoch_block(n)))],
+      [sds((r, d), f32), sds((r, sc), f32)],
+      nw, d_x, res.a_in, res.a_st, w.s_in, w.s_s, res.keep, w.w_in, w.w_s, d_hp)
+
+  rows = lambda x: x[:b]
+  d_prev = (rows(d_h), rows(d_z).reshape(b, s, c))
+  totals = (rows(total_deter), rows(total_stoch).reshape(b, s, c))
+  return d_prev, totals

@@ -14,7 +14,8 @@ D, H, S, C, G, A, E = 16, 8, 4, 3, 4, 2, 5
 # Sizes the Triton kernels can block (powers of two >= 16): deter / blocks 32, hidden 16,
 # classes 16; with small tiles, so that every kernel runs on several programs.
 PALLAS_SIZES = dict(D=64, H=16, S=4, C=16, G=2)
-PALLAS_OPTIONS = dict(core_tile=16, post_tile=16, post_k_split=4, latents_per_program=2)
+PALLAS_OPTIONS = dict(core_tile=16, post_tile=16, post_k_split=4, latents_per_program=2,
+                      bwd_tile=16, k_chunk=16)
 
 
 def _make(d, h, s, c, g):
@@ -116,7 +117,7 @@ def test_pallas_forward_equals_the_manual_step(pallas_model):
   ref = rssm_fused.forward_step(w, dims, state.deter, state.stoch, keep, a_feat, e_proj, gumbel)
   carry, new, logits, res = jax.jit(lambda c: impl.forward(kw, dims, c, keep, a_feat, e_proj, gumbel))(
       impl.init(kw, dims, state))
-  got = (new.deter, new.stoch, logits, res)
+  got = (new.deter, new.stoch, logits, rssm_pallas.to_residuals(res, dims, r))
   for n, rf in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
     np.testing.assert_allclose(n, rf, rtol=1e-5, atol=1e-5)
   assert carry.state.deter.shape == (16, dims.deter)       # the carry keeps its padded rows
@@ -130,7 +131,7 @@ def test_pallas_sizes_are_checked(model):
   with pytest.raises(ValueError, match='core_tile'):
     rssm_pallas.step_impl(dims, core_tile=64)
   with pytest.raises(ValueError, match='post_k_split'):
-    rssm_pallas.step_impl(dims, post_tile=16, post_k_split=3)
+    rssm_pallas.step_impl(dims, post_tile=16, bwd_tile=16, post_k_split=3)
 
 
 def test_backward_step_is_the_vjp_of_forward_step(model):
