@@ -6,7 +6,8 @@
 #   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
 #   SHORT=1 bash benchmarks/suite.sh LOGDIR 400   # a short call: the Pallas render A/Bs, the
 #                                                 # 4096-env render, physics and step with it,
-#                                                 # and the baseline update with its two levers
+#                                                 # and the baseline update beside its Pallas
+#                                                 # and manual posterior scans and two levers
 #
 # - the Pallas render kernel against the XLA render (render_ab.py --old pallas, frames saved
 #   to LOGDIR/pallas_ab.npz) and in the 16-env step;
@@ -36,10 +37,10 @@ if [ -n "${SHORT:-}" ]; then
   R="python benchmarks/render_ab.py --old pallas --envs 4096"
   cmds=("$M=0.05 $R --save $logdir/pallas_ab.npz && $M=0.05 $R --tile 256 && $M=0.05 $R --skip-empty-reflection"
         "$M=0.05 python benchmarks/env.py --sizes 4096 --parts render physics step --repeats 3 --render-backend pallas"
-        "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
-        "$M=0.1 $U --configs baseline --set optim.packed=false"
+        "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set train.observe_impl=pallas"
         "$M=0.1 $U --configs baseline --set train.observe_impl=manual"
-        "$M=0.1 $U --configs baseline --set train.observe_impl=pallas")
+        "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
+        "$M=0.1 $U --configs baseline --set optim.packed=false")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi
