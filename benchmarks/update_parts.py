@@ -2,6 +2,7 @@
 
 python benchmarks/update_parts.py --configs baseline --out bench_parts.jsonl
 python benchmarks/update_parts.py --configs baseline --set train.observe_unroll=1
+python benchmarks/update_parts.py --pieces observe --set train.observe_impl=pallas
 
 Pieces, at the config's real sizes (the batch of benchmarks/update.py):
   encoder     forward + backward of the encoder on B x T frames
@@ -24,7 +25,10 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def run_one(name, overrides, repeats):
+PIECES = ('encoder', 'decoder', 'observe', 'imagine', 'heads', 'update')
+
+
+def run_one(name, overrides, repeats, only=PIECES):
   import jax
   import jax.numpy as jnp
   from benchmarks.common import device_name, time_fn
@@ -89,9 +93,11 @@ def run_one(name, overrides, repeats):
                 batch=[b, t], horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype,
                 observe_unroll=cfg.train.observe_unroll, imagine_unroll=cfg.train.imagine_unroll)
   for piece, (fn, arg) in pieces.items():
-    med, _ = time_fn(jax.jit(fn), arg, warmup=2, repeats=repeats)
-    record[f'{piece}_ms'] = round(1e3 * med, 3)
-  record['sum_of_pieces_ms'] = round(sum(record[f'{p}_ms'] for p in pieces if p != 'update'), 3)
+    if piece in only:
+      med, _ = time_fn(jax.jit(fn), arg, warmup=2, repeats=repeats)
+      record[f'{piece}_ms'] = round(1e3 * med, 3)
+  if set(PIECES) <= set(only):
+    record['sum_of_pieces_ms'] = round(sum(record[f'{p}_ms'] for p in pieces if p != 'update'), 3)
   return record
 
 
@@ -101,14 +107,16 @@ def main(argv=None):
   p.add_argument('--set', dest='overrides', action='append', default=[])
   p.add_argument('--repeats', type=int, default=20)
   p.add_argument('--out', default=None)
+  p.add_argument('--pieces', nargs='+', default=list(PIECES), choices=PIECES,
+                 help='time only these pieces (the setup still runs the encoder and observe once)')
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats)))
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.pieces)))
     return
   from benchmarks.common import run_per_config
-  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats)], args.out,
-                 args.overrides)
+  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats), '--pieces', *args.pieces],
+                 args.out, args.overrides)
 
 
 if __name__ == '__main__':

@@ -191,7 +191,7 @@ def test_paper_parameter_counts(variant):
     assert total == 10_494_158
 
 
-@pytest.mark.parametrize('impl', ['manual', 'pallas'])
+@pytest.mark.parametrize('impl', ['pallas'])   # 'manual' takes the same path (tests/test_rssm_fused.py)
 def test_observe_impl_gives_the_autodiff_update(impl, walker_frames):
   # train.observe_impl changes how the posterior scan is differentiated, not what the update
   # computes: the same losses, gradient norm and parameters after one update (float32 smoke
