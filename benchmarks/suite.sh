@@ -30,6 +30,7 @@ M=XLA_PYTHON_CLIENT_MEM_FRACTION
 U="python benchmarks/update.py --repeats 20 --queue 20"
 E="python benchmarks/env.py --sizes 16 --parts step --repeats 5 --latency-envs 16"
 P="python benchmarks/solver_parity.py --settings 10,4"
+O="python benchmarks/update_parts.py --configs baseline --pieces observe --repeats 20"   # the posterior scan alone
 cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 256 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 64 --num-warps 2 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --skip-empty-reflection"
       "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
       "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
@@ -40,7 +41,8 @@ if [ -n "${SHORT:-}" ]; then
         "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set train.observe_impl=pallas"
         "$M=0.1 $U --configs baseline --set train.observe_impl=manual"
         "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
-        "$M=0.1 $U --configs baseline --set optim.packed=false")
+        "$M=0.1 $U --configs baseline --set optim.packed=false"
+        "$M=0.05 $O" "$M=0.05 $O --set train.observe_impl=manual" "$M=0.05 $O --set train.observe_impl=pallas")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi
