@@ -121,19 +121,20 @@ def _mm(x, w, dt):
 
 
 def _norm_silu(a, scale):
-  """silu(RMSNorm(a) * scale) in float32 (the hidden layers' epilogue)."""
-  n = a * jax.lax.rsqrt(jnp.mean(jnp.square(a), -1, keepdims=True) + EPS) * scale
+  """silu(RMSNorm(a) * scale) in float32 (the hidden layers' epilogue). Written with the
+  operations Pallas lowers to Triton: rssm_pallas's kernels call it too."""
+  n = a * jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS) * scale
   return n * jax.nn.sigmoid(n)
 
 
 def _norm_silu_bwd(a, scale, dy):
   """The cotangent of `a` in y = _norm_silu(a, scale), from that of y.
   n = s a r with r = (mean(a^2) + eps)^-1/2: da = r q - a r^3 mean(q a), q = s dn."""
-  r = jax.lax.rsqrt(jnp.mean(jnp.square(a), -1, keepdims=True) + EPS)
+  r = jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS)
   n = a * r * scale
   sig = jax.nn.sigmoid(n)
   q = dy * sig * (1.0 + n * (1.0 - sig)) * scale
-  return r * q - a * r ** 3 * jnp.mean(q * a, -1, keepdims=True)
+  return r * q - a * (r * r * r) * jnp.mean(q * a, axis=-1, keepdims=True)
 
 
 def _blocks(x, g):

@@ -44,6 +44,8 @@ from mjx_kandreamer import rssm as rssm_lib
 from mjx_kandreamer import rssm_fused
 
 EPS = rssm_fused.EPS
+_norm_silu = rssm_fused._norm_silu
+_norm_silu_bwd = rssm_fused._norm_silu_bwd
 
 
 class Options(NamedTuple):
@@ -123,6 +125,9 @@ def check_dims(dims: rssm_fused.Dims, options: Options):
 
 
 def step_impl(dims: rssm_fused.Dims, **options) -> rssm_fused.StepImpl:
+  unknown = set(options) - set(Options._fields)
+  if unknown:
+    raise ValueError(f'rssm_pallas: unknown options {sorted(unknown)}; known: {Options._fields}')
   opts = Options(**options)
   check_dims(dims, opts)
   return rssm_fused.StepImpl(functools.partial(_prepare, opts), functools.partial(_init, opts),
@@ -180,11 +185,6 @@ def _dot_over_k(k_total, chunk, operands, out_shape, trans_b=False):
     a, b = operands(pl.ds(pl.multiple_of(k * chunk, chunk), chunk))
     return acc + pl_triton.dot(a, b, trans_b=trans_b)
   return jax.lax.fori_loop(0, k_total // chunk, body, jnp.zeros(out_shape, jnp.float32))
-
-
-def _norm_silu(a, scale):
-  n = a * jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS) * scale
-  return n * jax.nn.sigmoid(n)
 
 
 def _features_kernel(dims, keep_ref, dparts_ref, sparts_ref, b_in_ref, s_in_ref, b_s_ref,
@@ -366,14 +366,6 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
 # cotangent over all latents (head), the posterior norm's row (post), the core norm's row
 # (gates -> hidden), the sum over groups of the input features' cotangent (hidden_x), the
 # input norms' rows (inputs).
-
-def _norm_silu_bwd(a, scale, dy):
-  r = jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS)
-  n = a * r * scale
-  sig = jax.nn.sigmoid(n)
-  q = dy * sig * (1.0 + n * (1.0 - sig)) * scale
-  return r * q - a * (r * r * r) * jnp.mean(q * a, axis=-1, keepdims=True)
-
 
 def _head_bwd_kernel(dims, lpp, logits_ref, dnext_ref, tap_z_ref, tap_l_ref, w_o_ref,
                      total_ref, parts_ref):
