@@ -24,7 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mjx_kandreamer import dists
+from mjx_kandreamer import dists, mixed
 from mjx_kandreamer.kan import RMSNorm, dreamer_init, rms_norm
 from mjx_kandreamer.nets import Linear
 
@@ -181,8 +181,7 @@ class RSSM(nn.Module):
   def _matmul(self, x, kernel):
     """x @ kernel with operands in the compute dtype, accumulated and returned in float32: the
     partial sums of a split layer are added before any rounding to the compute dtype."""
-    dt = self.dtype
-    return jnp.matmul(x.astype(dt), kernel.astype(dt), preferred_element_type=jnp.float32)
+    return mixed.matmul(x, kernel, self.dtype)
 
   def embed_projection(self, embed):
     """e W_e + b of the first posterior layer, for any leading shape (float32)."""

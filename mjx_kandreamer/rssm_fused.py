@@ -33,6 +33,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mjx_kandreamer import mixed
 from mjx_kandreamer import rssm as rssm_lib
 
 IMPLS = ('manual', 'pallas')
@@ -117,7 +118,7 @@ def embed_projection(params, embed, dims: Dims):
 
 def _mm(x, w, dt):
   """x @ w with operands in the compute dtype, accumulated in float32."""
-  return jnp.matmul(x.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+  return mixed.matmul(x, w, dt)
 
 
 def _norm_silu(a, scale):
@@ -189,10 +190,10 @@ def forward_step(w: StepWeights, dims: Dims, deter, stoch, keep, action_feat, em
                        action_feat.astype(jnp.float32)], -1)
   x = jnp.broadcast_to(x[:, None, :], (x.shape[0], g, x.shape[-1]))
   inp = jnp.concatenate([_blocks(h_in, g), x], -1).astype(dt)
-  u = jnp.einsum('rgi,gio->rgo', inp, w.w_h, preferred_element_type=jnp.float32)
+  u = mixed.einsum('rgi,gio->rgo', inp, w.w_h, dt)
   u = u.reshape(-1, d) + w.b_h
   v = _blocks(_norm_silu(u, w.s_c), g).astype(dt)
-  gates = jnp.einsum('rgi,gio->rgo', v, w.w_g, preferred_element_type=jnp.float32)
+  gates = mixed.einsum('rgi,gio->rgo', v, w.w_g, dt)
   gates = gates + w.b_g.reshape(g, -1)
   deter_new = _gru(gates, h_in, g)
   p = _mm(deter_new, w.w_p, dt) + embed_proj
@@ -207,7 +208,6 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
   outputs: the recurrence's share of the chain rule, and nothing else."""
   d, g, dt = dims.deter, dims.blocks, dims.dtype
   h = dims.hidden
-  f32 = jnp.float32
   tr = lambda m: jnp.swapaxes(m, -1, -2)
   # z' = onehot + p - sg(p), p = (1 - unimix) softmax(logits) + unimix / C
   sm = jax.nn.softmax(res.logits, -1)
@@ -217,9 +217,9 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
   d_p = _norm_silu_bwd(res.p, w.s_p, d_pf)
   d_new = d_deter + _mm(d_p, tr(w.w_p), dt)
   d_gates, d_h = _gru_bwd(res.gates, res.h_in, d_new, g)
-  d_v = jnp.einsum('rgo,gio->rgi', d_gates.astype(dt), w.w_g, preferred_element_type=f32)
+  d_v = mixed.einsum('rgo,gio->rgi', d_gates, w.w_g, dt)
   d_u = _blocks(_norm_silu_bwd(res.u, w.s_c, d_v.reshape(-1, d)), g).astype(dt)
-  d_inp = jnp.einsum('rgo,gio->rgi', d_u, w.w_h, preferred_element_type=f32)
+  d_inp = mixed.einsum('rgo,gio->rgi', d_u, w.w_h, dt)
   d_h = d_h + d_inp[..., :d // g].reshape(-1, d)
   d_x = jnp.sum(d_inp[..., d // g:], 1)
   d_a_in = _norm_silu_bwd(res.a_in, w.s_in, d_x[:, :h])

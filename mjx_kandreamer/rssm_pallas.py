@@ -40,6 +40,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
+from mjx_kandreamer import mixed
 from mjx_kandreamer import rssm as rssm_lib
 from mjx_kandreamer import rssm_fused
 
@@ -168,9 +169,8 @@ def _init(opts, kw: KernelWeights, dims, state: rssm_lib.RSSMState) -> Carry:
   ks, np_ = opts.post_k_split, dims.stoch // opts.latents_per_program
   deter = _pad(state.deter.astype(jnp.float32), r)
   stoch = _pad(state.stoch.astype(jnp.float32), r)
-  deter_in = jnp.matmul(deter.astype(dims.dtype), kw.w.w_in, preferred_element_type=jnp.float32)
-  stoch_in = jnp.matmul(stoch.reshape(r, -1).astype(dims.dtype), kw.w.w_s,
-                        preferred_element_type=jnp.float32)
+  deter_in = mixed.matmul(deter, kw.w.w_in, dims.dtype)
+  stoch_in = mixed.matmul(stoch.reshape(r, -1), kw.w.w_s, dims.dtype)
   deter_parts = jnp.zeros((ks, r, 2 * h), jnp.float32).at[0, :, h:].set(deter_in)
   stoch_parts = jnp.zeros((np_, r, h), jnp.float32).at[0].set(stoch_in)
   return Carry(rssm_lib.RSSMState(deter, stoch), deter_parts, stoch_parts)

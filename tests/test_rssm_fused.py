@@ -173,3 +173,24 @@ def test_bad_impl_and_layers_are_named(model):
   deep = rssm_lib.RSSM(deter=D, hidden=H, stoch=S, classes=C, blocks=G, obs_layers=2)
   with pytest.raises(ValueError, match='model.obs_layers'):
     rssm_fused.dims_of(deep)
+
+
+def test_bf16_runs_on_the_cpu_when_the_scan_unrolls_whole():
+  # XLA:CPU has no top-level bf16 x bf16 -> f32 product (mixed.py); with the scan unrolled
+  # whole (unroll >= T) the products leave the loop. Both forms must still run, and agree.
+  net = rssm_lib.RSSM(deter=64, hidden=16, stoch=4, classes=16, blocks=2, dtype=jnp.bfloat16)
+  state = rssm_lib.RSSMState(jnp.zeros((2, 64)), jnp.zeros((2, 4, 16)))
+  params = net.init(jax.random.PRNGKey(0), state, jnp.zeros((2, A)), jnp.zeros((2, E)),
+                    jnp.zeros((2,), bool), jax.random.PRNGKey(1))
+  acts, embs, first, start = _inputs(net, 2, 3)
+  grads = {}
+  for impl in ('manual', 'pallas'):
+    def loss(p):
+      states, post, _, _ = rssm_fused.observe_fused(net, p, start, acts, embs, first,
+                                                    jax.random.PRNGKey(9), unroll=4, impl=impl,
+                                                    pallas_options=PALLAS_OPTIONS)
+      return jnp.sum(states.deter) + jnp.sum(post)
+    grads[impl] = jax.jit(jax.grad(loss))(params)
+  for a, b in zip(jax.tree_util.tree_leaves(grads['manual']), jax.tree_util.tree_leaves(grads['pallas'])):
+    assert np.all(np.isfinite(np.asarray(a)))
+    np.testing.assert_allclose(b, a, rtol=2e-2, atol=2e-2 * (float(jnp.max(jnp.abs(a))) + 1e-6))
