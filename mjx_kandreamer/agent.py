@@ -239,7 +239,9 @@ class Agent:
   # ---------------------------------------------------------------- losses
 
   def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
-    """rssm.observe with the config's scan options (unroll, gradient mode, merged layers)."""
+    """The posterior scan with the config's options: train.observe_impl (rssm_fused.py for
+    "manual" and "pallas"), and for "autodiff" rssm.observe's unroll, gradient mode and
+    merged layers."""
     t = self.cfg.train
     if t.observe_impl != 'autodiff':
       return rssm_fused.observe_fused(self.rssm, {'params': rssm_params}, start, prev_actions,

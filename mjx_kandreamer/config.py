@@ -348,6 +348,14 @@ def _check_modules(cfg: Config):
   if cfg.train.observe_impl != 'autodiff' and cfg.model.obs_layers != 1:
     raise ConfigError(f'train.observe_impl {cfg.train.observe_impl!r} computes one posterior '
                       f'layer; model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
+  if cfg.train.observe_impl == 'pallas':
+    from mjx_kandreamer import rssm_fused, rssm_pallas
+    m = cfg.model
+    try:
+      rssm_pallas.check_dims(rssm_fused.Dims(m.deter, m.hidden, m.stoch, m.classes, m.blocks,
+                                             m.unimix, None), rssm_pallas.Options())
+    except ValueError as e:
+      raise ConfigError(str(e)) from None
   for k in ('observe_unroll', 'imagine_unroll'):
     if getattr(cfg.train, k) < 1:
       raise ConfigError(f'train.{k}: must be >= 1')

@@ -194,3 +194,13 @@ def test_bf16_runs_on_the_cpu_when_the_scan_unrolls_whole():
   for a, b in zip(jax.tree_util.tree_leaves(grads['manual']), jax.tree_util.tree_leaves(grads['pallas'])):
     assert np.all(np.isfinite(np.asarray(a)))
     np.testing.assert_allclose(b, a, rtol=2e-2, atol=2e-2 * (float(jnp.max(jnp.abs(a))) + 1e-6))
+
+
+def test_config_names_the_size_the_kernels_cannot_block():
+  # Checked when the config loads, before anything is built: smoke's classes = 4.
+  from mjx_kandreamer import config
+  with pytest.raises(config.ConfigError, match='model.classes'):
+    config.load('smoke', ['train.observe_impl=pallas'])
+  with pytest.raises(config.ConfigError, match='model.obs_layers'):
+    config.load('smoke', ['train.observe_impl=manual', 'model.obs_layers=2'])
+  config.load('smoke', ['train.observe_impl=pallas', 'model.classes=16', 'model.blocks=2'])
