@@ -352,8 +352,8 @@ def _check_modules(cfg: Config):
     from mjx_kandreamer import rssm_fused, rssm_pallas
     m = cfg.model
     try:
-      rssm_pallas.check_dims(rssm_fused.Dims(m.deter, m.hidden, m.stoch, m.classes, m.blocks,
-                                             m.unimix, None), rssm_pallas.Options())
+      rssm_pallas.step_impl(rssm_fused.Dims(m.deter, m.hidden, m.stoch, m.classes, m.blocks,
+                                             m.unimix, None))
     except ValueError as e:
       raise ConfigError(str(e)) from None
   for k in ('observe_unroll', 'imagine_unroll'):

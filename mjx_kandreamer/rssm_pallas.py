@@ -50,13 +50,36 @@ _norm_silu_bwd = rssm_fused._norm_silu_bwd
 
 
 class Options(NamedTuple):
-  core_tile: int = 32          # columns per core_hidden / gates program
-  post_tile: int = 64          # columns per post_in program
-  post_k_split: int = 4        # K slices of post_in (partial products summed by the readers)
-  latents_per_program: int = 4  # post_head and head_bwd
-  bwd_tile: int = 64           # columns per post_bwd / hidden_x_bwd / inputs_bwd program
-  k_chunk: int = 64            # K per product in the kernels that loop over K (registers)
+  """Tile sizes; None takes the default below, shrunk to fit a small model."""
+  core_tile: int | None = None           # 32: columns per core_hidden / gates program
+  post_tile: int | None = None           # 64: columns per post_in program
+  post_k_split: int | None = None        # 4: K slices of post_in (partial products summed by the readers)
+  latents_per_program: int | None = None  # 4: post_head and head_bwd
+  bwd_tile: int | None = None            # 64: columns per post_bwd / hidden_x_bwd / inputs_bwd program
+  k_chunk: int | None = None             # 64: K per product in the kernels that loop over K (registers)
   num_warps: int = 4
+
+
+DEFAULTS = dict(core_tile=32, post_tile=64, post_k_split=4, latents_per_program=4, bwd_tile=64,
+                k_chunk=64)
+
+
+def resolve(dims: rssm_fused.Dims, options: Options) -> Options:
+  """The options with each None replaced by its default, halved until it fits the sizes."""
+  d, h, s, c, g = dims.deter, dims.hidden, dims.stoch, dims.classes, dims.blocks
+  fits = dict(core_tile=lambda v: (d // g) % v == 0, post_tile=lambda v: (2 * h) % v == 0,
+              post_k_split=lambda v: d % v == 0 and d // v >= 16,
+              latents_per_program=lambda v: s % v == 0,
+              bwd_tile=lambda v: math.gcd(d, 2 * h, s * c) % v == 0,
+              k_chunk=lambda v: (d // g) % v == 0 and (d // out['post_k_split']) % v == 0)
+  out = options._asdict()
+  for name, default in DEFAULTS.items():      # in order: k_chunk's fit reads post_k_split
+    if out[name] is None:
+      v = default
+      while v > 1 and not fits[name](v):
+        v //= 2
+      out[name] = v
+  return Options(**out)
 
 
 class KernelWeights(NamedTuple):
@@ -129,7 +152,7 @@ def step_impl(dims: rssm_fused.Dims, **options) -> rssm_fused.StepImpl:
   unknown = set(options) - set(Options._fields)
   if unknown:
     raise ValueError(f'rssm_pallas: unknown options {sorted(unknown)}; known: {Options._fields}')
-  opts = Options(**options)
+  opts = resolve(dims, Options(**options))
   check_dims(dims, opts)
   return rssm_fused.StepImpl(functools.partial(_prepare, opts), functools.partial(_init, opts),
                              functools.partial(_forward, opts), functools.partial(_backward, opts))
