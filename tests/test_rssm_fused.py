@@ -214,3 +214,22 @@ def test_config_names_the_size_the_kernels_cannot_block():
   with pytest.raises(config.ConfigError, match='model.obs_layers'):
     config.load('smoke', ['train.observe_impl=manual', 'model.obs_layers=2'])
   config.load('smoke', ['train.observe_impl=pallas', 'model.classes=16', 'model.blocks=2'])
+
+
+def test_pallas_scan_under_vmap_equals_each_seed_alone(pallas_model):
+  # train.py --seeds K vmaps the update: the kernels' batching rule adds the seeds to their grids.
+  net, params = pallas_model
+  acts, embs, first, start = _inputs(net, 2, 3)
+  keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+  def run(p, key):
+    states, post, _, _ = rssm_fused.observe_fused(net, p, start, acts, embs, first, key,
+                                                  unroll=1, impl='pallas',
+                                                  pallas_options=PALLAS_OPTIONS)
+    return states.deter, post
+  stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.1 * x]), params)
+  both = jax.jit(jax.vmap(run))(stacked, keys)
+  for i, scale in enumerate((1.0, 1.1)):
+    alone = jax.jit(run)(jax.tree_util.tree_map(lambda x: scale * x, params), keys[i])
+    for b, a in zip(both, alone):
+      np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5)
