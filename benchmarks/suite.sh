@@ -4,6 +4,7 @@
 #
 #   bash benchmarks/suite.sh LOGDIR [SECONDS]     # SECONDS: together.sh's time limit (default 420)
 #   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
+#   FOCUS=1 bash benchmarks/suite.sh LOGDIR 360   # the Pallas posterior scan and render A/Bs only
 #   SHORT=1 bash benchmarks/suite.sh LOGDIR 400   # a short call: the Pallas render A/Bs, the
 #                                                 # 4096-env render, physics and step with it,
 #                                                 # and the baseline update beside its Pallas
@@ -34,6 +35,14 @@ O="python benchmarks/update_parts.py --configs baseline --pieces observe --repea
 cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 256 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --tile 64 --num-warps 2 && $M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --skip-empty-reflection"
       "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
       "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
+if [ -n "${FOCUS:-}" ]; then
+  # The two Pallas levers alone, for a call with little budget left (5 programs).
+  cmds=("$M=0.15 $U --configs baseline" "$M=0.15 $U --configs baseline --set train.observe_impl=pallas"
+        "$M=0.1 $O" "$M=0.1 $O --set train.observe_impl=pallas"
+        "$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz")
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
+  exit $?
+fi
 if [ -n "${SHORT:-}" ]; then
   R="python benchmarks/render_ab.py --old pallas --envs 4096"
   cmds=("$M=0.05 $R --save $logdir/pallas_ab.npz && $M=0.05 $R --tile 256 && $M=0.05 $R --skip-empty-reflection"
