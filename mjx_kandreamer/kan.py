@@ -106,9 +106,12 @@ def _flatten(x):
   return x.reshape(-1, x.shape[-1]), x.shape[:-1]
 
 
+RMS_EPS = 1e-4      # DreamerV3's RMSNorm epsilon
+
+
 class RMSNorm(nn.Module):
   """x * rsqrt(mean(x^2) + eps) * scale, in float32; scale only (DreamerV3)."""
-  eps: float = 1e-4
+  eps: float = RMS_EPS
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -117,7 +120,7 @@ class RMSNorm(nn.Module):
     return rms_norm(x, scale, self.eps, self.dtype)
 
 
-def rms_norm(x, scale, eps: float = 1e-4, dtype=jnp.float32):
+def rms_norm(x, scale, eps: float = RMS_EPS, dtype=jnp.float32):
   """RMSNorm's arithmetic on given parameters (the module above; rssm.py's merged layers)."""
   x32 = x.astype(jnp.float32)
   y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + eps) * scale

@@ -35,9 +35,10 @@ import jax.numpy as jnp
 
 from mjx_kandreamer import mixed
 from mjx_kandreamer import rssm as rssm_lib
+from mjx_kandreamer.kan import RMS_EPS
 
 IMPLS = ('manual', 'pallas')
-EPS = 1e-4          # RMSNorm's (kan.RMSNorm)
+EPS = RMS_EPS
 
 
 class Dims(NamedTuple):
