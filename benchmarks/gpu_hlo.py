@@ -251,7 +251,7 @@ def main(argv=None):
                  help='GpuTargetConfigProto text of the device (default: an H100 80GB HBM3)')
   p.add_argument('--render', type=int, default=None, metavar='N',
                  help="compile the env's render of N frames instead of the configs' updates")
-  p.add_argument('--render-backend', default='xla', choices=['xla', 'pallas'],
+  p.add_argument('--render-backend', default='xla', choices=['auto', 'xla', 'pallas'],
                  help="with --render: envs.make's render_backend")
   p.add_argument('--kan-branch', default=None, choices=['fastkan', 'kan'],
                  help="compile one KAN branch's two XLA forms (fused_kan.py's shapes) instead")

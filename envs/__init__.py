@@ -21,7 +21,8 @@ def make(name: str, **options):
   Options (keyword only): action_repeat=2, image_size=64, camera='side', shadows=True,
   reflection=True, supersample=1, solver_iterations=10, ls_iterations=4 (None: the model's
   own, MuJoCo's 100 and 50), matmul_precision='highest' (None: JAX's default, TF32 on GPUs),
-  render_backend='xla' ('pallas': envs/render_pallas.py's kernel).
+  render_backend='auto' (envs/render_pallas.py's kernel on a GPU, envs/render.py elsewhere;
+  'xla' or 'pallas' force one).
   """
   if name not in _TASKS:
     raise ValueError(f'unknown environment {name!r}; known: {", ".join(names())}')

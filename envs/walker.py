@@ -57,8 +57,10 @@ _RUN_SPEED = 8.0
 TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
 
 # How frames are drawn: 'xla', envs/render.py's array code; 'pallas', the same ray caster as one
-# Pallas kernel per pixel tile (envs/render_pallas.py; Triton on GPUs, interpret mode elsewhere).
-RENDER_BACKENDS = ('xla', 'pallas')
+# Pallas kernel per pixel tile (envs/render_pallas.py; Triton on GPUs, interpret mode elsewhere);
+# 'auto', the kernel where the program runs on a GPU and the array code elsewhere (the same
+# frames: on an H100 they matched bit for bit, at 2.5x the frame rate; BENCHMARKS.md).
+RENDER_BACKENDS = ('auto', 'xla', 'pallas')
 
 # Float32 matmul precisions the env accepts (jax.default_matmul_precision's names).
 MATMUL_PRECISIONS = ('highest', 'float32', 'high', 'tensorfloat32', 'default', 'bfloat16')
@@ -123,7 +125,7 @@ class Walker(Env):
                camera: str = 'side', shadows: bool = True, reflection: bool = True,
                supersample: int = 1, solver_iterations: Optional[int] = 10,
                ls_iterations: Optional[int] = 4, matmul_precision: Optional[str] = 'highest',
-               render_backend: str = 'xla'):
+               render_backend: str = 'auto'):
     if task not in TASK_SPEEDS:
       raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
     for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
@@ -153,6 +155,8 @@ class Walker(Env):
         supersample=int(supersample))
     if render_backend == 'pallas':
       render_pallas.check_options(self.render_options)
+    if render_backend == 'auto' and self.render_options.supersample != 1:
+      self.render_backend = 'xla'          # the kernel draws one ray per pixel
     self.scene = render_lib.make_scene(self.mj_model, self.render_options)
 
     m = self.mj_model
@@ -269,5 +273,9 @@ class Walker(Env):
 
   @_with_precision
   def render(self, data: mjx.Data) -> jax.Array:
+    args = (self.scene, self.render_options, data.geom_xpos, data.geom_xmat, data.subtree_com)
+    if self.render_backend == 'auto':
+      return jax.lax.platform_dependent(cuda=lambda: render_pallas.render(*args),
+                                        default=lambda: render_lib.render(*args))
     draw = render_pallas.render if self.render_backend == 'pallas' else render_lib.render
-    return draw(self.scene, self.render_options, data.geom_xpos, data.geom_xmat, data.subtree_com)
+    return draw(*args)

@@ -40,7 +40,7 @@ class EnvConfig:
   solver_iterations: int
   ls_iterations: int
   matmul_precision: str        # the env's float32 matmuls: highest | default (TF32 on GPUs)
-  render_backend: str          # xla | pallas (envs/walker.RENDER_BACKENDS)
+  render_backend: str          # auto | xla | pallas (envs/walker.RENDER_BACKENDS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,7 +194,7 @@ CHOICES = {
     'model.fastkan.contraction': kan.CONTRACTIONS,
     'env.camera': ('side', 'back'),
     'env.matmul_precision': ('highest', 'default'),
-    'env.render_backend': ('xla', 'pallas'),
+    'env.render_backend': ('auto', 'xla', 'pallas'),
     'train.observe_impl': ('autodiff', 'manual', 'pallas'),
 }
 

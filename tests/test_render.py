@@ -131,5 +131,17 @@ def test_config_knows_the_render_backends_the_env_has():
   import train
   cfg = config.load('smoke', ['env.render_backend="pallas"'])
   assert train.make_env(cfg).render_backend == 'pallas'          # the key reaches the env
+  assert train.make_env(config.load('smoke')).render_backend == 'auto'
   with pytest.raises(config.ConfigError, match='env.render_backend'):
     config.load('smoke', ['env.render_backend="opengl"'])
+
+
+def test_auto_backend_draws_the_array_code_frames_off_the_gpu():
+  # 'auto' is the kernel on a GPU and envs/render.py elsewhere: here the same frames as 'xla'.
+  import envs
+  auto = envs.make('walker_walk', render_backend='auto')
+  xla = envs.make('walker_walk', render_backend='xla')
+  state = jax.jit(auto.reset)(jax.random.PRNGKey(0))
+  np.testing.assert_array_equal(np.asarray(jax.jit(auto.render)(state.pipeline_state)),
+                                np.asarray(jax.jit(xla.render)(state.pipeline_state)))
+  assert envs.make('walker_walk', supersample=2).render_backend == 'xla'   # the kernel draws 1 ray

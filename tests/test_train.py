@@ -66,15 +66,15 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
 
 @pytest.mark.xdist_group('full_run')
 def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run, tmp_path):
-  """A resume whose config gives the state another structure (here the per-tensor optimizer
-  state instead of the packed one) stops with a clear error; the run's config, metrics and
+  """A resume whose config gives the state another structure (here the packed optimizer
+  state instead of the per-tensor one) stops with a clear error; the run's config, metrics and
   checkpoints stay as they were."""
   logdir = str(tmp_path / 'other')
   shutil.copytree(full_run, logdir)
   before = {name: open(os.path.join(logdir, name)).read() for name in ('config.json', 'metrics.jsonl')}
   with pytest.raises(SystemExit, match='another structure.*optim.packed'):
     train.main(TINY + ['--steps', '320', '--logdir', logdir, '--resume',
-                       '--set', 'optim.packed=false'])
+                       '--set', 'optim.packed=true'])
   for name, text in before.items():
     assert open(os.path.join(logdir, name)).read() == text, name
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
