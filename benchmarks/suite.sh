@@ -8,7 +8,7 @@
 #   SHORT=1 bash benchmarks/suite.sh LOGDIR 400   # a short call: the Pallas render A/Bs, the
 #                                                 # 4096-env render, physics and step with it,
 #                                                 # and the baseline update beside its Pallas
-#                                                 # and manual posterior scans and two levers
+#                                                 # and autodiff posterior scans and two levers
 #
 # - the Pallas render kernel against the XLA render (render_ab.py --old pallas, frames saved
 #   to LOGDIR/pallas_ab.npz) and in the 16-env step;
@@ -20,7 +20,7 @@
 # - the render A/B against OLD_RENDER (a render.py of another commit; skipped when unset), with
 #   the frames saved to LOGDIR/render_ab.npz;
 # - ms per update of the variants never timed on a GPU, with the baseline beside them, and two
-#   baseline levers: the decoder without its sub-pixel form, the per-tensor optimizer, and cuBLAS
+#   baseline levers: the decoder without its sub-pixel form, the packed optimizer, and cuBLAS
 #   for the gemms (no Triton).
 # Afterwards, for instance: cd /tmp && tar czf $OUT/suite.tgz LOGDIR
 set -u
@@ -48,10 +48,10 @@ if [ -n "${SHORT:-}" ]; then
   cmds=("$M=0.05 $R --save $logdir/pallas_ab.npz && $M=0.05 $R --tile 256 && $M=0.05 $R --skip-empty-reflection"
         "$M=0.05 python benchmarks/env.py --sizes 4096 --parts render physics step --repeats 3 --render-backend pallas"
         "$M=0.1 $U --configs baseline" "$M=0.1 $U --configs baseline --set train.observe_impl=pallas"
-        "$M=0.1 $U --configs baseline --set train.observe_impl=manual"
+        "$M=0.1 $U --configs baseline --set train.observe_impl=autodiff"
         "$M=0.1 $U --configs baseline --set model.cnn.decoder_subpixel=false"
-        "$M=0.1 $U --configs baseline --set optim.packed=false"
-        "$M=0.05 $O" "$M=0.05 $O --set train.observe_impl=manual" "$M=0.05 $O --set train.observe_impl=pallas")
+        "$M=0.1 $U --configs baseline --set optim.packed=true"
+        "$M=0.05 $O" "$M=0.05 $O --set train.observe_impl=autodiff" "$M=0.05 $O --set train.observe_impl=pallas")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi
@@ -62,10 +62,10 @@ if [ -n "${OLD_RENDER:-}" ]; then
   cmds+=("$M=0.03 python benchmarks/render_ab.py --old $OLD_RENDER --envs 1024 --save $logdir/render_ab.npz")
 fi
 if [ -z "${SMALL:-}" ]; then
-  cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set train.observe_impl=manual"
+  cmds+=("$M=0.07 $U --configs baseline" "$M=0.07 $U --configs baseline --set train.observe_impl=autodiff"
          "$M=0.07 $U --configs baseline --set train.observe_impl=pallas"
          "$M=0.07 $U --configs baseline --set model.cnn.decoder_subpixel=false"
-         "$M=0.07 $U --configs baseline --set optim.packed=false"
+         "$M=0.07 $U --configs baseline --set optim.packed=true"
          "XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $M=0.07 $U --configs baseline"
          "XLA_FLAGS=--xla_gpu_enable_split_k_autotuning=false $M=0.07 $U --configs baseline"
          "$M=0.07 $U --configs fkan_pred" "$M=0.07 $U --configs kan_ac"
