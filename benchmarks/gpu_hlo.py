@@ -93,7 +93,7 @@ def gpu_sharding(target_config: str):
   return NamedSharding(mesh, PartitionSpec())
 
 
-def compile_update(name: str, overrides, target_config: str) -> tuple:
+def compile_update(name: str, overrides, target_config: str, pallas_options=None) -> tuple:
   """(optimised HLO text, compile seconds) of `agent.update` for config `name`, compiled
   for the described GPU at the config's real sizes (benchmarks/update.py's batch)."""
   import jax
@@ -102,6 +102,7 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
+  agent.pallas_options = pallas_options
   on_gpu = gpu_sharding(target_config)
   shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k), k),
                           jax.random.PRNGKey(0))
@@ -256,6 +257,8 @@ def main(argv=None):
   p.add_argument('--kan-branch', default=None, choices=['fastkan', 'kan'],
                  help="compile one KAN branch's two XLA forms (fused_kan.py's shapes) instead")
   p.add_argument('--rows', type=int, default=15360, help='with --kan-branch: rows (batch)')
+  p.add_argument('--pallas-options', default=None, metavar='JSON',
+                 help='rssm_pallas.Options for train.observe_impl=pallas, e.g. \'{"num_stages": 3}\'')
   p.add_argument('--ptxas', action='store_true',
                  help="report every compiled kernel's registers per thread and spills (ptxas -v)")
   p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
@@ -312,7 +315,8 @@ def main(argv=None):
     report_ptxas()
     return
   for name in args.configs:
-    text, seconds = compile_update(name, args.overrides, target)
+    text, seconds = compile_update(name, args.overrides, target,
+                                   json.loads(args.pallas_options) if args.pallas_options else None)
     if args.out:
       os.makedirs(args.out, exist_ok=True)
       with open(os.path.join(args.out, f'{name}.hlo.txt'), 'w') as f:

@@ -4,7 +4,7 @@
 #
 #   bash benchmarks/suite.sh LOGDIR [SECONDS]     # SECONDS: together.sh's time limit (default 420)
 #   SMALL=1 bash benchmarks/suite.sh LOGDIR 200   # without the update programs (~100 s compiles)
-#   FOCUS=1 bash benchmarks/suite.sh LOGDIR 360   # the Pallas posterior scan and render A/Bs only
+#   FOCUS=1 bash benchmarks/suite.sh LOGDIR 420   # the update's open A/Bs only (7 programs)
 #   SHORT=1 bash benchmarks/suite.sh LOGDIR 400   # a short call: the Pallas render A/Bs, the
 #                                                 # 4096-env render, physics and step with it,
 #                                                 # and the baseline update beside its Pallas
@@ -36,10 +36,14 @@ cmds=("$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $l
       "$M=0.03 $P --record $logdir/par_highest.npz && $M=0.03 $P --matmul-precision none --record $logdir/par_tf32.npz"
       "$M=0.03 $E" "$M=0.03 $E --matmul-precision none" "$M=0.03 $E --render-backend pallas")
 if [ -n "${FOCUS:-}" ]; then
-  # The two Pallas levers alone, for a call with little budget left (5 programs).
-  cmds=("$M=0.15 $U --configs baseline" "$M=0.15 $U --configs baseline --set train.observe_impl=pallas"
+  # What is open for the update, for a call with little budget (7 programs): the defaults
+  # (per-tensor optimizer, manual scan) beside the packed optimizer, and the posterior scan
+  # alone: manual, and pallas at 1 and 3 pipeline stages and with longer K chunks.
+  PO="$O --set train.observe_impl=pallas --pallas-options"
+  cmds=("$M=0.15 $U --configs baseline" "$M=0.15 $U --configs baseline --set optim.packed=true"
         "$M=0.1 $O" "$M=0.1 $O --set train.observe_impl=pallas"
-        "$M=0.05 python benchmarks/render_ab.py --old pallas --envs 4096 --save $logdir/pallas_ab.npz")
+        "$M=0.1 $PO '{\"num_stages\": 3}'" "$M=0.1 $PO '{\"num_stages\": 2}'"
+        "$M=0.1 $PO '{\"num_stages\": 3, \"k_chunk\": 128}'")
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.05 timeout "$seconds" bash benchmarks/together.sh "$logdir" "${cmds[@]}"
   exit $?
 fi

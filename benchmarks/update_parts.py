@@ -3,6 +3,8 @@
 python benchmarks/update_parts.py --configs baseline --out bench_parts.jsonl
 python benchmarks/update_parts.py --configs baseline --set train.observe_unroll=1
 python benchmarks/update_parts.py --pieces observe --set train.observe_impl=pallas
+python benchmarks/update_parts.py --pieces observe --set train.observe_impl=pallas \
+    --pallas-options '{"num_stages": 3}'       # rssm_pallas.Options
 
 Pieces, at the config's real sizes (the batch of benchmarks/update.py):
   encoder     forward + backward of the encoder on B x T frames
@@ -28,7 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PIECES = ('encoder', 'decoder', 'observe', 'imagine', 'heads', 'update')
 
 
-def run_one(name, overrides, repeats, only=PIECES):
+def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
   import jax
   import jax.numpy as jnp
   from benchmarks.common import device_name, time_fn
@@ -38,6 +40,7 @@ def run_one(name, overrides, repeats, only=PIECES):
   from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
+  agent.pallas_options = pallas_options
   params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
   batch = fake_batch(cfg, jax.random.PRNGKey(1))
   start, prev, obs = agent._split_context(batch)
@@ -91,7 +94,8 @@ def run_one(name, overrides, repeats, only=PIECES):
             'heads': (heads, params), 'update': (lambda s: update(s, batch, key)[1], state)}
   record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
                 batch=[b, t], horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype,
-                observe_unroll=cfg.train.observe_unroll, imagine_unroll=cfg.train.imagine_unroll)
+                observe_unroll=cfg.train.observe_unroll, imagine_unroll=cfg.train.imagine_unroll,
+                pallas_options=pallas_options)
   for piece, (fn, arg) in pieces.items():
     if piece in only:
       med, _ = time_fn(jax.jit(fn), arg, warmup=2, repeats=repeats)
@@ -109,14 +113,18 @@ def main(argv=None):
   p.add_argument('--out', default=None)
   p.add_argument('--pieces', nargs='+', default=list(PIECES), choices=PIECES,
                  help='time only these pieces (the setup still runs the encoder and observe once)')
+  p.add_argument('--pallas-options', default=None, metavar='JSON',
+                 help='rssm_pallas.Options for observe_impl = "pallas", e.g. \'{"num_stages": 3}\'')
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
+  options = json.loads(args.pallas_options) if args.pallas_options else None
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.pieces)))
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.pieces, options)))
     return
   from benchmarks.common import run_per_config
-  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats), '--pieces', *args.pieces],
-                 args.out, args.overrides)
+  extra = ['--pallas-options', args.pallas_options] if args.pallas_options else []
+  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats), '--pieces', *args.pieces,
+                                          *extra], args.out, args.overrides)
 
 
 if __name__ == '__main__':

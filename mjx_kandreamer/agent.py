@@ -125,6 +125,9 @@ class Agent:
     self.bins = dists.twohot_bins(m.twohot_bins, -m.twohot_range, m.twohot_range)
     self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
                               m.obs_layers, m.unimix, dtype=self.dtype)
+    # Tile and launch sizes of observe_impl = "pallas" (rssm_pallas.Options; None: its
+    # defaults). Speed only, not the model: benchmarks set them (update_parts.py).
+    self.pallas_options = None
     self.encoder = make_backbone('encoder', **self._backbone_kwargs('encoder'))
     self.decoder = make_backbone('decoder', **self._backbone_kwargs('decoder'))
     outs = {'reward': (m.twohot_bins, 0.0), 'continue': (1, 1.0),
@@ -246,7 +249,8 @@ class Agent:
     if t.observe_impl != 'autodiff':
       return rssm_fused.observe_fused(self.rssm, {'params': rssm_params}, start, prev_actions,
                                       embed, is_first, key, unroll=t.observe_unroll,
-                                      impl=t.observe_impl)
+                                      impl=t.observe_impl,
+                                      pallas_options=self.pallas_options)
     return rssm_lib.observe(self.rssm, {'params': rssm_params}, start, prev_actions, embed,
                             is_first, key, unroll=t.observe_unroll,
                             batched_param_grads=t.observe_param_grads == 'batched',

@@ -58,6 +58,7 @@ class Options(NamedTuple):
   bwd_tile: int | None = None            # 64: columns per post_bwd / hidden_x_bwd / inputs_bwd program
   k_chunk: int | None = None             # 64: K per product in the kernels that loop over K (registers)
   num_warps: int = 4
+  num_stages: int = 1                    # Triton's software pipelining of the K loops' loads
 
 
 DEFAULTS = dict(core_tile=32, post_tile=64, post_k_split=4, latents_per_program=4, bwd_tile=64,
@@ -140,6 +141,9 @@ def check_dims(dims: rssm_fused.Dims, options: Options):
   if o.k_chunk < 16 or o.k_chunk & (o.k_chunk - 1) or (d // g) % o.k_chunk or (d // o.post_k_split) % o.k_chunk:
     raise ValueError(f'rssm_pallas option k_chunk must be a power of two >= 16 dividing '
                      f'model.deter / model.blocks and model.deter / post_k_split, got {o.k_chunk}')
+  if o.num_warps not in (1, 2, 4, 8, 16) or o.num_stages < 1:
+    raise ValueError(f'rssm_pallas options: num_warps must be 1, 2, 4, 8 or 16 and num_stages '
+                     f'>= 1, got {o.num_warps} and {o.num_stages}')
   if min(o.core_tile, o.post_tile, o.bwd_tile) < 16:
     raise ValueError('rssm_pallas options core_tile, post_tile and bwd_tile must be >= 16 '
                      '(Triton blocks)')
@@ -294,16 +298,17 @@ def _post_head_kernel(dims, lpp, dparts_ref, e_ref, s_p_ref, w_o_ref, b_o_ref, g
 
 # ------------------------------------------------------------------ one step
 
-def _call(kernel, name, grid, in_specs, out_specs, out_shape, num_warps, *args):
+def _call(kernel, name, grid, in_specs, out_specs, out_shape, launch, *args):
+  """pallas_call on a GPU (Triton; launch = (num_warps, num_stages)), interpret mode elsewhere."""
   def call(interpret):
-    extra = {} if interpret else {'compiler_params': _triton_params(num_warps)}
+    extra = {} if interpret else {'compiler_params': _triton_params(*launch)}
     return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs,
                           out_specs=out_specs, interpret=interpret, name=name, **extra)(*args)
   return jax.lax.platform_dependent(cuda=lambda: call(False), default=lambda: call(True))
 
 
-def _triton_params(num_warps: int):
-  return pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
+def _triton_params(num_warps: int, num_stages: int):
+  return pl_triton.CompilerParams(num_warps=num_warps, num_stages=num_stages)
 
 
 def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_feat,
@@ -320,7 +325,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
   lc = lpp * c
   w = kw.w
   f32 = jnp.float32
-  nw = opts.num_warps
+  nw = (opts.num_warps, opts.num_stages)
   keep_r = _pad(keep[:, 0].astype(f32), r)
   action_feat = _pad(action_feat.astype(dt), r)
   embed_proj = _pad(embed_proj.astype(f32), r)
@@ -497,7 +502,7 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
   tb = opts.bwd_tile
   w = kw.w
   f32 = jnp.float32
-  nw = opts.num_warps
+  nw = (opts.num_warps, opts.num_stages)
   full = lambda shape: pl.BlockSpec(shape, lambda *_: (0,) * len(shape))
   sds = jax.ShapeDtypeStruct
   flat = lambda x: _pad(x.reshape(b, -1).astype(f32), r)

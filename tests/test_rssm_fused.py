@@ -126,7 +126,7 @@ def test_pallas_forward_equals_the_manual_step(pallas_model):
 def test_default_tiles_shrink_to_fit_and_are_the_defaults_at_the_paper_sizes():
   paper = rssm_fused.Dims(2048, 256, 32, 16, 8, 0.01, jnp.bfloat16)
   assert rssm_pallas.resolve(paper, rssm_pallas.Options())._asdict() == dict(
-      rssm_pallas.DEFAULTS, num_warps=4)
+      rssm_pallas.DEFAULTS, num_warps=4, num_stages=1)
   small = rssm_fused.Dims(*(PALLAS_SIZES[k] for k in 'DHSCG'), 0.01, jnp.float32)
   opts = rssm_pallas.resolve(small, rssm_pallas.Options(core_tile=16))
   assert (opts.core_tile, opts.post_tile, opts.bwd_tile, opts.k_chunk) == (16, 32, 32, 16)
