@@ -27,6 +27,11 @@ Triton's blocks need power-of-two sides of at least 16 for matrix products: dete
 hidden and classes must be such (the paper's 256, 256, 16 are); rows are padded to 16.
 The backward recurrence is six kernels more (`_backward`, rssm_fused.backward_step's
 arithmetic): 11 kernels per posterior step, forward and backward, against XLA's ~49.
+
+Measured on an H100 (BENCHMARKS.md, session 10): the scan alone takes 15.9 ms here against
+6.2 ms for the same arithmetic as XLA array code ("manual"), ~22 us per kernel. Few launches
+are not enough; the kernels themselves are slow (K loops without pipelining at num_stages = 1,
+kernels of 1-8 programs). Not the default; the options below are there to tune it.
 """
 
 from __future__ import annotations
@@ -325,7 +330,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
   lc = lpp * c
   w = kw.w
   f32 = jnp.float32
-  nw = (opts.num_warps, opts.num_stages)
+  launch = (opts.num_warps, opts.num_stages)
   keep_r = _pad(keep[:, 0].astype(f32), r)
   action_feat = _pad(action_feat.astype(dt), r)
   embed_proj = _pad(embed_proj.astype(f32), r)
@@ -337,7 +342,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
       functools.partial(_features_kernel, dims), 'rssm_features', (1,),
       [full((r,)), full((ks, r, 2 * h)), full((np_, r, h))] + [full((h,))] * 4,
       [full((r, h))] * 4, [sds((r, h), dt), sds((r, h), dt), sds((r, h), f32), sds((r, h), f32)],
-      nw, keep_r, carry.deter_parts, carry.stoch_parts, w.b_in, w.s_in, w.b_s, w.s_s)
+      launch, keep_r, carry.deter_parts, carry.stoch_parts, w.b_in, w.s_in, w.b_s, w.s_s)
 
   col = lambda gi, j: gi * nt + j
   w_spec = lambda rows: pl.BlockSpec((None, rows, tile), lambda gi, j: (gi, 0, j))
@@ -349,7 +354,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
        pl.BlockSpec((tile,), lambda gi, j: (col(gi, j),))],
       [tile_spec, pl.BlockSpec((None, r), lambda gi, j: (col(gi, j), 0)), tile_spec],
       [sds((r, d), f32), sds((g * nt, r), f32), sds((r, d), f32)],
-      nw, carry.state.deter, keep_r, df, sf, action_feat, kw.w_hh, kw.w_hd, kw.w_hs, kw.w_ha,
+      launch, carry.state.deter, keep_r, df, sf, action_feat, kw.w_hh, kw.w_hd, kw.w_hs, kw.w_ha,
       w.b_h)
 
   gate_w = lambda k: pl.BlockSpec((None, dg, tile), lambda gi, j: (gi, 0, k * nt + j))
@@ -360,14 +365,14 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
        pl.BlockSpec((dg,), lambda gi, j: (gi,)), gate_w(0), gate_w(1), gate_w(2),
        gate_b(0), gate_b(1), gate_b(2), tile_spec],
       [tile_spec] * 4, [sds((r, d), f32)] * 4,
-      nw, u, ssq, w.s_c, w.w_g, w.w_g, w.w_g, w.b_g, w.b_g, w.b_g, h_in)
+      launch, u, ssq, w.s_c, w.w_g, w.w_g, w.w_g, w.b_g, w.b_g, w.b_g, h_in)
 
   dk = d // ks
   deter_parts = _call(
       functools.partial(_post_in_kernel, dims, opts.k_chunk), 'rssm_post_in', (2 * h // tp, ks),
       [pl.BlockSpec((r, dk), lambda n, k: (0, k)), pl.BlockSpec((dk, tp), lambda n, k: (k, n))],
       pl.BlockSpec((None, r, tp), lambda n, k: (k, 0, n)), sds((ks, r, 2 * h), f32),
-      nw, deter, kw.w_pin)
+      launch, deter, kw.w_pin)
 
   hp = h // np_
   logits, stoch, stoch_parts, p = _call(
@@ -378,7 +383,7 @@ def _forward(opts: Options, kw: KernelWeights, dims, carry: Carry, keep, action_
       [pl.BlockSpec((r, lc), lambda i: (0, i)), pl.BlockSpec((r, lc), lambda i: (0, i)),
        pl.BlockSpec((None, r, h), lambda i: (i, 0, 0)), pl.BlockSpec((r, hp), lambda i: (0, i))],
       [sds((r, s * c), f32), sds((r, s * c), f32), sds((np_, r, h), f32), sds((r, h), f32)],
-      nw, deter_parts, embed_proj, w.s_p, w.w_o, w.b_o, gumbel, w.w_s)
+      launch, deter_parts, embed_proj, w.s_p, w.w_o, w.b_o, gumbel, w.w_s)
 
   stoch = stoch.reshape(r, s, c)
   logits = logits.reshape(r, s, c)
@@ -502,7 +507,7 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
   tb = opts.bwd_tile
   w = kw.w
   f32 = jnp.float32
-  nw = (opts.num_warps, opts.num_stages)
+  launch = (opts.num_warps, opts.num_stages)
   full = lambda shape: pl.BlockSpec(shape, lambda *_: (0,) * len(shape))
   sds = jax.ShapeDtypeStruct
   flat = lambda x: _pad(x.reshape(b, -1).astype(f32), r)
@@ -515,7 +520,7 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
       [lat, lat, lat, lat, pl.BlockSpec((h, lc), lambda i: (0, i))],
       [lat, pl.BlockSpec((None, r, h), lambda i: (i, 0, 0))],
       [sds((r, sc), f32), sds((np_, r, h), f32)],
-      nw, res.logits, d_stoch, tap_stoch, tap_logits, w.w_o)
+      launch, res.logits, d_stoch, tap_stoch, tap_logits, w.w_o)
 
   col = pl.BlockSpec((r, tb), lambda n: (0, n))
   total_deter, d_gr, d_gc, d_gu, d_hd = _call(
@@ -523,7 +528,7 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
       [full((np_, r, h)), full((r, h)), full((h,)), pl.BlockSpec((tb, h), lambda n: (n, 0)),
        col, col, col, col, col, col],
       [col] * 5, [sds((r, d), f32)] * 5,
-      nw, d_pf_parts, res.p, w.s_p, w.w_p, d_deter, tap_deter, res.g_r, res.g_c, res.g_u,
+      launch, d_pf_parts, res.p, w.s_p, w.w_p, d_deter, tap_deter, res.g_r, res.g_c, res.g_u,
       res.h_in)
 
   group = pl.BlockSpec((r, dg), lambda gi, j: (0, gi))
@@ -535,20 +540,20 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
        pl.BlockSpec((tile,), lambda gi, j: (gi * nt + j,))],
       [tile_spec, pl.BlockSpec((None, r), lambda gi, j: (gi * nt + j, 0))],
       [sds((r, d), f32), sds((g * nt, r), f32)],
-      nw, d_gr, d_gc, d_gu, w.w_g, w.w_g, w.w_g, res.u, res.ssq, w.s_c)
+      launch, d_gr, d_gc, d_gu, w.w_g, w.w_g, w.w_g, res.u, res.ssq, w.s_c)
 
   d_u, d_hp = _call(
       functools.partial(_hidden_h_bwd_kernel, dims, tile, opts.k_chunk), 'rssm_hidden_h_bwd', (g, nt),
       [group, group, full((g * nt, r)), full((g * nt, r)),
        pl.BlockSpec((None, tile, dg), lambda gi, j: (gi, j, 0)), tile_spec],
       [tile_spec, tile_spec], [sds((r, d), dt), sds((r, d), f32)],
-      nw, q, res.u, res.ssq, qu, kw.w_hh, d_hd)
+      launch, q, res.u, res.ssq, qu, kw.w_hh, d_hd)
 
   d_x = _call(
       functools.partial(_hidden_x_bwd_kernel, opts.k_chunk), 'rssm_hidden_x_bwd', (2 * h // tb,),
       [full((r, d)), pl.BlockSpec((tb, d), lambda n: (n, 0))],
       pl.BlockSpec((r, tb), lambda n: (0, n)), sds((r, 2 * h), f32),
-      nw, d_u, kw.w_x)
+      launch, d_u, kw.w_x)
 
   nd = d // tb
   deter_block = lambda n: jnp.minimum(n, nd - 1)
@@ -562,7 +567,7 @@ def _backward(opts: Options, kw: KernelWeights, dims, res: KernelResiduals, d_ne
       [pl.BlockSpec((r, tb), lambda n: (0, deter_block(n))),
        pl.BlockSpec((r, tb), lambda n: (0, stoch_block(n)))],
       [sds((r, d), f32), sds((r, sc), f32)],
-      nw, d_x, res.a_in, res.a_st, w.s_in, w.s_s, res.keep, w.w_in, w.w_s, d_hp)
+      launch, d_x, res.a_in, res.a_st, w.s_in, w.s_s, res.keep, w.w_in, w.w_s, d_hp)
 
   rows = lambda x: x[:b]
   d_prev = (rows(d_h), rows(d_z).reshape(b, s, c))
