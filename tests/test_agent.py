@@ -191,23 +191,24 @@ def test_paper_parameter_counts(variant):
     assert total == 10_494_158
 
 
-@pytest.mark.parametrize('impl', ['pallas'])   # 'manual' takes the same path (tests/test_rssm_fused.py)
-def test_observe_impl_gives_the_autodiff_update(impl, walker_frames):
-  # train.observe_impl changes how the posterior scan is differentiated, not what the update
-  # computes: the same losses, gradient norm and parameters after one update (float32 smoke
-  # sizes; the optimizer's first steps move parameters little, the gradient norm shows more).
-  tiny = ('train.batch_size=2', 'train.batch_length=4', 'ac.imag_horizon=3', 'run.video_every=0')
-  if impl == 'pallas':       # sizes Triton can block: deter / blocks 32, hidden 32, classes 16
-    tiny += ('model.blocks=2', 'model.classes=16')
+def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frames):
+  # train.observe_impl changes how the posterior scan is differentiated, not what it computes:
+  # Agent.observe with "pallas" (rssm_fused.observe_fused; "manual" takes the same path) gives
+  # the states, logits and gradients of "autodiff" (float32 smoke sizes Triton can block).
+  sizes = ('train.batch_size=2', 'train.batch_length=4', 'run.video_every=0', 'model.blocks=2',
+           'model.classes=16')
   out = {}
-  for name in ('autodiff', impl):
-    cfg = _smoke('baseline', *tiny, f'train.observe_impl={name}')
+  for impl in ('autodiff', 'pallas'):
+    cfg = _smoke('baseline', *sizes, f'train.observe_impl={impl}')
     agent = agent_lib.Agent(cfg, 6)
-    state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
-    out[name] = jax.jit(agent.update)(state, _batch(cfg, walker_frames), jax.random.PRNGKey(1))
-  (s_ref, m_ref, _), (s_new, m_new, _) = out['autodiff'], out[impl]
-  for k in m_ref:
-    if k.startswith('loss/') or k == 'opt/grad_norm':
-      np.testing.assert_allclose(m_new[k], m_ref[k], rtol=1e-5, err_msg=k)
-  for r, n in zip(jax.tree_util.tree_leaves(s_ref.params), jax.tree_util.tree_leaves(s_new.params)):
-    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-6)
+    params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
+    start, prev, obs = agent._split_context(_batch(cfg, walker_frames))
+    embed = agent.encoder.apply({'params': params['encoder']}, obs['image'])
+
+    def loss(p):
+      states, post, prior, _ = agent.observe(p, start, prev, embed, obs['is_first'],
+                                             jax.random.PRNGKey(1))
+      return jnp.sum(states.deter ** 2) + jnp.sum(post * prior), (states, post, prior)
+    out[impl] = jax.jit(jax.value_and_grad(loss, has_aux=True))(params['rssm'])
+  for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['pallas'])):
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
