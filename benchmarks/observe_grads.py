@@ -23,15 +23,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 def gradients(name, overrides, seed=0):
   import jax
   import jax.numpy as jnp
-  from benchmarks.update import fake_batch
+  from benchmarks.update import scan_inputs
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
-  params = jax.jit(agent.init_params)(jax.random.PRNGKey(seed))
-  batch = fake_batch(cfg, jax.random.PRNGKey(1))
-  start, prev, obs = agent._split_context(batch)
-  embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
+  params, start, prev, obs, embed = scan_inputs(agent, cfg, seed)
   embed = embed.astype(jnp.float32)
   b, t = obs['is_first'].shape
   m = cfg.model
@@ -67,11 +64,12 @@ def main(argv=None):
   p.add_argument('--set', dest='overrides', action='append', default=[])
   args = p.parse_args(argv)
   for name in args.configs:
-    f32 = ['model.compute_dtype=float32']
-    ref = gradients(name, args.overrides + f32)
-    runs = {'autodiff bf16': args.overrides}
-    runs.update({f'{impl} bf16': args.overrides + [f'train.observe_impl={impl}'] for impl in args.impls})
-    runs.update({f'{impl} f32': args.overrides + f32 + [f'train.observe_impl={impl}'] for impl in args.impls})
+    # Every run names its dtype and impl: the config's defaults are not the yardstick.
+    dtype = {'bf16': 'model.compute_dtype=bfloat16', 'f32': 'model.compute_dtype=float32'}
+    run = lambda impl, dt: args.overrides + [dtype[dt], f'train.observe_impl={impl}']
+    ref = gradients(name, run('autodiff', 'f32'))
+    runs = {f'{impl} {dt}': run(impl, dt) for impl, dt in
+            [('autodiff', 'bf16')] + [(i, d) for d in ('bf16', 'f32') for i in args.impls]}
     for label, overrides in runs.items():
       errs = relative_errors(gradients(name, overrides), ref)
       vals = np.array(list(errs.values()))

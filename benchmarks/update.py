@@ -40,6 +40,16 @@ def fake_batch(cfg, key):
       stoch=jax.nn.one_hot(jax.random.randint(ks[4], (b, n, m.stoch), 0, m.classes), m.classes))
 
 
+def scan_inputs(agent, cfg, seed: int = 0):
+  """(params, start, prev_actions, obs, embed): what the posterior scan reads in one update on
+  fake_batch, with the encoder applied (update_parts.py, observe_grads.py)."""
+  import jax
+  params = jax.jit(agent.init_params)(jax.random.PRNGKey(seed))
+  start, prev, obs = agent._split_context(fake_batch(cfg, jax.random.PRNGKey(1)))
+  embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
+  return params, start, prev, obs, embed
+
+
 def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
   import jax
   from benchmarks.common import device_name, device_trace, peak_gib, timing_lock

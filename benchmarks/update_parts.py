@@ -34,20 +34,18 @@ def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
   import jax
   import jax.numpy as jnp
   from benchmarks.common import device_name, time_fn
-  from benchmarks.update import fake_batch
+  from benchmarks.update import fake_batch, scan_inputs
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
   agent.pallas_options = pallas_options
-  params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
+  params, start, prev, obs, embed = scan_inputs(agent, cfg)
   batch = fake_batch(cfg, jax.random.PRNGKey(1))
-  start, prev, obs = agent._split_context(batch)
   b, t = obs['is_first'].shape
   dt = agent.dtype
   feat_of = agent_lib._feat                  # the agent's own [deter, flat stoch] feature
-  embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
   states, _, _, _ = jax.jit(lambda p: agent.observe(
       p, start, prev, embed, obs['is_first'], jax.random.PRNGKey(2)))(params['rssm'])
   feat = feat_of(states)

@@ -33,12 +33,11 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mjx_kandreamer import mixed
+from mjx_kandreamer import dists, mixed
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer.kan import RMS_EPS
+from mjx_kandreamer.kan import RMS_EPS, rms_norm
 
 IMPLS = ('manual', 'pallas')
-EPS = RMS_EPS
 
 
 class Dims(NamedTuple):
@@ -109,30 +108,18 @@ def step_weights(params, dims: Dims) -> StepWeights:
       p['post_out']['dense']['kernel'].astype(dt), p['post_out']['dense']['bias'].astype(f32))
 
 
-def embed_projection(params, embed, dims: Dims):
-  """e W_e + b of the posterior layer, float32, for any leading shape."""
-  p = params.get('params', params)['post_layers_0']['linear']['dense']
-  return _mm(embed, p['kernel'][dims.deter:].astype(dims.dtype), dims.dtype) + p['bias']
-
-
 # ------------------------------------------------------------------ arithmetic pieces
 
-def _mm(x, w, dt):
-  """x @ w with operands in the compute dtype, accumulated in float32."""
-  return mixed.matmul(x, w, dt)
-
-
 def _norm_silu(a, scale):
-  """silu(RMSNorm(a) * scale) in float32 (the hidden layers' epilogue). Written with the
-  operations Pallas lowers to Triton: rssm_pallas's kernels call it too."""
-  n = a * jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS) * scale
-  return n * jax.nn.sigmoid(n)
+  """silu(RMSNorm(a) * scale) in float32, the hidden layers' epilogue (rssm_pallas's kernels
+  call it too: its operations lower to Triton)."""
+  return jax.nn.silu(rms_norm(a, scale))
 
 
 def _norm_silu_bwd(a, scale, dy):
   """The cotangent of `a` in y = _norm_silu(a, scale), from that of y.
   n = s a r with r = (mean(a^2) + eps)^-1/2: da = r q - a r^3 mean(q a), q = s dn."""
-  r = jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + EPS)
+  r = jax.lax.rsqrt(jnp.mean(a * a, axis=-1, keepdims=True) + RMS_EPS)
   n = a * r * scale
   sig = jax.nn.sigmoid(n)
   q = dy * sig * (1.0 + n * (1.0 - sig)) * scale
@@ -167,26 +154,17 @@ def _gru_bwd(gates, h_in, dh_new, g):
   return d_gates, dh_new * (1.0 - u)
 
 
-def _sample(logits, gumbel, unimix):
-  """Unimix probabilities and the straight-through one-hot sample, as dists.py computes them."""
-  probs = jax.nn.softmax(logits, -1)
-  probs = (1.0 - unimix) * probs + unimix / logits.shape[-1]
-  onehot = jax.nn.one_hot(jnp.argmax(jnp.log(probs) + gumbel, -1), logits.shape[-1],
-                          dtype=jnp.float32)
-  return onehot + probs - probs                          # the value of onehot + p - sg(p)
-
-
 # ------------------------------------------------------------------ one step, both ways
 
 def forward_step(w: StepWeights, dims: Dims, deter, stoch, keep, action_feat, embed_proj, gumbel):
   """One posterior step: (h', z' [R, S, C], logits [R, S, C], Residuals).
   keep = 1 - is_first [R, 1]; action_feat = RSSM.action_features of the previous action
-  (already zero where is_first); embed_proj = embed_projection(embed); gumbel [R, S, C]."""
+  (already zero where is_first); embed_proj = RSSM.embed_projection(embed); gumbel [R, S, C]."""
   d, g, dt = dims.deter, dims.blocks, dims.dtype
   h_in = deter * keep
   z_in = stoch.reshape(stoch.shape[0], -1) * keep
-  a_in = _mm(h_in, w.w_in, dt) + w.b_in
-  a_st = _mm(z_in, w.w_s, dt) + w.b_s
+  a_in = mixed.matmul(h_in, w.w_in, dt) + w.b_in
+  a_st = mixed.matmul(z_in, w.w_s, dt) + w.b_s
   x = jnp.concatenate([_norm_silu(a_in, w.s_in), _norm_silu(a_st, w.s_s),
                        action_feat.astype(jnp.float32)], -1)
   x = jnp.broadcast_to(x[:, None, :], (x.shape[0], g, x.shape[-1]))
@@ -197,10 +175,10 @@ def forward_step(w: StepWeights, dims: Dims, deter, stoch, keep, action_feat, em
   gates = mixed.einsum('rgi,gio->rgo', v, w.w_g, dt)
   gates = gates + w.b_g.reshape(g, -1)
   deter_new = _gru(gates, h_in, g)
-  p = _mm(deter_new, w.w_p, dt) + embed_proj
-  logits = _mm(_norm_silu(p, w.s_p), w.w_o, dt) + w.b_o
+  p = mixed.matmul(deter_new, w.w_p, dt) + embed_proj
+  logits = mixed.matmul(_norm_silu(p, w.s_p), w.w_o, dt) + w.b_o
   logits = logits.reshape(-1, dims.stoch, dims.classes)
-  stoch_new = _sample(logits, gumbel, dims.unimix)
+  stoch_new = dists.straight_through_from_noise(gumbel, dists.unimix_probs(logits, dims.unimix))
   return deter_new, stoch_new, logits, Residuals(keep, h_in, a_in, a_st, u, gates, p, logits)
 
 
@@ -214,9 +192,9 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
   sm = jax.nn.softmax(res.logits, -1)
   gp = (1.0 - dims.unimix) * d_stoch
   d_log = sm * (gp - jnp.sum(sm * gp, -1, keepdims=True)) + d_logits
-  d_pf = _mm(d_log.reshape(d_log.shape[0], -1), tr(w.w_o), dt)
+  d_pf = mixed.matmul(d_log.reshape(d_log.shape[0], -1), tr(w.w_o), dt)
   d_p = _norm_silu_bwd(res.p, w.s_p, d_pf)
-  d_new = d_deter + _mm(d_p, tr(w.w_p), dt)
+  d_new = d_deter + mixed.matmul(d_p, tr(w.w_p), dt)
   d_gates, d_h = _gru_bwd(res.gates, res.h_in, d_new, g)
   d_v = mixed.einsum('rgo,gio->rgi', d_gates, w.w_g, dt)
   d_u = _blocks(_norm_silu_bwd(res.u, w.s_c, d_v.reshape(-1, d)), g).astype(dt)
@@ -225,8 +203,8 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
   d_x = jnp.sum(d_inp[..., d // g:], 1)
   d_a_in = _norm_silu_bwd(res.a_in, w.s_in, d_x[:, :h])
   d_a_st = _norm_silu_bwd(res.a_st, w.s_s, d_x[:, h:2 * h])
-  d_h = d_h + _mm(d_a_in, tr(w.w_in), dt)
-  d_z = _mm(d_a_st, tr(w.w_s), dt).reshape(d_stoch.shape)
+  d_h = d_h + mixed.matmul(d_a_in, tr(w.w_in), dt)
+  d_z = mixed.matmul(d_a_st, tr(w.w_s), dt).reshape(d_stoch.shape)
   return d_h * res.keep, d_z * res.keep[..., None]
 
 
@@ -293,7 +271,7 @@ def _posterior_scan(rssm, dims: Dims, step: StepImpl, unroll: int):
 
   def forward(params, start, a, e, f, g):
     kw = step.prepare(step_weights(params, dims), dims)
-    e_proj = embed_projection(params, e, dims)
+    e_proj = rssm.apply(params, e, method=rssm_lib.RSSM.embed_projection)
     keep = 1.0 - f.astype(jnp.float32)[..., None]
 
     def body(carry, inputs):
@@ -303,20 +281,19 @@ def _posterior_scan(rssm, dims: Dims, step: StepImpl, unroll: int):
     carry0 = step.init(kw, dims, start)
     _, (states, post, res) = jax.lax.scan(body, carry0, (a, e_proj, keep, g), unroll=unroll)
     last = jax.tree_util.tree_map(lambda s: s[-1], states)
-    return last, (states, post), res
+    return last, (states, post), (kw, res)
 
   @jax.custom_vjp
   def run(params, start, a, e, f, g):
     return forward(params, start, a, e, f, g)[:2]
 
   def run_fwd(params, start, a, e, f, g):
-    last, out, res = forward(params, start, a, e, f, g)
-    return (last, out), (params, start, out[0], res, a, e, f, g)
+    last, out, (kw, res) = forward(params, start, a, e, f, g)   # kw: the weights, arranged once
+    return (last, out), (params, kw, start, out[0], res, a, e, f, g)
 
   def run_bwd(saved, ct):
-    params, start, states, res, a, e, f, g = saved
+    params, kw, start, states, res, a, e, f, g = saved
     ct_last, (ct_states, ct_post) = ct
-    kw = step.prepare(step_weights(params, dims), dims)
 
     def body(d_next, inputs):                         # d_next: from the step after this one
       res_t, *taps = inputs

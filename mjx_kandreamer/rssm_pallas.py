@@ -45,11 +45,11 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
-from mjx_kandreamer import mixed
+from mjx_kandreamer import dists, mixed
 from mjx_kandreamer import rssm as rssm_lib
 from mjx_kandreamer import rssm_fused
+from mjx_kandreamer.kan import RMS_EPS
 
-EPS = rssm_fused.EPS
 _norm_silu = rssm_fused._norm_silu
 _norm_silu_bwd = rssm_fused._norm_silu_bwd
 
@@ -219,6 +219,11 @@ def _dot_over_k(k_total, chunk, operands, out_shape, trans_b=False):
   return jax.lax.fori_loop(0, k_total // chunk, body, jnp.zeros(out_shape, jnp.float32))
 
 
+def _core_inv_rms(dims, ssq_ref):
+  """[R, 1] 1 / rms of the core hidden row, from core_hidden's per-tile sums of squares."""
+  return jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + RMS_EPS)[:, None]
+
+
 def _features_kernel(dims, keep_ref, dparts_ref, sparts_ref, b_in_ref, s_in_ref, b_s_ref,
                      s_s_ref, df_ref, sf_ref, a_in_ref, a_st_ref):
   h = dims.hidden
@@ -251,7 +256,7 @@ def _gates_kernel(dims, chunk, u_ref, ssq_ref, s_c_ref, w_r_ref, w_c_ref, w_u_re
                   b_c_ref, b_u_ref, h_in_ref, h_new_ref, g_r_ref, g_c_ref, g_u_ref):
   dt = dims.dtype
   r, tile = h_new_ref.shape
-  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+  rr = _core_inv_rms(dims, ssq_ref)
 
   def body(k, acc):
     ds = pl.ds(pl.multiple_of(k * chunk, chunk), chunk)
@@ -286,11 +291,8 @@ def _post_head_kernel(dims, lpp, dparts_ref, e_ref, s_p_ref, w_o_ref, b_o_ref, g
   for l in range(lpp):                           # the program's latents, unrolled
     cols = pl.ds(l * c, c)
     logits = pl_triton.dot(pf, w_o_ref[:, cols]) + b_o_ref[cols][None, :]     # [R, C]
-    e = jnp.exp(logits - jnp.max(logits, axis=1, keepdims=True))
-    probs = (1.0 - dims.unimix) * (e / jnp.sum(e, axis=1, keepdims=True)) + dims.unimix / c
-    idx = jnp.argmax(jnp.log(probs) + gumbel_ref[:, cols], axis=1)
-    onehot = (jax.lax.broadcasted_iota(jnp.int32, logits.shape, 1) == idx[:, None])
-    z = onehot.astype(jnp.float32) + probs - probs     # the value of onehot + p - sg(p)
+    z = dists.straight_through_from_noise(gumbel_ref[:, cols],
+                                          dists.unimix_probs(logits, dims.unimix))
     logits_ref[:, cols] = logits
     z_ref[:, cols] = z
     term = pl_triton.dot(z.astype(dt), w_s_ref[cols, :])
@@ -409,8 +411,7 @@ def _head_bwd_kernel(dims, lpp, logits_ref, dnext_ref, tap_z_ref, tap_l_ref, w_o
     total = dnext_ref[:, cols] + tap_z_ref[:, cols]
     total_ref[:, cols] = total
     logits = logits_ref[:, cols]
-    e = jnp.exp(logits - jnp.max(logits, axis=1, keepdims=True))
-    sm = e / jnp.sum(e, axis=1, keepdims=True)
+    sm = jax.nn.softmax(logits, axis=-1)
     gp = (1.0 - mix) * total                      # z' = onehot + p - sg(p): dp = dz'
     d_logits = sm * (gp - jnp.sum(sm * gp, axis=1, keepdims=True)) + tap_l_ref[:, cols]
     term = pl_triton.dot(d_logits.astype(dt), w_o_ref[:, cols], trans_b=True)
@@ -442,7 +443,7 @@ def _gates_bwd_kernel(dims, d_r_ref, d_c_ref, d_u_ref, w_r_ref, w_c_ref, w_u_ref
   d_v = pl_triton.dot(d_r_ref[...].astype(dt), w_r_ref[...], trans_b=True)
   d_v += pl_triton.dot(d_c_ref[...].astype(dt), w_c_ref[...], trans_b=True)
   d_v += pl_triton.dot(d_u_ref[...].astype(dt), w_u_ref[...], trans_b=True)
-  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+  rr = _core_inv_rms(dims, ssq_ref)
   u = u_ref[...]
   scale = s_c_ref[...][None, :]
   n = u * rr * scale
@@ -454,7 +455,7 @@ def _gates_bwd_kernel(dims, d_r_ref, d_c_ref, d_u_ref, w_r_ref, w_c_ref, w_u_ref
 
 def _core_norm_bwd(dims, q, u, ssq_ref, qu_ref):
   """d_u = r q - u r^3 mean(q u) over the whole core row, from the partial sums."""
-  rr = jax.lax.rsqrt(jnp.sum(ssq_ref[...], axis=0) / dims.deter + EPS)[:, None]
+  rr = _core_inv_rms(dims, ssq_ref)
   mean_qu = (jnp.sum(qu_ref[...], axis=0) / dims.deter)[:, None]
   return rr * q - u * (rr * rr * rr) * mean_qu
 
