@@ -35,14 +35,19 @@ class RSSMState(NamedTuple):
 
 
 class BlockLinear(nn.Module):
-  """Block-diagonal Linear: x [B, G, I] -> [B, G, O] with a kernel [G, I, O] and bias [G * O]."""
+  """Block-diagonal Linear: x [B, G, I] -> [B, G, O] with a kernel [G, I, O] and bias [G * O].
+
+  The kernel's init counts all of the layer's inputs, fan_in = G * I, as the official
+  `embodied/jax/nets.py` (`Initializer.compute_fans`: leading axes multiply the fan) does, so
+  std = 1 / sqrt(G * I) and a block's outputs start with unit-scale pre-activations.
+  """
   features_per_block: int
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
     g, i = x.shape[-2:]
-    kernel = self.param('kernel', dreamer_init((1,)), (g, i, self.features_per_block), jnp.float32)
+    kernel = self.param('kernel', dreamer_init((0, 1)), (g, i, self.features_per_block), jnp.float32)
     bias = self.param('bias', nn.initializers.zeros, (g * self.features_per_block,), jnp.float32)
     y = jnp.einsum('...gi,gio->...go', x.astype(self.dtype), kernel.astype(self.dtype))
     return y + bias.reshape(g, self.features_per_block).astype(self.dtype)
