@@ -46,18 +46,18 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
 
 
 def _reference(ax, runs):
-  """The official DreamerV3 curve, as far as the longest run goes (one bin beyond)."""
+  """The official DreamerV3's ten seeds up to 50k frames beyond the longest run: their mean with
+  a +-1 sd band, and the lowest and highest seed at each point."""
   from mjx_kandreamer import runs as runs_lib
-  last = max(runs_lib.last_point(r)[0] for r in runs)
-  points = [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] <= last]
-  points += [p for p in runs_lib.DREAMERV3_WALKER_WALK if p[0] > last][:1]
-  x = [f for f, _, _ in points]
-  lo = [l for _, l, _ in points]
-  hi = [h for _, _, h in points]
-  mid = [(l + h) / 2 for l, h in zip(lo, hi)]
-  ax.errorbar(x, mid, yerr=[[m - l for m, l in zip(mid, lo)], [h - m for h, m in zip(hi, mid)]],
-              color='black', linestyle='--', linewidth=1.0, marker='o', markersize=3, capsize=2,
-              label='DreamerV3 official (10 seeds)')
+  ref = runs_lib.official()
+  keep = ref.frames <= max(runs_lib.last_point(r)[0] for r in runs) + 50_000
+  x = ref.frames[keep]
+  ax.fill_between(x, (ref.mean - ref.sd)[keep], (ref.mean + ref.sd)[keep], color='black',
+                  alpha=0.12, linewidth=0, label='DreamerV3 official: 10-seed mean +- sd')
+  ax.plot(x, ref.mean[keep], color='black', linewidth=1.2)
+  ax.plot(x, ref.low[keep], color='black', linestyle=':', linewidth=0.9,
+          label='DreamerV3 official: lowest / highest seed')
+  ax.plot(x, ref.high[keep], color='black', linestyle=':', linewidth=0.9)
   ax.legend(fontsize=8)
 
 

@@ -15,12 +15,49 @@ import warnings
 import numpy as np
 
 
-# The official DreamerV3's walker_walk-from-pixels mean eval return over 10 seeds, from its
-# published score file (x = env frames), as read into shared/spec/DREAMERV3.md. Each entry is
-# (frames, low, high): two readings at neighbouring bins where they differ.
-DREAMERV3_WALKER_WALK = ((50_000, 366, 366), (100_000, 586, 639), (150_000, 804, 804),
-                         (200_000, 862, 875), (250_000, 899, 899), (300_000, 914, 914),
-                         (500_000, 942, 942), (1_000_000, 960, 960))
+# The official DreamerV3's walker_walk-from-pixels training-episode returns, ten seeds, as 20k-frame
+# window means every 10k env frames (written by docs/dreamerv3_reference.py from its score file).
+OFFICIAL_FILE = os.path.join(os.path.dirname(__file__), 'dreamerv3_walker_walk.json')
+# The env frames at which the tables compare runs with the official seeds.
+OFFICIAL_MARKS = (50_000, 100_000, 150_000, 200_000, 250_000, 300_000, 500_000)
+
+
+@dataclasses.dataclass(frozen=True)
+class Official:
+  """frames [N]; returns [seeds, N]; mean, sd (population, over seeds), low and high (the
+  lowest and highest seed at each point) [N]."""
+  frames: np.ndarray
+  returns: np.ndarray
+
+  @property
+  def mean(self):
+    return self.returns.mean(0)
+
+  @property
+  def sd(self):
+    return self.returns.std(0)
+
+  @property
+  def low(self):
+    return self.returns.min(0)
+
+  @property
+  def high(self):
+    return self.returns.max(0)
+
+  def at(self, frames: int) -> int:
+    """The index of the point at `frames`."""
+    i = int(np.argmin(np.abs(self.frames - frames)))
+    if self.frames[i] != frames:
+      raise ValueError(f'{OFFICIAL_FILE}: no point at {frames} env frames')
+    return i
+
+
+def official() -> Official:
+  with open(OFFICIAL_FILE) as f:
+    data = json.load(f)
+  returns = np.array([data['seeds'][k] for k in sorted(data['seeds'], key=int)], np.float64)
+  return Official(np.array(data['frames'], np.float64), returns)
 
 
 @dataclasses.dataclass
@@ -149,17 +186,21 @@ def nearest(run: Run, frames: float):
 
 
 def reference_table(runs) -> str:
-  """Each run's return nearest the official curve's frame counts, beside the official mean."""
-  cells = {r.label: [nearest(r, f) for f, _, _ in DREAMERV3_WALKER_WALK] for r in runs}
-  keep = [i for i in range(len(DREAMERV3_WALKER_WALK)) if any(c[i] for c in cells.values())]
+  """Each run's return nearest each of OFFICIAL_MARKS, beside the official ten seeds' mean +- sd
+  and their lowest seed there."""
+  ref = official()
+  cells = {r.label: [nearest(r, f) for f in OFFICIAL_MARKS] for r in runs}
+  keep = [i for i in range(len(OFFICIAL_MARKS)) if any(c[i] for c in cells.values())]
   if not keep:
     return ''
-  marks = [DREAMERV3_WALKER_WALK[i] for i in keep]
+  idx = [ref.at(OFFICIAL_MARKS[i]) for i in keep]
   lines = ['| return at env frames (nearest logged) | ' +
-           ' | '.join(f'{f // 1000}k' for f, _, _ in marks) + ' |',
-           '| --- ' * (len(marks) + 1) + '|',
-           '| DreamerV3 official, 10-seed mean | ' +
-           ' | '.join(str(lo) if lo == hi else f'{lo}-{hi}' for _, lo, hi in marks) + ' |']
+           ' | '.join(f'{OFFICIAL_MARKS[i] // 1000}k' for i in keep) + ' |',
+           '| --- ' * (len(keep) + 1) + '|',
+           '| DreamerV3 official, 10 seeds: mean +- sd | ' +
+           ' | '.join(f'{ref.mean[j]:.0f} +- {ref.sd[j]:.0f}' for j in idx) + ' |',
+           '| DreamerV3 official, lowest seed | ' +
+           ' | '.join(f'{ref.low[j]:.0f}' for j in idx) + ' |']
   for label, row in cells.items():
     lines.append(f'| {label} | ' + ' | '.join(
         '-' if row[i] is None else f'{row[i][1]:.1f} ({row[i][0] / 1000:.0f}k)' for i in keep)

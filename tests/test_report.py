@@ -104,11 +104,25 @@ def test_reference_table_takes_the_return_nearest_each_official_mark(tmp_path):
   assert runs_lib.nearest(run, 100_000) == (105_000, 567.0)
   assert runs_lib.nearest(run, 150_000) is None
   table = runs_lib.reference_table([run])
-  assert '| DreamerV3 official, 10-seed mean | 366 | 586-639 |' in table
+  assert '| DreamerV3 official, 10 seeds: mean +- sd | 418 +- 88 | 639 +- 111 |' in table
+  assert '| DreamerV3 official, lowest seed | 196 | 454 |' in table
   assert '| baseline | 425.0 (45k) | 567.0 (105k) |' in table
   assert '150k' not in table
   out = tmp_path / 'figs'
   assert report.main([str(tmp_path / 'r'), '--out', str(out)]) == 0
   assert '567.0 (105k)' in (out / 'table.md').read_text()
   assert report.main([str(tmp_path / 'r'), '--out', str(out), '--no-reference']) == 0
-  assert '586-639' not in (out / 'table.md').read_text()
+  assert '639 +- 111' not in (out / 'table.md').read_text()
+
+
+def test_official_reference_holds_the_score_files_ten_seeds():
+  # The official walker_walk-from-pixels scores (docs/dreamerv3_reference.py): 20k-frame window
+  # means of the training episodes, ten seeds; the figures the baseline's goals are set from.
+  ref = runs_lib.official()
+  assert ref.returns.shape == (10, 98) and np.all(np.isfinite(ref.returns))
+  i = ref.at(250_000)
+  np.testing.assert_allclose([ref.mean[i], ref.sd[i], ref.low[i]], [897.5, 49.4, 757.5], atol=0.1)
+  first = sorted(ref.frames[np.argmax(s >= 900)] for s in ref.returns)
+  assert (first[0], np.median(first), first[-1]) == (130_000, 190_000, 330_000)
+  with pytest.raises(ValueError, match='no point at 255000'):
+    ref.at(255_000)
