@@ -1,5 +1,7 @@
 """DreamerV3's output heads on feat = concat(deter, flat stoch), each a swappable backbone
-(nets.make_backbone) followed by a Linear output layer computed in float32.
+(nets.make_backbone) followed by a Linear output layer computed in float32 (a deliberate
+difference: the official code computes it in the compute dtype and casts the outputs).
+Init as the official heads (`embodied/jax/heads.py`, configs.yaml's outscale per head):
 
 - reward and critic: 255 logits of a symexp two-hot distribution, output layer zero-initialised
   (so both predict exactly 0 at init);

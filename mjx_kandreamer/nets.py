@@ -10,6 +10,12 @@
   that is reshaped to the image, then a sigmoid, as the CNN's output.
 - The GRU sequence model is never swapped (rssm.py).
 
+The CNNs are the official `dreamerv3/rssm.py` Encoder / Decoder (size12m, strided = False,
+outer = False, bspace = blocks) with its init (kernels std 1 / sqrt(fan_in), fan_in = k k in
+for a conv and G * I for the block kernel; biases zero; RMSNorm scale one). Deliberate
+difference: the decoder's sigmoid runs in float32 (the official code applies it in the compute
+dtype before the float32 loss).
+
 `make_backbone(module, kind, ...)` is the one factory; a wrong combination fails at build time
 with a ValueError naming the module and the kinds it allows.
 """

@@ -14,6 +14,13 @@ State: deter h [B, D] and stoch z one-hot [B, S, C] (S latents of C classes).
   previous action are reset to zero.
 
 `observe` and `imagine` scan the steps over time with lax.scan (unroll configurable).
+
+Initialisation and norms are the official code's (`embodied/jax/nets.py`): kernels truncated
+normal with std 1 / sqrt(fan_in), fan_in all inputs of the layer (G * I for a block kernel),
+biases zero, RMSNorm scale one with eps 1e-4, logit layers at outscale 1. Deliberate
+differences, for precision: the deter state h, the GRU gates and the latent logits stay float32
+where the official code keeps them in the compute dtype (bfloat16); the products still run in
+the compute dtype.
 """
 
 from __future__ import annotations

@@ -191,6 +191,39 @@ def test_paper_parameter_counts(variant):
     assert total == 10_494_158
 
 
+def test_baseline_init_follows_the_official_fans():
+  # Official DreamerV3 (embodied/jax/nets.py, Initializer + compute_fans): every kernel is a
+  # truncated normal on [-2, 2] times 1.1368 / sqrt(fan_in) times the layer's outscale, where
+  # fan_in multiplies all axes but the last: [in, out] -> in, conv [k, k, in, out] -> k k in,
+  # block-diagonal [G, I, O] -> G I (all of the layer's inputs). The truncated normal's std is
+  # 0.8796, so std = 1.1368 * 0.8796 / sqrt(fan_in) ~ 1 / sqrt(fan_in). Biases start at zero,
+  # RMSNorm scales at one; reward and critic outputs at zero, the actor's at outscale 0.01.
+  agent = agent_lib.Agent(config.load('baseline'), 6)
+  params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
+  out_scale = {'reward': 0.0, 'critic': 0.0, 'actor': 0.01, 'continue': 1.0}
+  blocks = {}
+  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+    names = [p.key for p in path]
+    x = np.asarray(leaf, np.float64)
+    if names[-1] in ('bias', 'scale'):
+      assert np.all(x == (names[-1] == 'scale')), names
+      continue
+    assert names[-1] == 'kernel', names
+    scale = out_scale.get(names[0], 1.0) if names[1] == 'out' else 1.0
+    want = scale * 1.1368 * 0.8796 / np.sqrt(np.prod(x.shape[:-1]))
+    if want == 0.0:
+      assert np.all(x == 0.0), names
+      continue
+    tol = max(0.03, 3.0 / np.sqrt(2 * x.size))       # the sample std's own spread, 3 sigma
+    assert abs(x.std() / want - 1.0) < tol, (names, x.shape, x.std(), want)
+    if x.ndim == 3:
+      blocks['/'.join(names[:-1])] = x.shape
+  assert blocks == {'decoder/deter_proj': (8, 256, 128), 'rssm/core_gates': (8, 256, 768),
+                    'rssm/core_hidden': (8, 1024, 256)}
+  counts = agent.param_counts(params)
+  assert sum(counts.values()) == 10_494_158, counts
+
+
 def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frames):
   # train.observe_impl changes how the posterior scan is differentiated, not what it computes:
   # Agent.observe with "pallas" (rssm_fused.observe_fused; "manual" takes the same path) gives
