@@ -45,6 +45,12 @@ def twohot_encode(x, bins):
           + jax.nn.one_hot(above, k) * w_hi[..., None])
 
 
+def _mirrored(bins) -> bool:
+  """Whether concrete odd-sized bins satisfy b[m - j] = -b[m + j] and b[m] = 0."""
+  b = np.asarray(bins)
+  return bool(b[len(b) // 2] == 0 and np.array_equal(b[:len(b) // 2], -b[len(b) // 2 + 1:][::-1]))
+
+
 class TwoHot:
   """Discrete regression head: logits [..., K] over `bins`; mean = sum_i p_i b_i."""
 
@@ -53,16 +59,17 @@ class TwoHot:
     self.bins = bins
 
   def mean(self):
+    """sum_i p_i b_i. For bins mirrored around 0 (twohot_bins' odd K) it is computed as
+    sum_{i > m} (p_i - p_mirror(i)) b_i + p_m b_m: the same sum, exactly 0 for uniform
+    probabilities however the compiler orders the reduction (the bins reach +-5e8, so a plain
+    sum, or the mirrored pairs reassociated, leaves a rounding error of order 0.1-1)."""
     probs = jax.nn.softmax(self.logits, -1)
     k = self.bins.shape[0]
-    if k % 2 == 0:
+    if k % 2 == 0 or not _mirrored(self.bins):
       return jnp.sum(probs * self.bins, -1)
-    # Sum mirrored bins pairwise: the bins reach +-5e8, so a plain sum of uniform
-    # probabilities leaves a rounding error of order 1 instead of exactly 0.
     m = k // 2
-    below = (probs[..., :m] * self.bins[:m])[..., ::-1]
-    above = probs[..., m + 1:] * self.bins[m + 1:]
-    return jnp.sum(below + above, -1) + probs[..., m] * self.bins[m]
+    diff = probs[..., m + 1:] - probs[..., :m][..., ::-1]
+    return jnp.sum(diff * self.bins[m + 1:], -1) + probs[..., m] * self.bins[m]
 
   def log_prob(self, x):
     target = jax.lax.stop_gradient(twohot_encode(x, self.bins))

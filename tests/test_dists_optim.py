@@ -1,5 +1,9 @@
 """Hand-computed values for DreamerV3's transforms, distributions and optimizer."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +11,8 @@ import pytest
 import optax
 
 from mjx_kandreamer import dists, optim
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_symlog_symexp_values_and_inverse():
@@ -156,3 +162,18 @@ def test_packed_optimizer_equals_the_tree_optimizer():
   assert int(s_packed[0].count) == 5                 # LaProp's count in the chain's state
   with pytest.raises(ValueError, match='params'):
     packed.update(grads, s_packed)
+
+
+def test_twohot_mean_is_exactly_zero_for_uniform_probabilities_at_any_optimisation_level():
+  # A zero-initialised reward / critic head predicts exactly 0. XLA:CPU at its default
+  # optimisation level reassociates a sum of mirrored pairs (b_i p_i + b_-i p_-i) into partial
+  # sums of terms up to 2e6, leaving ~0.17; the difference form is 0 however it is ordered.
+  code = ('import jax, jax.numpy as jnp; from mjx_kandreamer import dists; '
+          'b = dists.twohot_bins(255, -20.0, 20.0); '
+          'print(float(jax.jit(lambda l: dists.TwoHot(l, b).mean())(jnp.zeros((4, 255))).max()))')
+  env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
+  env.update(JAX_PLATFORMS='cpu', PYTHONPATH=ROOT)
+  out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, env=env,
+                       timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert float(out.stdout.split()[-1]) == 0.0, out.stdout
