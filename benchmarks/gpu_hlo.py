@@ -1,7 +1,7 @@
 """Compile a config's update for an H100 on a machine without a GPU, and count its kernels.
 
 python benchmarks/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
-python benchmarks/gpu_hlo.py --configs baseline --set model.cnn.decoder_subpixel=false
+python benchmarks/gpu_hlo.py --configs baseline --set impl.decoder_subpixel=false
 XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
 python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
 python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
@@ -93,7 +93,7 @@ def gpu_sharding(target_config: str):
   return NamedSharding(mesh, PartitionSpec())
 
 
-def compile_update(name: str, overrides, target_config: str, pallas_options=None) -> tuple:
+def compile_update(name: str, overrides, target_config: str) -> tuple:
   """(optimised HLO text, compile seconds) of `agent.update` for config `name`, compiled
   for the described GPU at the config's real sizes (benchmarks/update.py's batch)."""
   import jax
@@ -102,7 +102,6 @@ def compile_update(name: str, overrides, target_config: str, pallas_options=None
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
-  agent.pallas_options = pallas_options
   on_gpu = gpu_sharding(target_config)
   shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k), k),
                           jax.random.PRNGKey(0))
@@ -192,27 +191,6 @@ def written_bytes(line: str) -> int:
   return total
 
 
-def compile_kan_branch(kind: str, rows: int, target_config: str) -> dict:
-  """{form: optimised HLO text} of one KAN or FastKAN branch (benchmarks/fused_kan.py's
-  shapes: 2560 inputs, the first Table A1 width), forward + backward, bf16 operands, in its
-  einsum form (the basis [N, D, J] materialised) and its per-basis form (`impl='xla'`)."""
-  import jax
-  import jax.numpy as jnp
-  from benchmarks.fused_kan import KINDS
-  weight_shape, einsum_form, fused_form, widths, _ = KINDS[kind]
-  inputs, outputs, bf16 = 2560, widths[0], jnp.bfloat16
-  forms = {'einsum': lambda x, w: einsum_form(x, w, bf16),
-           'per_basis': lambda x, w: fused_form(x, w, bf16, False, None, 'xla')}
-  on_gpu = gpu_sharding(target_config)
-  shapes = [(rows, inputs), weight_shape(inputs, outputs), (rows, outputs)]
-  abstract = [jax.ShapeDtypeStruct(s, jnp.float32, sharding=on_gpu) for s in shapes]
-  out = {}
-  for name, f in forms.items():
-    loss = lambda x, w, dy, f=f: jnp.sum(f(x, w).astype(jnp.float32) * dy)
-    out[name] = jax.jit(jax.value_and_grad(loss, (0, 1))).lower(*abstract).compile().as_text()
-  return out
-
-
 def _launches(text: str):
   """(instruction, region, bytes written) of every kernel-launching instruction, in order."""
   from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
@@ -254,11 +232,6 @@ def main(argv=None):
                  help="compile the env's render of N frames instead of the configs' updates")
   p.add_argument('--render-backend', default='xla', choices=['auto', 'xla', 'pallas'],
                  help="with --render: envs.make's render_backend")
-  p.add_argument('--kan-branch', default=None, choices=['fastkan', 'kan'],
-                 help="compile one KAN branch's two XLA forms (fused_kan.py's shapes) instead")
-  p.add_argument('--rows', type=int, default=15360, help='with --kan-branch: rows (batch)')
-  p.add_argument('--pallas-options', default=None, metavar='JSON',
-                 help='rssm_pallas.Options for train.observe_impl=pallas, e.g. \'{"num_stages": 3}\'')
   p.add_argument('--ptxas', action='store_true',
                  help="report every compiled kernel's registers per thread and spills (ptxas -v)")
   p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
@@ -286,18 +259,6 @@ def main(argv=None):
     print(f'# ptxas: {len(kernels)} kernels; most registers per thread first (PTX in {dump_dir})')
     for k in kernels[:args.top]:
       print(f"{k['registers']:>5} registers  {k['spill_stores']:>5} B spilled  {k['kernel']}")
-  if args.kan_branch is not None:
-    if args.rows < 1:
-      p.error(f'--rows {args.rows}: must be >= 1')
-    for form, text in compile_kan_branch(args.kan_branch, args.rows, target).items():
-      kernels = program_kernels(text)
-      print(json.dumps(dict(program='kan_branch', kind=args.kan_branch, form=form, rows=args.rows,
-                            kernels=len(kernels),
-                            mb_written=round(sum(b for _, b in kernels) / 1e6, 1))))
-      for name, written in sorted(kernels, key=lambda k: -k[1])[:args.top]:
-        print(f'{written / 1e6:>9.1f} MB  {name}')
-    report_ptxas()
-    return
   if args.render is not None:
     if args.render < 1:
       p.error(f'--render {args.render}: must be >= 1')
@@ -315,8 +276,7 @@ def main(argv=None):
     report_ptxas()
     return
   for name in args.configs:
-    text, seconds = compile_update(name, args.overrides, target,
-                                   json.loads(args.pallas_options) if args.pallas_options else None)
+    text, seconds = compile_update(name, args.overrides, target)
     if args.out:
       os.makedirs(args.out, exist_ok=True)
       with open(os.path.join(args.out, f'{name}.hlo.txt'), 'w') as f:

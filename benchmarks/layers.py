@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks.common import commit, device_name, time_fn, write_jsonl
 from mjx_kandreamer import nets
+from mjx_kandreamer.layers import Linear
 
 GROUPS = {
     'pred': dict(module='reward', depth=1, widths={'mlp': 256, 'kan': 20, 'fastkan': 30}),
@@ -35,7 +36,7 @@ class Head(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    return nets.Linear(255, jnp.bfloat16)(self.trunk(x))
+    return Linear(255, jnp.bfloat16)(self.trunk(x))
 
 
 def main():

@@ -37,7 +37,7 @@ def run_one(name, overrides, iterations, calls, seeds=1):
   t = cfg.train
   env = make_env(cfg)
   agent = agent_lib.Agent(cfg, env.action_size)
-  length, min_steps = loop._window(cfg)
+  length, min_steps = loop.window(cfg)
   warm_calls = math.ceil(max(length, min_steps / t.num_envs) / iterations) + 1
   total = (warm_calls + calls) * iterations * t.num_envs
   capacity = loop.replay_capacity(cfg, total)
@@ -48,7 +48,7 @@ def run_one(name, overrides, iterations, calls, seeds=1):
   keys = lambda i: (jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1
                     else jax.random.PRNGKey(i))
   state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(keys(0))
-  fused = t.fuse_updates
+  fused = cfg.impl.fuse_updates
   step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iterations, fused)),
                  donate_argnums=0)
   update_step = (None if fused else

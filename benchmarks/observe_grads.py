@@ -1,10 +1,10 @@
 """How far the posterior scan's gradients move between its implementations, at a config's sizes.
 
-python benchmarks/observe_grads.py --configs baseline --impls manual pallas
+python benchmarks/observe_grads.py --configs baseline
 
-The tests check train.observe_impl's 'manual' and 'pallas' against autodiff in float32 at small
-sizes. In bfloat16 the implementations round in different places (the hand-written forms
-accumulate in float32 and round less), so their gradients differ by more than float32's;
+The tests check impl.observe_impl's 'manual' against autodiff in float32 at small sizes. In
+bfloat16 the implementations round in different places (the hand-written form accumulates in
+float32 and rounds less), so their gradients differ by more than float32's;
 this prints by how much, beside the yardstick of what bfloat16 itself does to autodiff's
 gradient (autodiff in bfloat16 against autodiff in float32). Per parameter tensor of the RSSM
 and for the embeddings: the relative error ||g - g_ref|| / ||g_ref|| against the float32
@@ -60,13 +60,13 @@ def main(argv=None):
   import numpy as np
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--configs', nargs='+', default=['baseline'])
-  p.add_argument('--impls', nargs='+', default=['manual'], choices=['manual', 'pallas'])
+  p.add_argument('--impls', nargs='+', default=['manual'], choices=['manual'])
   p.add_argument('--set', dest='overrides', action='append', default=[])
   args = p.parse_args(argv)
   for name in args.configs:
     # Every run names its dtype and impl: the config's defaults are not the yardstick.
-    dtype = {'bf16': 'model.compute_dtype=bfloat16', 'f32': 'model.compute_dtype=float32'}
-    run = lambda impl, dt: args.overrides + [dtype[dt], f'train.observe_impl={impl}']
+    dtype = {'bf16': 'impl.compute_dtype=bfloat16', 'f32': 'impl.compute_dtype=float32'}
+    run = lambda impl, dt: args.overrides + [dtype[dt], f'impl.observe_impl={impl}']
     ref = gradients(name, run('autodiff', 'f32'))
     runs = {f'{impl} {dt}': run(impl, dt) for impl, dt in
             [('autodiff', 'bf16')] + [(i, d) for d in ('bf16', 'f32') for i in args.impls]}

@@ -99,8 +99,6 @@ def main(argv=None):
                  help='with --old pallas: pixels per program (default render_pallas.TILE)')
   p.add_argument('--num-warps', type=int, default=None,
                  help='with --old pallas: warps per program (default render_pallas.NUM_WARPS)')
-  p.add_argument('--skip-empty-reflection', action='store_true',
-                 help="with --old pallas: render_pallas.render's skip_empty_reflection")
   p.add_argument('--envs', type=int, default=4096)
   p.add_argument('--repeats', type=int, default=10)
   p.add_argument('--save', default=None, metavar='NPZ')
@@ -115,8 +113,8 @@ def main(argv=None):
     return
   if args.old is None:
     p.error('--old is required (or --against-mujoco NPZ)')
-  if args.old != 'pallas' and (args.tile or args.num_warps or args.skip_empty_reflection):
-    p.error('--tile, --num-warps and --skip-empty-reflection apply to --old pallas only')
+  if args.old != 'pallas' and (args.tile or args.num_warps):
+    p.error('--tile and --num-warps apply to --old pallas only')
   if args.old != 'pallas' and not os.path.isfile(args.old):
     p.error(f'--old {args.old}: no such file')
   if args.envs < 64 or args.envs % 64:
@@ -131,8 +129,7 @@ def main(argv=None):
     import types
     from envs import render_pallas
     kernel = dict(tile=args.tile or render_pallas.TILE,
-                  num_warps=args.num_warps or render_pallas.NUM_WARPS,
-                  skip_empty_reflection=args.skip_empty_reflection)
+                  num_warps=args.num_warps or render_pallas.NUM_WARPS)
     old = types.SimpleNamespace(RenderOptions=new.RenderOptions, make_scene=new.make_scene,
                                 render=functools.partial(render_pallas.render, **kernel))
   else:

@@ -4,7 +4,7 @@
 # device call then measures several programs in about one compile time (100-170 s each).
 #
 #   bash benchmarks/together.sh LOGDIR 'python benchmarks/update.py --configs baseline' \
-#       'python benchmarks/update.py --configs baseline --set train.observe_param_grads=scan'
+#       'python benchmarks/update.py --configs baseline --set impl.observe_impl=autodiff'
 #
 # Timing starts only when every command has compiled (BENCH_BARRIER, common.compile_barrier):
 # compiles running beside a timed command load the host and bias launch-bound timings.

@@ -1,7 +1,7 @@
 """Milliseconds per full DreamerV3 update (world model + imagination + actor + critic + optimizer).
 
 python benchmarks/update.py --configs baseline fkan_pred --out bench_update.jsonl
-python benchmarks/update.py --configs baseline --set train.imagine_unroll=1   # a lever
+python benchmarks/update.py --configs baseline --set impl.imagine_unroll=1    # a lever
 
 Each config runs in its own process (so peak device memory is per config), at the config's
 real sizes (B=16, T=64 + 1 context step, horizon 15 for the paper's values). The batch is
@@ -45,7 +45,7 @@ def scan_inputs(agent, cfg, seed: int = 0):
   fake_batch, with the encoder applied (update_parts.py, observe_grads.py)."""
   import jax
   params = jax.jit(agent.init_params)(jax.random.PRNGKey(seed))
-  start, prev, obs = agent._split_context(fake_batch(cfg, jax.random.PRNGKey(1)))
+  start, prev, obs = agent.split_context(fake_batch(cfg, jax.random.PRNGKey(1)))
   embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
   return params, start, prev, obs, embed
 
@@ -89,7 +89,7 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
                   single_min_ms=round(1e3 * min(times), 2), queued_ms=round(1e3 * queued, 2),
                   repeats=repeats, queue=queue, finite=finite,
                   batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
-                  horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype)
+                  horizon=cfg.ac.imag_horizon, dtype=cfg.impl.compute_dtype)
     if trace_dir:                    # 3 queued updates
       with device_trace(trace_dir):
         for i in range(3):

@@ -1,10 +1,8 @@
 """Where one DreamerV3 update's time goes: each piece jitted and timed on its own.
 
 python benchmarks/update_parts.py --configs baseline --out bench_parts.jsonl
-python benchmarks/update_parts.py --configs baseline --set train.observe_unroll=1
-python benchmarks/update_parts.py --pieces observe --set train.observe_impl=pallas
-python benchmarks/update_parts.py --pieces observe --set train.observe_impl=pallas \
-    --pallas-options '{"num_stages": 3}'       # rssm_pallas.Options
+python benchmarks/update_parts.py --configs baseline --set impl.observe_unroll=1
+python benchmarks/update_parts.py --pieces observe --set impl.observe_impl=autodiff
 
 Pieces, at the config's real sizes (the batch of benchmarks/update.py):
   encoder     forward + backward of the encoder on B x T frames
@@ -30,7 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PIECES = ('encoder', 'decoder', 'observe', 'imagine', 'heads', 'update')
 
 
-def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
+def run_one(name, overrides, repeats, only=PIECES):
   import jax
   import jax.numpy as jnp
   from benchmarks.common import device_name, time_fn
@@ -40,12 +38,11 @@ def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
   from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
   agent = agent_lib.Agent(cfg, 6)
-  agent.pallas_options = pallas_options
   params, start, prev, obs, embed = scan_inputs(agent, cfg)
   batch = fake_batch(cfg, jax.random.PRNGKey(1))
   b, t = obs['is_first'].shape
   dt = agent.dtype
-  feat_of = agent_lib._feat                  # the agent's own [deter, flat stoch] feature
+  feat_of = agent_lib.features                  # the agent's own [deter, flat stoch] feature
   states, _, _, _ = jax.jit(lambda p: agent.observe(
       p, start, prev, embed, obs['is_first'], jax.random.PRNGKey(2)))(params['rssm'])
   feat = feat_of(states)
@@ -68,10 +65,10 @@ def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
     return jax.value_and_grad(f)(p)
 
   def imagine(p):
-    policy = lambda s, eps: agent._actor(p['actor'], feat_of(s)).sample_from_noise(eps)
+    policy = lambda s, eps: agent.actor_dist(p['actor'], feat_of(s)).sample_from_noise(eps)
     return rssm_lib.imagine(agent.rssm, {'params': p['rssm']}, starts, policy,
                             cfg.ac.imag_horizon, key, agent.action_size,
-                            unroll=cfg.train.imagine_unroll)
+                            unroll=cfg.impl.imagine_unroll)
 
   img_states, img_actions = jax.jit(imagine)(params)
   img_feat = jnp.swapaxes(feat_of(img_states), 0, 1)
@@ -82,7 +79,7 @@ def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
       total = 0.0
       for name in ('reward', 'continue', 'critic'):
         total += jnp.sum(agent.heads[name].apply({'params': p[name]}, img_feat))
-      return total + jnp.sum(agent._actor(p['actor'], img_feat).log_prob(img_actions))
+      return total + jnp.sum(agent.actor_dist(p['actor'], img_feat).log_prob(img_actions))
     return jax.value_and_grad(f)(p)
 
   state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
@@ -91,9 +88,9 @@ def run_one(name, overrides, repeats, only=PIECES, pallas_options=None):
             'observe': (observe, params['rssm']), 'imagine': (imagine, params),
             'heads': (heads, params), 'update': (lambda s: update(s, batch, key)[1], state)}
   record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
-                batch=[b, t], horizon=cfg.ac.imag_horizon, dtype=cfg.model.compute_dtype,
-                observe_unroll=cfg.train.observe_unroll, imagine_unroll=cfg.train.imagine_unroll,
-                pallas_options=pallas_options)
+                batch=[b, t], horizon=cfg.ac.imag_horizon, dtype=cfg.impl.compute_dtype,
+                observe_impl=cfg.impl.observe_impl, observe_unroll=cfg.impl.observe_unroll,
+                imagine_unroll=cfg.impl.imagine_unroll)
   for piece, (fn, arg) in pieces.items():
     if piece in only:
       med, _ = time_fn(jax.jit(fn), arg, warmup=2, repeats=repeats)
@@ -111,18 +108,14 @@ def main(argv=None):
   p.add_argument('--out', default=None)
   p.add_argument('--pieces', nargs='+', default=list(PIECES), choices=PIECES,
                  help='time only these pieces (the setup still runs the encoder and observe once)')
-  p.add_argument('--pallas-options', default=None, metavar='JSON',
-                 help='rssm_pallas.Options for observe_impl = "pallas", e.g. \'{"num_stages": 3}\'')
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
-  options = json.loads(args.pallas_options) if args.pallas_options else None
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.pieces, options)))
+    print(json.dumps(run_one(args.configs[0], args.overrides, args.repeats, args.pieces)))
     return
   from benchmarks.common import run_per_config
-  extra = ['--pallas-options', args.pallas_options] if args.pallas_options else []
-  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats), '--pieces', *args.pieces,
-                                          *extra], args.out, args.overrides)
+  run_per_config(__file__, args.configs, ['--repeats', str(args.repeats), '--pieces', *args.pieces],
+                 args.out, args.overrides)
 
 
 if __name__ == '__main__':

@@ -1,4 +1,8 @@
-"""Environments: `envs.make(name, **options)` builds a Brax-style MJX environment."""
+"""Environments: `envs.make(name, **options)` builds a pixel-observed MJX task.
+
+Each task is an `envs.base.PixelEnv` subclass in its own file (the episode protocol the loop
+relies on is written once there) and a line in _TASKS.
+"""
 
 import inspect
 

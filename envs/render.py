@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-_FAR = 1e6
+FAR = 1e6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,9 +193,8 @@ def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
 
 
 def _dot(a, b):
-  """Dot product over the last axis (3 wide), written out as products and sums. The render is
-  4x faster so on the CPU than with a sum over the axis (BENCHMARKS.md); the likely reason is
-  that a reduction ends XLA's fusion, so each [rays, capsules] intermediate went to memory."""
+  """Dot product over the last axis (3 wide), written out as products and sums: a reduction
+  would end XLA's fusion and send each [rays, capsules] intermediate to memory."""
   return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
@@ -205,7 +204,7 @@ def _normalize(v):
 
 def _capsule_hits(origin, rd, a, b, radius, t_min):
   """Ray parameter t [P, G] of the first hit of rays from one shared `origin` [3] along unit
-  directions rd [P, 3] with capsules [G] (segments a-b [G, 3], radius [G]), _FAR where a ray
+  directions rd [P, 3] with capsules [G] (segments a-b [G, 3], radius [G]), FAR where a ray
   misses or its entry lies at or before t_min (a scalar or [P, 1]).
 
   Every ray of a pass starts at the same point (the camera; the spot light for shadow rays,
@@ -223,7 +222,7 @@ def capsule_entry(baba, baoa, oaoa, r2, bard, rdoa, t_min):
   this module's [P, G] arrays and render_pallas.py's per-capsule tiles use it): with
   ba = b - a, oa = origin - a and rd the unit direction, baba = ba.ba, baoa = ba.oa,
   oaoa = oa.oa, r2 = radius^2, bard = rd.ba, rdoa = rd.oa. Returns t of the first entry,
-  _FAR where the ray misses or enters at or before t_min."""
+  FAR where the ray misses or enters at or before t_min."""
   qc = baba * oaoa - baoa * baoa - r2 * baba
   qa = baba - bard * bard
   qb = baba * rdoa - baoa * bard
@@ -238,12 +237,12 @@ def capsule_entry(baba, baoa, oaoa, r2, bard, rdoa, t_min):
   sc = jnp.where(at_a, oaoa, oaoa - 2.0 * baoa + baba) - r2
   sdisc = sb * sb - sc
   t_cap = -sb - jnp.sqrt(jnp.maximum(sdisc, 0.0))
-  t = jnp.where(body_ok, t_body, jnp.where(sdisc > 0, t_cap, _FAR))
-  return jnp.where(t > t_min, t, _FAR)
+  t = jnp.where(body_ok, t_body, jnp.where(sdisc > 0, t_cap, FAR))
+  return jnp.where(t > t_min, t, FAR)
 
 
 def _nearest_capsule(origin, rd, a, b, radius, t_min):
-  """The nearest hit t [P] (_FAR for none) and its capsule's index [P]."""
+  """The nearest hit t [P] (FAR for none) and its capsule's index [P]."""
   t = _capsule_hits(origin, rd, a, b, radius, t_min)
   return jnp.min(t, axis=-1), jnp.argmin(t, axis=-1)
 
@@ -252,7 +251,7 @@ def _blocked(origin, rd, dist, a, b, radius, own):
   """Whether a capsule other than `own` [P] (-1: none) is entered before `dist` [P] along
   the rays."""
   t = _capsule_hits(origin, rd, a, b, radius, 1e-4)
-  t = jnp.where(jnp.arange(radius.shape[0]) == own[:, None], _FAR, t)
+  t = jnp.where(jnp.arange(radius.shape[0]) == own[:, None], FAR, t)
   return jnp.min(t, axis=-1) < dist - 1e-4
 
 
@@ -293,7 +292,7 @@ def _shade(scene, p, n, v, diffuse, specular, shininess, light_pos, head_dir, sh
   return color + lit[..., None] * spot
 
 
-def _sky(scene, rd):
+def sky_colour(scene, rd):
   """Skybox colour of unit directions [P, 3], linear between whole degrees of elevation."""
   el = jnp.degrees(jnp.arcsin(jnp.clip(rd[:, 2], -1.0, 1.0))) + 90.0
   lo = jnp.clip(jnp.floor(el), 0, 179).astype(jnp.int32)
@@ -311,7 +310,7 @@ def _pixel_rays(scene: Scene, size: int, supersample: int):
   return _normalize(d.reshape(-1, 3)), n
 
 
-def _camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
+def camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
   """The camera position [3], the primary rays' unit directions [P, 3] in the world, and the
   tracked COM."""
   com = subtree_com[scene.track_body]
@@ -322,7 +321,7 @@ def _camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
   return com + scene.cam_offset, rd, com
 
 
-def _capsule_segments(scene: Scene, geom_xpos, geom_xmat):
+def capsule_segments(scene: Scene, geom_xpos, geom_xmat):
   """End points a, b [G, 3] of every drawn capsule's segment."""
   centre = geom_xpos[scene.capsule_ids]
   half = scene.capsule_half[:, None] * geom_xmat[scene.capsule_ids][:, :, 2]
@@ -335,10 +334,10 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
   geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3], subtree_com [nbody, 3] (as in mjx.Data).
   """
   size, ss = options.image_size, options.supersample
-  ro, rd, com = _camera_rays(scene, size, ss, subtree_com)
+  ro, rd, com = camera_rays(scene, size, ss, subtree_com)
   light_pos = com + scene.light_offset
   head_dir = scene.cam_mat[:, 2]                     # towards the viewer: light along the view
-  a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
+  a, b = capsule_segments(scene, geom_xpos, geom_xmat)
   radius = scene.capsule_radius
 
   def occluded(points, own):
@@ -360,10 +359,10 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
                   scene.capsule_shininess[idx], light_pos, head_dir, occluded(p, idx))
 
   # The floor plane and its rectangle.
-  t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[2] / jnp.minimum(rd[:, 2], -1e-6), _FAR)
+  t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[2] / jnp.minimum(rd[:, 2], -1e-6), FAR)
   pf = ro + t_floor[:, None] * rd
-  on_floor = (t_floor < _FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
-  t_floor = jnp.where(on_floor, t_floor, _FAR)
+  on_floor = (t_floor < FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
+  t_floor = jnp.where(on_floor, t_floor, FAR)
 
   # Primary rays: capsules, then the floor, then the sky.
   t_cap, idx = _nearest_capsule(ro, rd, a, b, radius, 1e-4)
@@ -394,11 +393,11 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
     # in the floor).
     floor_color = jnp.clip(color, 0.0, 1.0)
     mirrored = jnp.clip(shade_capsules(pm, rd * flip, idx_m), 0.0, 1.0)
-    mirror = (~hit_cap & (t_m < _FAR))[:, None]
+    mirror = (~hit_cap & (t_m < FAR))[:, None]
     color = jnp.where(mirror, (1.0 - scene.floor_reflectance) * floor_color
                       + scene.floor_reflectance * mirrored, color)
 
-  sky = _sky(scene, rd)
+  sky = sky_colour(scene, rd)
 
   color = jnp.where((hit_cap | on_floor)[:, None], color, sky)
   color = jnp.clip(color, 0.0, 1.0).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
@@ -408,7 +407,7 @@ def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_c
 def silhouette(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
   """Boolean [size, size]: which pixel centres see a capsule first (the walker's mask)."""
   size = options.image_size
-  ro, rd, _ = _camera_rays(scene, size, 1, subtree_com)
-  a, b = _capsule_segments(scene, geom_xpos, geom_xmat)
+  ro, rd, _ = camera_rays(scene, size, 1, subtree_com)
+  a, b = capsule_segments(scene, geom_xpos, geom_xmat)
   t, _ = _nearest_capsule(ro, rd, a, b, scene.capsule_radius, 1e-4)
-  return (t < _FAR).reshape(size, size)
+  return (t < FAR).reshape(size, size)

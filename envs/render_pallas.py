@@ -33,7 +33,7 @@ from jax.experimental import pallas as pl
 
 from envs import render as render_lib
 
-_FAR = render_lib._FAR
+FAR = render_lib.FAR
 TILE = 128         # pixels per program: one per thread at 4 warps (156 registers, no spills: gpu_hlo.py --ptxas)
 NUM_WARPS = 4
 
@@ -62,8 +62,8 @@ def _pixel_constants(scene: render_lib.Scene, size: int, pixels: int) -> tuple:
   # Eager even under jit: these are constants of the kernel, not traced values.
   with jax.ensure_compile_time_eval():
     com = jnp.zeros((int(_concrete(scene.track_body, 'track_body')) + 1, 3), jnp.float32)
-    _, rd, _ = render_lib._camera_rays(scene, size, 1, com)
-    sky = render_lib._sky(scene, rd)
+    _, rd, _ = render_lib.camera_rays(scene, size, 1, com)
+    sky = render_lib.sky_colour(scene, rd)
   rd, sky = np.asarray(rd, np.float32), np.asarray(sky, np.float32)
   pad = pixels - rd.shape[0]
   rd = np.concatenate([rd, np.tile([[0.0, 0.0, -1.0]], (pad, 1)).astype(np.float32)])
@@ -112,7 +112,7 @@ def _nearest(origin, rd, segments, radii, t_min, carried):
   """The nearest hit t [T] over the capsules, its index and, per name in `carried` (a dict of
   per-capsule constants: scalars or 3-tuples), that capsule's value: render._nearest_capsule
   followed by the gathers, with the first capsule winning ties as argmin does."""
-  best = jnp.full_like(rd[0], _FAR)
+  best = jnp.full_like(rd[0], FAR)
   idx = jnp.full(rd[0].shape, -1, jnp.int32)
   chosen = {k: v[0] for k, v in carried.items()}
   for g, ((a, b), r) in enumerate(zip(segments, radii)):
@@ -136,8 +136,7 @@ def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_spe
                for ld, d, ls in zip(light_diffuse, diffuse, light_specular))
 
 
-def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bool,
-            frame_ref, rdx_ref, rdy_ref, rdz_ref, skyr_ref, skyg_ref, skyb_ref,
+def _kernel(sc: dict, shadows: bool, reflection: bool, frame_ref, rdx_ref, rdy_ref, rdz_ref, skyr_ref, skyg_ref, skyb_ref,
             r_ref, g_ref, b_ref):
   """One tile of one frame. frame_ref: [1 + 2G, 3] flattened: the tracked COM, then each
   capsule's segment end points a, b."""
@@ -161,10 +160,10 @@ def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bo
     to_point = _sub(points, light_pos)
     dist = jnp.sqrt(_dot(to_point, to_point))
     d = _scale(to_point, 1.0 / dist)
-    nearest = jnp.full_like(dist, _FAR)
+    nearest = jnp.full_like(dist, FAR)
     for g, ((a, b), r) in enumerate(zip(segments, radii)):
       t = _capsule_hit(light_pos, d, a, b, r, 1e-4)
-      nearest = jnp.minimum(nearest, jnp.where(own == g, _FAR, t))
+      nearest = jnp.minimum(nearest, jnp.where(own == g, FAR, t))
     return (nearest < dist - 1e-4).astype(jnp.float32)
 
   def capsule_normal(p, a, b, radius):
@@ -187,12 +186,12 @@ def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bo
     return _add(color, _scale(spot, cone * (1.0 - shadowed)))
 
   # The floor plane and its rectangle.
-  t_floor = jnp.where(rd[2] < -1e-6, -ro[2] / jnp.minimum(rd[2], -1e-6), _FAR)
+  t_floor = jnp.where(rd[2] < -1e-6, -ro[2] / jnp.minimum(rd[2], -1e-6), FAR)
   pf = _add(ro, _scale(rd, t_floor))
   lo, hi = sc['floor_lo'], sc['floor_hi']
-  on_floor = ((t_floor < _FAR) & (pf[0] >= lo[0]) & (pf[0] <= hi[0])
+  on_floor = ((t_floor < FAR) & (pf[0] >= lo[0]) & (pf[0] <= hi[0])
               & (pf[1] >= lo[1]) & (pf[1] <= hi[1]))
-  t_floor = jnp.where(on_floor, t_floor, _FAR)
+  t_floor = jnp.where(on_floor, t_floor, FAR)
 
   # Primary rays: capsules, then the floor, then the sky.
   t_cap, idx, cap = _nearest(ro, rd, segments, radii, 1e-4, per_capsule)
@@ -215,25 +214,16 @@ def _kernel(sc: dict, shadows: bool, reflection: bool, skip_empty_reflection: bo
     flip = lambda u: (u[0], u[1], -u[2])
     mirrored_segments = [(flip(a), flip(b)) for a, b in segments]
     t_m, idx_m, cap_m = _nearest(ro, rd, mirrored_segments, radii, t_floor, per_capsule)
-    mirror = ~hit_cap & (t_m < _FAR)
+    mirror = ~hit_cap & (t_m < FAR)
 
-    def reflect(color):
-      pm = flip(_add(ro, _scale(rd, t_m)))
-      rd_m = flip(rd)
-      mirrored = _clip01(shade(pm, capsule_normal(pm, cap_m['a'], cap_m['b'], cap_m['radius']),
-                               _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
-                               cap_m['shininess'], occluded(pm, idx_m)))
-      refl = sc['floor_reflectance']
-      return _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)),
-                    color)
-    if skip_empty_reflection:
-      # Most tiles see no mirrored capsule: those skip its shading and shadow ray (the same
-      # colours either way; one branch per program, so no divergence within a tile). It
-      # costs registers: 205 instead of 156 at 128 pixels and 4 warps (gpu_hlo.py --ptxas).
-      any_mirror = jnp.max(mirror.astype(jnp.float32)) > 0    # jnp.any: no Triton lowering
-      color = jax.lax.cond(any_mirror, reflect, lambda c: c, color)
-    else:
-      color = reflect(color)
+    pm = flip(_add(ro, _scale(rd, t_m)))
+    rd_m = flip(rd)
+    mirrored = _clip01(shade(pm, capsule_normal(pm, cap_m['a'], cap_m['b'], cap_m['radius']),
+                             _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
+                             cap_m['shininess'], occluded(pm, idx_m)))
+    refl = sc['floor_reflectance']
+    color = _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)),
+                   color)
 
   sky = (skyr_ref[...], skyg_ref[...], skyb_ref[...])
   color = _clip01(_where(hit_cap | on_floor, color, sky))
@@ -249,12 +239,10 @@ def check_options(options: render_lib.RenderOptions):
 
 
 def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos, geom_xmat,
-           subtree_com, *, tile: int = TILE, num_warps: int = NUM_WARPS,
-           skip_empty_reflection: bool = False):
+           subtree_com, *, tile: int = TILE, num_warps: int = NUM_WARPS):
   """render.render, as one Pallas kernel: uint8 [size, size, 3] of one world (vmap it for
   many: the pallas_call's batching rule adds the frames to its grid). `tile` pixels per
-  program, `num_warps` per program; `skip_empty_reflection`: tiles that see no mirrored
-  capsule branch past its shading (same frames; for the GPU A/B)."""
+  program, `num_warps` per program."""
   check_options(options)
   if tile < 32 or tile & (tile - 1):
     raise ValueError(f'tile must be a power of two >= 32 (Triton block), got {tile}')
@@ -262,7 +250,7 @@ def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos
   pixels = -(-size * size // tile) * tile
   sc = _scene_constants(scene)
   rays_and_sky = [jnp.asarray(c) for c in _pixel_constants(scene, size, pixels)]
-  a, b = render_lib._capsule_segments(scene, geom_xpos, geom_xmat)
+  a, b = render_lib.capsule_segments(scene, geom_xpos, geom_xmat)
   com = subtree_com[scene.track_body]
   frame = jnp.concatenate([com[None], jnp.stack([a, b], axis=1).reshape(-1, 3)]).reshape(-1)
   # Padded to a power of two: a Triton block's shape.
@@ -270,8 +258,7 @@ def render(scene: render_lib.Scene, options: render_lib.RenderOptions, geom_xpos
   frame_spec = pl.BlockSpec(frame.shape, lambda i: (0,))
   pixel_spec = pl.BlockSpec((tile,), lambda i: (i,))
   out_shape = [jax.ShapeDtypeStruct((pixels,), jnp.uint8)] * 3
-  kernel = functools.partial(_kernel, sc, options.shadows, options.reflection,
-                             skip_empty_reflection)
+  kernel = functools.partial(_kernel, sc, options.shadows, options.reflection)
 
   def call(interpret):
     extra = {} if interpret else {'compiler_params': _triton_params(num_warps)}

@@ -1,20 +1,14 @@
 """DMC's planar walker (stand, walk, run) in MuJoCo MJX, observed as 64x64 RGB pixels.
 
-Follows Brax's Env/State conventions (`reset(key) -> State`, `step(state, action) -> State`,
-one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
+A `PixelEnv` (envs/base.py: reset, step and the episode protocol): this file is the task, its
+physics, reward, reset distribution and pixels.
 
 - Physics: `envs/assets/walker.xml`, the suite's model and numbers (timestep 0.0025 s, 10
   physics steps per control step, 1000 control steps per episode). MJX `impl="jax"`, Newton
-  solver. Solver shortcut, with its measured parity: at most 10 solver and 4 line-search
-  iterations (MuJoCo's defaults are 100 and 50). Max |qpos - dm_control's qpos| after one
-  control step over 208 states of random-action rollouts: median 2.38e-07, p99 7.7e-06, max
-  7.2e-05 with (10, 4) against 2.31e-07, 7.3e-06, 7.2e-05 with (100, 50)
-  (benchmarks/solver_parity.py, BENCHMARKS.md). (10, 3) still matches; (10, 2) and (4, 8) do
-  not (p99 3.6e-2 and 3.2e-2), so (10, 4) keeps one line-search iteration in hand. Under vmap
-  every line-search iteration runs for every world, and the solver's while loop waits for
-  the slowest one: on one H100, (10, 10) made physics about 10x faster than (100, 50), and
-  (10, 3) made a 16-env agent step 1.54x faster than (10, 10), and (10, 4) 1.41x (863 against
-  611 agent steps/s).
+  solver, at most 10 solver and 4 line-search iterations by default (MuJoCo's are 100 and 50):
+  under vmap every iteration runs for every world and the solver's loop waits for the slowest
+  one, and (10, 4) keeps dm_control's trajectories to the parity that (100, 50) has
+  (benchmarks/solver_parity.py; figures in BENCHMARKS.md).
   `solver_iterations=100, ls_iterations=50` restores MuJoCo's defaults.
 - Precision: physics, reward and pixels trace under `matmul_precision='highest'` (true float32
   products). JAX's default on Ampere and later GPUs is TF32 for float32 matmuls, which MuJoCo
@@ -23,12 +17,8 @@ one environment per call, batched with `jax.vmap`), so Brax wrappers apply.
 - Reward: dm_control's `walker` task formula (tolerance with gaussian and linear sigmoids),
   computed per control step at the post-step state and summed over `action_repeat`.
 - Episodes: reset as dm_control's `randomize_limited_and_rotational_joints` (limited hinges
-  uniform in range, the torso pitch uniform in [-pi, pi], root slides at 0, zero velocity).
-  The time limit gives `is_last` without `is_terminal`. The step after an `is_last` step ignores
-  its action and returns the first state of a new episode (`is_first`, reward 0), as the
-  dm_env protocol and DreamerV3's replay expect.
-- Non-finite physics restarts the episode (`is_first` on the reset observation) and is counted
-  in `metrics['physics_resets']`; it never crashes nor emits a NaN observation.
+  uniform in range, the torso pitch uniform in [-pi, pi], root slides at 0, zero velocity);
+  1000 control steps, no terminal states (the time limit gives `is_last` alone).
 """
 
 from __future__ import annotations
@@ -42,11 +32,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs.base import Env, State
 from mujoco import mjx
 
 from envs import render as render_lib
 from envs import render_pallas
+from envs.base import PixelEnv
 
 XML_PATH = os.path.join(os.path.dirname(__file__), 'assets', 'walker.xml')
 
@@ -59,7 +49,7 @@ TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
 # How frames are drawn: 'xla', envs/render.py's array code; 'pallas', the same ray caster as one
 # Pallas kernel per pixel tile (envs/render_pallas.py; Triton on GPUs, interpret mode elsewhere);
 # 'auto', the kernel where the program runs on a GPU and the array code elsewhere (the same
-# frames: on an H100 they matched bit for bit, at 2.5x the frame rate; BENCHMARKS.md).
+# frames; BENCHMARKS.md compares them).
 RENDER_BACKENDS = ('auto', 'xla', 'pallas')
 
 # Float32 matmul precisions the env accepts (jax.default_matmul_precision's names).
@@ -118,7 +108,7 @@ def _with_precision(method):
   return wrapped
 
 
-class Walker(Env):
+class Walker(PixelEnv):
   """One walker world. Observation: uint8 image [size, size, 3]."""
 
   def __init__(self, task: str = 'walk', action_repeat: int = 2, image_size: int = 64,
@@ -177,7 +167,7 @@ class Walker(Env):
     self._limited_hi = jnp.array(hi, dtype=jnp.float32)
     self._hinge_adr = jnp.array(unlimited_hinge, dtype=jnp.int32)
 
-  # -- Brax Env interface ------------------------------------------------------------------
+  # -- the task ------------------------------------------------------------------------------
 
   @property
   def observation_size(self):
@@ -187,46 +177,6 @@ class Walker(Env):
   @property
   def action_size(self) -> int:
     return self.mj_model.nu
-
-  @property
-  def backend(self) -> str:
-    return 'mjx'
-
-  @property
-  def agent_steps_per_episode(self) -> int:
-    return self.episode_control_steps // self.action_repeat
-
-  def reset(self, rng: jax.Array) -> State:
-    rng, key = jax.random.split(rng)
-    data = self._reset_data(key)
-    zero = jnp.zeros((), jnp.float32)
-    info = {
-        'rng': rng, 'control_step': jnp.zeros((), jnp.int32),
-        'is_first': jnp.ones((), jnp.bool_), 'is_last': jnp.zeros((), jnp.bool_),
-        'is_terminal': jnp.zeros((), jnp.bool_), 'episode_return': zero,
-    }
-    metrics = {'physics_resets': jnp.zeros((), jnp.int32)}
-    return State(pipeline_state=data, obs=self.render(data), reward=zero, done=zero,
-                 metrics=metrics, info=info)
-
-  def step(self, state: State, action: jax.Array) -> State:
-    rng, key = jax.random.split(state.info['rng'])
-    stepped, reward = self.physics_step(state.pipeline_state, action)
-    finite = jnp.all(jnp.isfinite(stepped.qpos)) & jnp.all(jnp.isfinite(stepped.qvel))
-    new_episode = state.info['is_last'] | ~finite
-    data = jax.tree_util.tree_map(lambda r, s: jnp.where(new_episode, r, s),
-                                  self._reset_data(key), stepped)
-    reward = jnp.where(new_episode, 0.0, reward)
-    control = jnp.where(new_episode, 0, state.info['control_step'] + self.action_repeat)
-    is_last = control >= self.episode_control_steps
-    episode_return = jnp.where(new_episode, 0.0, state.info['episode_return'] + reward)
-    info = dict(state.info, rng=rng, control_step=control, is_first=new_episode,
-                is_last=is_last, is_terminal=jnp.zeros((), jnp.bool_),
-                episode_return=episode_return)
-    metrics = dict(state.metrics, physics_resets=state.metrics['physics_resets']
-                   + (~finite).astype(jnp.int32))
-    return state.replace(pipeline_state=data, obs=self.render(data), reward=reward,
-                         done=is_last.astype(jnp.float32), metrics=metrics, info=info)
 
   # -- pieces ------------------------------------------------------------------------------
 
@@ -245,7 +195,7 @@ class Walker(Env):
     return data, jnp.sum(rewards)
 
   @_with_precision
-  def _reset_data(self, key: jax.Array) -> mjx.Data:
+  def reset_data(self, key: jax.Array) -> mjx.Data:
     k_lim, k_hinge = jax.random.split(key)
     qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
     qpos = qpos.at[self._limited_adr].set(jax.random.uniform(

@@ -32,7 +32,8 @@ import optax
 from mjx_kandreamer import dists, heads, optim
 from mjx_kandreamer import rssm as rssm_lib
 from mjx_kandreamer import rssm_fused
-from mjx_kandreamer.config import Config
+from mjx_kandreamer import nets
+from mjx_kandreamer.config import Config, ConfigError
 from mjx_kandreamer.nets import make_backbone
 
 sg = jax.lax.stop_gradient
@@ -103,7 +104,8 @@ def retnorm_scale(norm: RetNorm, limit: float):
   return jnp.maximum(limit, norm.hi - norm.lo)
 
 
-def _feat(state: rssm_lib.RSSMState):
+def features(state: rssm_lib.RSSMState):
+  """feat = concat(deter, flat stoch) [..., D + S * C]: the heads' and the decoder's input."""
   stoch = state.stoch.reshape(*state.stoch.shape[:-2], -1)
   return jnp.concatenate([state.deter.astype(stoch.dtype), stoch], -1)
 
@@ -112,22 +114,40 @@ def _mean_tree(tree):
   return jax.tree_util.tree_map(jnp.mean, tree)
 
 
+def check_config(cfg: Config):
+  """ConfigError naming the key where a module's kind, width or depth does not fit the
+  backbone table (nets.BACKBONES)."""
+  for name in nets.VECTOR_MODULES + nets.IMAGE_MODULES:
+    mod = getattr(cfg.model, 'continue_' if name == 'continue' else name)
+    allowed = nets.allowed_kinds(name)
+    path = f'model.{name}'
+    if mod.kind not in allowed:
+      raise ConfigError(f'{path}.kind: {mod.kind!r} is not allowed for {name}; '
+                        f'allowed: {", ".join(allowed)}')
+    if mod.kind in nets.UNSIZED:
+      if mod.width or mod.depth:
+        raise ConfigError(f'{path}: width and depth must be 0 for kind {mod.kind} '
+                          f'([model.{mod.kind}] sizes it)')
+    else:
+      for k in ('width', 'depth'):
+        if getattr(mod, k) < 1:
+          raise ConfigError(f'{path}.{k}: must be >= 1 for kind {mod.kind}, got {getattr(mod, k)}')
+
+
 class Agent:
   """Builds every module from the config; holds no state (AgentState does)."""
 
   def __init__(self, cfg: Config, action_size: int):
+    check_config(cfg)
     self.cfg = cfg
     m = cfg.model
     self.action_size = action_size
     self.image_shape = (cfg.env.image_size, cfg.env.image_size, 3)
-    self.dtype = jnp.bfloat16 if m.compute_dtype == 'bfloat16' else jnp.float32
+    self.dtype = jnp.bfloat16 if cfg.impl.compute_dtype == 'bfloat16' else jnp.float32
     self.feat_size = m.deter + m.stoch * m.classes
     self.bins = dists.twohot_bins(m.twohot_bins, -m.twohot_range, m.twohot_range)
     self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
                               m.obs_layers, m.unimix, dtype=self.dtype)
-    # Tile and launch sizes of observe_impl = "pallas" (rssm_pallas.Options; None: its
-    # defaults). Speed only, not the model: benchmarks set them (update_parts.py).
-    self.pallas_options = None
     self.encoder = make_backbone('encoder', **self._backbone_kwargs('encoder'))
     self.decoder = make_backbone('decoder', **self._backbone_kwargs('decoder'))
     outs = {'reward': (m.twohot_bins, 0.0), 'continue': (1, 1.0),
@@ -138,8 +158,8 @@ class Agent:
       self.heads[name] = heads.Head(name, kw.pop('kind'), kw.pop('width'), kw.pop('depth'),
                                     n_out, scale, kw, self.dtype)
     o = cfg.optim
-    make = optim.make_packed_optimizer if o.packed else optim.make_optimizer
-    self.optimizer = make(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2, pmin=o.agc_pmin)
+    self.optimizer = optim.make_optimizer(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2,
+                                          pmin=o.agc_pmin)
 
   def _module_cfg(self, name):
     return getattr(self.cfg.model, 'continue_' if name == 'continue' else name)
@@ -149,15 +169,14 @@ class Agent:
     kw = dict(kind=mod.kind, width=mod.width or None, depth=mod.depth or None)
     if mod.kind == 'kan':
       kw.update(grid_size=m.kan.grid_size, order=m.kan.order, grid_range=m.kan.grid_range,
-                spline_scale=m.kan.spline_scale, contraction=m.kan.contraction)
+                spline_scale=m.kan.spline_scale)
     elif mod.kind == 'fastkan':
       kw.update(grid_size=m.fastkan.grid_size, grid_range=m.fastkan.grid_range,
-                input_norm=m.fastkan.input_norm, contraction=m.fastkan.contraction)
+                input_norm=m.fastkan.input_norm)
     if name in ('encoder', 'decoder'):
       if mod.kind == 'cnn':
         kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel,
-                  cnn_channel_multiple=m.cnn.channel_multiple,
-                  cnn_decoder_subpixel=m.cnn.decoder_subpixel)
+                  cnn_decoder_subpixel=self.cfg.impl.decoder_subpixel)
       if name == 'decoder':
         kw['image_shape'] = self.image_shape
         if mod.kind == 'cnn':
@@ -197,7 +216,7 @@ class Agent:
 
   # ---------------------------------------------------------------- acting
 
-  def _actor(self, actor_params, feat):
+  def actor_dist(self, actor_params, feat):
     m = self.cfg.model
     raw = self.heads['actor'].apply({'params': actor_params}, feat)
     return heads.actor_dist(raw, m.actor_min_std, m.actor_max_std)
@@ -208,7 +227,7 @@ class Agent:
     embed = self.encoder.apply({'params': params['encoder']}, image)
     latent, _, _ = self.rssm.apply({'params': params['rssm']}, carry.latent, carry.prev_action,
                                    embed, is_first, k_obs, method=rssm_lib.RSSM.obs_step)
-    dist = self._actor(params['actor'], _feat(latent))
+    dist = self.actor_dist(params['actor'], features(latent))
     action = dist.sample(k_act) if sample else dist.mean
     return action, PolicyCarry(latent, action)
 
@@ -216,7 +235,7 @@ class Agent:
     """DreamerV3's open-loop report: the posterior over the first `context` steps, then the
     prior driven by the replayed actions alone. Returns (true, model) uint8 [B, T, H, W, 3],
     where `model` is the reconstruction for t < context and the imagined frame after."""
-    start, prev, obs = self._split_context(batch)
+    start, prev, obs = self.split_context(batch)
     t = obs['is_first'].shape[1]
     if not 0 < context < t:
       raise ValueError(f'openloop: context {context} must be in 1..{t - 1} (the batch has {t} steps)')
@@ -234,7 +253,7 @@ class Agent:
     keys = jax.random.split(k_img, t - context)
     _, imagined = jax.lax.scan(step, last, (jnp.swapaxes(prev[:, context:], 0, 1), keys))
     imagined = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), imagined)
-    feat = jnp.concatenate([_feat(states), _feat(imagined)], 1)
+    feat = jnp.concatenate([features(states), features(imagined)], 1)
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     model = jnp.round(jnp.clip(recon.astype(jnp.float32), 0.0, 1.0) * 255).astype(jnp.uint8)
     return obs['image'], model
@@ -242,21 +261,14 @@ class Agent:
   # ---------------------------------------------------------------- losses
 
   def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
-    """The posterior scan with the config's options: train.observe_impl (rssm_fused.py for
-    "manual" and "pallas"), and for "autodiff" rssm.observe's unroll, gradient mode and
-    merged layers."""
-    t = self.cfg.train
-    if t.observe_impl != 'autodiff':
-      return rssm_fused.observe_fused(self.rssm, {'params': rssm_params}, start, prev_actions,
-                                      embed, is_first, key, unroll=t.observe_unroll,
-                                      impl=t.observe_impl,
-                                      pallas_options=self.pallas_options)
-    return rssm_lib.observe(self.rssm, {'params': rssm_params}, start, prev_actions, embed,
-                            is_first, key, unroll=t.observe_unroll,
-                            batched_param_grads=t.observe_param_grads == 'batched',
-                            merge_layers=t.observe_merge_layers)
+    """The posterior scan as impl.observe_impl chooses: "manual" (rssm_fused.py, the
+    hand-written backward) or "autodiff" (rssm.observe); the same function and gradient."""
+    impl = self.cfg.impl
+    scan = rssm_fused.observe_fused if impl.observe_impl == 'manual' else rssm_lib.observe
+    return scan(self.rssm, {'params': rssm_params}, start, prev_actions, embed, is_first, key,
+                unroll=impl.observe_unroll)
 
-  def _split_context(self, batch):
+  def split_context(self, batch):
     k = self.cfg.train.replay_context
     rest = {key: v[:, k:] for key, v in batch.items()}
     if k == 0:
@@ -269,72 +281,97 @@ class Agent:
       prev = batch['action'][:, k - 1:-1]
     return start, prev, rest
 
-  def loss(self, params, slow_critic, retnorm: RetNorm, batch, key):
-    cfg, m, ac, sc = self.cfg, self.cfg.model, self.cfg.ac, self.cfg.loss
-    k_obs, k_img = jax.random.split(key)
-    start, prev_actions, obs = self._split_context(batch)
-    b, t = obs['is_first'].shape
-    apply = lambda name, x, p=None: self.heads[name].apply({'params': params[name] if p is None else p}, x)
+  def head(self, name: str, head_params, x):
+    """The raw outputs of head `name` (reward, continue, actor, critic) on features x."""
+    return self.heads[name].apply({'params': head_params}, x)
 
-    # World model.
+  def world_model_losses(self, params, start, prev_actions, obs, key):
+    """Image, reward, continue and KL losses per (b, t); the posterior states, their features,
+    the posterior logits and the reward head's distribution."""
+    m, ac, sc = self.cfg.model, self.cfg.ac, self.cfg.loss
     embed = self.encoder.apply({'params': params['encoder']}, obs['image'])
     states, post, prior, _ = self.observe(params['rssm'], start, prev_actions, embed,
-                                          obs['is_first'], k_obs)
-    feat = _feat(states)
+                                          obs['is_first'], key)
+    feat = features(states)
     recon = self.decoder.apply({'params': params['decoder']}, feat.astype(self.dtype))
     target = obs['image'].astype(jnp.float32) / 255.0
     losses = {'image': jnp.sum(jnp.square(recon - target), (-3, -2, -1))}
-    reward_dist = dists.TwoHot(apply('reward', feat), self.bins)
+    reward_dist = dists.TwoHot(self.head('reward', params['reward'], feat), self.bins)
     losses['reward'] = -reward_dist.log_prob(obs['reward'])
     cont_target = (1.0 - obs['is_terminal'].astype(jnp.float32)) * (1.0 - 1.0 / ac.discount_horizon)
-    losses['continue'] = heads.bernoulli_nll(apply('continue', feat)[..., 0], cont_target)
+    losses['continue'] = heads.bernoulli_nll(self.head('continue', params['continue'], feat)[..., 0],
+                                             cont_target)
     losses['dyn'], losses['rep'] = rssm_lib.kl_losses(post, prior, m.unimix, sc.free_nats)
+    return losses, states, feat, post, reward_dist
 
-    # Imagination from every posterior state; the rollout itself carries no gradient.
-    frozen = sg(params)
-    n = b * t
+  def imagine(self, frozen, states, key):
+    """Imagined features [N, H + 1, F] and actions [N, H + 1, A] from every posterior state
+    (N = B T) with the frozen parameters: the rollout carries no gradient."""
+    n = states.deter.shape[0] * states.deter.shape[1]
     starts = jax.tree_util.tree_map(lambda x: sg(x).reshape(n, *x.shape[2:]), states)
 
     def policy_fn(state, eps):
-      return self._actor(frozen['actor'], _feat(state)).sample_from_noise(eps)
+      return self.actor_dist(frozen['actor'], features(state)).sample_from_noise(eps)
 
     img_states, img_actions = rssm_lib.imagine(
-        self.rssm, {'params': frozen['rssm']}, starts, policy_fn, ac.imag_horizon, k_img,
-        self.action_size, unroll=cfg.train.imagine_unroll)
+        self.rssm, {'params': frozen['rssm']}, starts, policy_fn, self.cfg.ac.imag_horizon, key,
+        self.action_size, unroll=self.cfg.impl.imagine_unroll)
     swap = lambda x: jnp.swapaxes(x, 0, 1)                     # -> [N, H + 1, ...]
-    img_feat = sg(_feat(jax.tree_util.tree_map(swap, img_states)))
-    img_actions = sg(swap(img_actions))
-    img_reward = dists.TwoHot(apply('reward', img_feat, frozen['reward']), self.bins).mean()
-    img_cont = jax.nn.sigmoid(apply('continue', img_feat, frozen['continue'])[..., 0])
-    critic = dists.TwoHot(apply('critic', img_feat), self.bins)
-    slow = dists.TwoHot(apply('critic', img_feat, slow_critic), self.bins)
+    return sg(features(jax.tree_util.tree_map(swap, img_states))), sg(swap(img_actions))
+
+  def actor_critic_losses(self, params, frozen, slow_critic, retnorm, img_feat, img_actions):
+    """Policy and value losses per (n, h) on the imagined trajectories; the updated return
+    normaliser and the statistics the metrics report (ret, value, adv, entropy, scale)."""
+    ac = self.cfg.ac
+    img_reward = dists.TwoHot(self.head('reward', frozen['reward'], img_feat), self.bins).mean()
+    img_cont = jax.nn.sigmoid(self.head('continue', frozen['continue'], img_feat)[..., 0])
+    critic = dists.TwoHot(self.head('critic', params['critic'], img_feat), self.bins)
+    slow = dists.TwoHot(self.head('critic', slow_critic, img_feat), self.bins)
     value = critic.mean()
     ret = lambda_return(img_reward, img_cont, value, ac.return_lambda)       # [N, H]
     weight = sg(jnp.cumprod(img_cont, 1))[:, :-1]
-
     retnorm = update_retnorm(retnorm, ret, ac.retnorm_decay, ac.retnorm_low, ac.retnorm_high)
     scale = retnorm_scale(retnorm, ac.retnorm_limit)
     adv = sg((ret - value[:, :-1]) / scale)
-    policy = self._actor(params['actor'], img_feat)
+    policy = self.actor_dist(params['actor'], img_feat)
     logpi = policy.log_prob(img_actions)[:, :-1]
     entropy = policy.entropy()[:, :-1]
-    losses['policy'] = -weight * (logpi * adv + ac.actor_entropy * entropy)
     value_nll = -critic.log_prob(sg(jnp.pad(ret, ((0, 0), (0, 1)))))
     slow_nll = -critic.log_prob(sg(slow.mean()))
-    losses['value'] = weight * (value_nll + ac.slow_reg * slow_nll)[:, :-1]
+    losses = {'policy': -weight * (logpi * adv + ac.actor_entropy * entropy),
+              'value': weight * (value_nll + ac.slow_reg * slow_nll)[:, :-1]}
+    stats = dict(ret=ret, value=value, adv=adv, entropy=entropy, scale=scale)
+    return losses, retnorm, stats
 
-    # Replay value loss: returns of the real sequence, bootstrapped from the imagined R_0;
-    # its gradient reaches the world model through feat.
-    boot = sg(ret[:, 0]).reshape(b, t)
-    rep_critic = dists.TwoHot(apply('critic', feat), self.bins)
-    rep_slow = dists.TwoHot(apply('critic', sg(feat), slow_critic), self.bins)
+  def replay_value_loss(self, params, slow_critic, feat, obs, imagined_ret):
+    """The critic's loss on the real sequence's returns, bootstrapped from the imagined R_0,
+    per (b, t); its gradient reaches the world model through feat."""
+    ac = self.cfg.ac
+    b, t = obs['is_first'].shape
+    boot = sg(imagined_ret[:, 0]).reshape(b, t)
+    rep_critic = dists.TwoHot(self.head('critic', params['critic'], feat), self.bins)
+    rep_slow = dists.TwoHot(self.head('critic', slow_critic, sg(feat)), self.bins)
     rep_ret = replay_return(obs['reward'], obs['is_last'], obs['is_terminal'], boot,
                             1.0 - 1.0 / ac.discount_horizon, ac.return_lambda)
     rep_weight = 1.0 - obs['is_last'].astype(jnp.float32)[:, :-1]
     rep_nll = -rep_critic.log_prob(sg(jnp.pad(rep_ret, ((0, 0), (0, 1)))))
     rep_slow_nll = -rep_critic.log_prob(sg(rep_slow.mean()))
-    losses['repval'] = rep_weight * (rep_nll + ac.slow_reg * rep_slow_nll)[:, :-1]
+    return rep_weight * (rep_nll + ac.slow_reg * rep_slow_nll)[:, :-1]
 
+  def loss(self, params, slow_critic, retnorm: RetNorm, batch, key):
+    """The total loss, sum_k beta_k mean(loss_k), and (metrics, return normaliser, the fresh
+    posterior latents [B, T, ...])."""
+    m, sc = self.cfg.model, self.cfg.loss
+    k_obs, k_img = jax.random.split(key)
+    start, prev_actions, obs = self.split_context(batch)
+    losses, states, feat, post, reward_dist = self.world_model_losses(params, start, prev_actions,
+                                                                      obs, k_obs)
+    frozen = sg(params)
+    img_feat, img_actions = self.imagine(frozen, states, k_img)
+    ac_losses, retnorm, st = self.actor_critic_losses(params, frozen, slow_critic, retnorm,
+                                                      img_feat, img_actions)
+    losses.update(ac_losses)
+    losses['repval'] = self.replay_value_loss(params, slow_critic, feat, obs, st['ret'])
     scales = {'image': sc.image, 'reward': sc.reward, 'continue': sc.continue_, 'dyn': sc.dyn,
               'rep': sc.rep, 'policy': sc.policy, 'value': sc.value, 'repval': sc.repval}
     means = _mean_tree(losses)
@@ -342,9 +379,9 @@ class Agent:
     metrics = {f'loss/{k}': v for k, v in means.items()}
     metrics.update({
         'loss/total': total,
-        'ac/retnorm_scale': scale, 'ac/retnorm_lo': retnorm.lo, 'ac/retnorm_hi': retnorm.hi,
-        'ac/policy_entropy': jnp.mean(entropy), 'ac/return': jnp.mean(ret),
-        'ac/value': jnp.mean(value), 'ac/adv_abs': jnp.mean(jnp.abs(adv)),
+        'ac/retnorm_scale': st['scale'], 'ac/retnorm_lo': retnorm.lo, 'ac/retnorm_hi': retnorm.hi,
+        'ac/policy_entropy': jnp.mean(st['entropy']), 'ac/return': jnp.mean(st['ret']),
+        'ac/value': jnp.mean(st['value']), 'ac/adv_abs': jnp.mean(jnp.abs(st['adv'])),
         'wm/post_entropy': jnp.mean(jnp.sum(dists.categorical_entropy(
             dists.unimix_probs(post, m.unimix)), -1)),
         'wm/reward_pred': jnp.mean(sg(reward_dist.mean())),
@@ -365,9 +402,7 @@ class Agent:
     mix = jnp.where(state.updates % ac.slow_critic_every == 0, ac.slow_critic_rate, 0.0)
     slow = jax.tree_util.tree_map(lambda s, p: (1 - mix) * s + mix * p, state.slow_critic,
                                   params['critic'])
-    # Packed, the norm reuses the optimizer's packed gradients (XLA computes the pack once).
-    grad_norm = (jnp.linalg.norm(optim.pack(grads)) if self.cfg.optim.packed
-                 else optax.global_norm(grads))
+    grad_norm = optax.global_norm(grads)
     metrics = dict(metrics, **{'opt/grad_norm': grad_norm,
                                'opt/finite': jnp.isfinite(grad_norm) & jnp.isfinite(metrics['loss/total'])})
     return AgentState(params, slow, opt_state, retnorm, state.updates + 1), metrics, latents

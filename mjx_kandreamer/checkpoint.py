@@ -8,7 +8,7 @@ corrupt. A non-finite state is never saved (the loop refuses before calling `sav
 The state is stored as its non-empty leaves keyed by position (orbax cannot store zero-size
 arrays, and mjx.Data has some); restoring fills them into a template state of the same
 structure. The JSON records the state's structure (a digest of its leaves' shapes and dtypes), so a
-config whose state differs (model sizes, `optim.packed`, ...) fails with `StateMismatch`
+config whose state differs (model sizes, module kinds, ...) fails with `StateMismatch`
 before any array is read, instead of looking like a corrupt checkpoint.
 """
 
@@ -65,8 +65,8 @@ class Checkpointer:
         stored = (meta.pop('_leaves', len(leaves)), meta.pop('_structure', digest))
         if stored != (len(leaves), digest):
           raise StateMismatch(f'checkpoint {step} in {self.directory} holds a state of another '
-                              'structure than this config gives (other model sizes, '
-                              'optim.packed, ...): it cannot be resumed with this config')
+                              'structure than this config gives (other model sizes or '
+                              'module kinds, ...): it cannot be resumed with this config')
         out = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))
         filled = [out.state[str(i)] if str(i) in out.state else leaf for i, leaf in enumerate(leaves)]

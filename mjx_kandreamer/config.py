@@ -20,8 +20,6 @@ import tomllib
 import typing
 from typing import Any
 
-from mjx_kandreamer import kan
-
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'configs')
 
 
@@ -37,10 +35,6 @@ class EnvConfig:
   camera: str
   shadows: bool
   reflection: bool
-  solver_iterations: int
-  ls_iterations: int
-  matmul_precision: str        # the env's float32 matmuls: highest | default (TF32 on GPUs)
-  render_backend: str          # auto | xla | pallas (envs/walker.RENDER_BACKENDS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,8 +51,6 @@ class CNNConfig:
   kernel: int
   decoder_stoch_units: int     # the decoder's Linear on the stoch part (official: 2 x units)
   decoder_blocks: int          # groups of the decoder's block-linear map of deter
-  channel_multiple: int        # convs pad channels to multiples of this (same values; speed)
-  decoder_subpixel: bool       # decoder's upsample + conv as one sub-pixel conv (same function)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +59,6 @@ class KANConfig:
   order: int
   grid_range: tuple[float, ...]
   spline_scale: str            # fixed | per_edge
-  contraction: str             # einsum | per_basis (kan.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +66,6 @@ class FastKANConfig:
   grid_size: int
   grid_range: tuple[float, ...]
   input_norm: bool
-  contraction: str             # einsum | per_basis (kan.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +78,6 @@ class ModelConfig:
   img_layers: int
   obs_layers: int
   unimix: float
-  compute_dtype: str           # bfloat16 | float32 (parameters, norms, losses stay float32)
   twohot_bins: int
   twohot_range: float          # bins at symexp(linspace(-range, range, bins))
   actor_min_std: float
@@ -142,7 +131,6 @@ class OptimConfig:
   eps: float
   beta1: float
   beta2: float
-  packed: bool                 # all tensors in one vector (optim.py; same updates)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,12 +141,6 @@ class TrainConfig:
   replay_capacity: int         # agent steps over all environments
   train_ratio: float           # replayed steps per agent step
   num_envs: int
-  observe_unroll: int          # lax.scan unroll of the posterior scan
-  imagine_unroll: int
-  observe_param_grads: str     # "scan" (plain autodiff) | "batched" (rssm.observe says why)
-  observe_merge_layers: bool   # RSSM.post_step_merged in the posterior scan (rssm.py says why)
-  observe_impl: str            # "autodiff" (rssm.observe) | "manual" | "pallas" (rssm_fused.py)
-  fuse_updates: bool           # updates inside the jitted loop (GPU); false: host-driven (CPU)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,6 +157,21 @@ class RunConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ImplConfig:
+  """How the code computes the method (configs/baseline.toml's [impl] says what each does)."""
+  compute_dtype: str
+  observe_impl: str
+  observe_unroll: int
+  imagine_unroll: int
+  fuse_updates: bool
+  decoder_subpixel: bool
+  render_backend: str
+  physics_precision: str
+  solver_iterations: int
+  ls_iterations: int
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
   name: str
   description: str
@@ -185,17 +182,16 @@ class Config:
   optim: OptimConfig
   train: TrainConfig
   run: RunConfig
+  impl: ImplConfig
 
 
 CHOICES = {
-    'model.compute_dtype': ('bfloat16', 'float32'),
-    'model.kan.spline_scale': kan.SPLINE_SCALES,
-    'model.kan.contraction': kan.CONTRACTIONS,
-    'model.fastkan.contraction': kan.CONTRACTIONS,
+    'model.kan.spline_scale': ('fixed', 'per_edge'),
     'env.camera': ('side', 'back'),
-    'env.matmul_precision': ('highest', 'default'),
-    'env.render_backend': ('auto', 'xla', 'pallas'),
-    'train.observe_impl': ('autodiff', 'manual', 'pallas'),
+    'impl.compute_dtype': ('bfloat16', 'float32'),
+    'impl.observe_impl': ('manual', 'autodiff'),
+    'impl.render_backend': ('auto', 'xla', 'pallas'),
+    'impl.physics_precision': ('highest', 'default'),
 }
 
 
@@ -303,33 +299,17 @@ def _build(cls, raw: Any, path: str):
   return cls(**kwargs)
 
 
-def _check_modules(cfg: Config):
-  from mjx_kandreamer import nets
-  for name in nets.VECTOR_MODULES + nets.IMAGE_MODULES:
-    mod = getattr(cfg.model, 'continue_' if name == 'continue' else name)
-    allowed = nets.VECTOR_KINDS if name in nets.VECTOR_MODULES else nets.IMAGE_KINDS
-    path = f'model.{name}'
-    if mod.kind not in allowed:
-      raise ConfigError(f'{path}.kind: {mod.kind!r} is not allowed for {name}; '
-                        f'allowed: {", ".join(allowed)}')
-    if mod.kind == 'cnn':
-      if mod.width or mod.depth:
-        raise ConfigError(f'{path}: width and depth must be 0 for kind cnn ([model.cnn] sizes it)')
-    else:
-      for k in ('width', 'depth'):
-        if getattr(mod, k) < 1:
-          raise ConfigError(f'{path}.{k}: must be >= 1 for kind {mod.kind}, got {getattr(mod, k)}')
+def _check_values(cfg: Config):
+  """Ranges and relations between keys (the module kinds are checked by agent.check_config,
+  which knows the backbone table)."""
   for k in ('deter', 'hidden', 'stoch', 'classes', 'blocks'):
     if getattr(cfg.model, k) < 1:
       raise ConfigError(f'model.{k}: must be >= 1')
   if cfg.model.deter % cfg.model.blocks:
     raise ConfigError(f'model.deter ({cfg.model.deter}) must be divisible by model.blocks '
                       f'({cfg.model.blocks})')
-  if cfg.model.cnn.channel_multiple < 1:
-    raise ConfigError(f'model.cnn.channel_multiple: must be >= 1 (1: no padding), got '
-                      f'{cfg.model.cnn.channel_multiple}')
-  if cfg.model.cnn.decoder_subpixel and cfg.model.cnn.kernel % 2 == 0:
-    raise ConfigError(f'model.cnn.kernel: must be odd with model.cnn.decoder_subpixel = true, '
+  if cfg.impl.decoder_subpixel and cfg.model.cnn.kernel % 2 == 0:
+    raise ConfigError(f'model.cnn.kernel: must be odd with impl.decoder_subpixel = true, '
                       f'got {cfg.model.cnn.kernel}')
   if cfg.env.image_size % 2 ** len(cfg.model.cnn.mults):
     raise ConfigError(f'env.image_size ({cfg.env.image_size}) must be divisible by '
@@ -342,23 +322,12 @@ def _check_modules(cfg: Config):
     raise ConfigError(f'train.replay_capacity ({cfg.train.replay_capacity}) / train.num_envs '
                       f'({cfg.train.num_envs}) must hold one window of batch_length + '
                       f'replay_context = {window} steps')
-  if cfg.train.observe_param_grads not in ('scan', 'batched'):
-    raise ConfigError(f'train.observe_param_grads: {cfg.train.observe_param_grads!r} is not '
-                      "one of 'scan', 'batched'")
-  if cfg.train.observe_impl != 'autodiff' and cfg.model.obs_layers != 1:
-    raise ConfigError(f'train.observe_impl {cfg.train.observe_impl!r} computes one posterior '
-                      f'layer; model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
-  if cfg.train.observe_impl == 'pallas':
-    from mjx_kandreamer import rssm_fused, rssm_pallas
-    m = cfg.model
-    try:
-      rssm_pallas.step_impl(rssm_fused.Dims(m.deter, m.hidden, m.stoch, m.classes, m.blocks,
-                                             m.unimix, None))
-    except ValueError as e:
-      raise ConfigError(str(e)) from None
-  for k in ('observe_unroll', 'imagine_unroll'):
-    if getattr(cfg.train, k) < 1:
-      raise ConfigError(f'train.{k}: must be >= 1')
+  if cfg.impl.observe_impl == 'manual' and cfg.model.obs_layers != 1:
+    raise ConfigError(f'impl.observe_impl "manual" computes one posterior layer; '
+                      f'model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
+  for k in ('observe_unroll', 'imagine_unroll', 'solver_iterations', 'ls_iterations'):
+    if getattr(cfg.impl, k) < 1:
+      raise ConfigError(f'impl.{k}: must be >= 1')
   for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
     if getattr(cfg.run, k) < 1:
       raise ConfigError(f'run.{k}: must be >= 1')
@@ -379,7 +348,7 @@ def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:
     raise ConfigError(f'config {name!r}: "name" is not a key (it is the file name)')
   raw['name'] = os.path.basename(name)[:-5] if name.endswith('.toml') else name
   cfg = _build(Config, raw, '')
-  _check_modules(cfg)
+  _check_values(cfg)
   return cfg
 
 

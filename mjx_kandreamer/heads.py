@@ -20,15 +20,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from mjx_kandreamer import dists
-from mjx_kandreamer.kan import dreamer_init
-from mjx_kandreamer.nets import Linear, make_backbone
-
-
-def _scaled_init(scale: float):
-  if scale == 0.0:
-    return nn.initializers.zeros
-  base = dreamer_init()
-  return lambda key, shape, dtype=jnp.float32: scale * base(key, shape, dtype)
+from mjx_kandreamer.layers import Linear
+from mjx_kandreamer.nets import make_backbone
 
 
 class Head(nn.Module):
@@ -46,8 +39,7 @@ class Head(nn.Module):
   def __call__(self, feat):
     x = make_backbone(self.module, self.kind, self.width, self.depth, dtype=self.dtype,
                       **(self.layer_kwargs or {}))(feat)
-    return Linear(self.outputs, jnp.float32, kernel_init=_scaled_init(self.out_scale),
-                  name='out')(x.astype(jnp.float32))
+    return Linear(self.outputs, jnp.float32, self.out_scale, name='out')(x.astype(jnp.float32))
 
 
 def actor_dist(raw, min_std: float, max_std: float) -> dists.BoundedNormal:

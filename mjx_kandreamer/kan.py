@@ -22,12 +22,9 @@ over inputs: y_o = sum_i phi_oi(x_i).
            the reference fast-kan (which uses LayerNorm there).
 
 Grids and centres are constants, not parameters (w_s too, unless spline_scale='per_edge').
-`contraction`: 'einsum' (default) materialises the basis [N, D, J] and contracts it in one
-einsum; 'per_basis' sums J matmuls of the basis slices B_j(x) [N, D] and recomputes them in the
-backward pass (fused_kan.py, impl 'xla'; KAN through the closed-form cubic B-spline, order 3
-only). Same values and gradients to float rounding; which is faster is a GPU measurement.
-Bases are computed in float32 whatever the input dtype (a bf16 basis is off by ~1e-2) and cast to the compute dtype just before the
-contraction. Any leading batch dimensions are accepted.
+The basis [N, D, J] is materialised and contracted with the weights in one einsum. Bases are
+computed in float32 whatever the input dtype (a bf16 basis is off by ~1e-2) and cast to the
+compute dtype just before the contraction. Any leading batch dimensions are accepted.
 """
 
 from __future__ import annotations
@@ -39,18 +36,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_kandreamer import fused_kan
+from mjx_kandreamer.layers import RMSNorm, dreamer_init
 
 # The paper's values (Section 4.4); configs/ repeat them per module.
 KAN_GRID, KAN_ORDER, KAN_RANGE = 8, 3, (-5.0, 5.0)
 FASTKAN_GRID, FASTKAN_RANGE = 8, (-2.0, 2.0)
 SPLINE_SCALES = ('fixed', 'per_edge')
-CONTRACTIONS = ('einsum', 'per_basis')
-
-
-def _check_contraction(contraction: str, layer: str):
-  if contraction not in CONTRACTIONS:
-    raise ValueError(f'{layer} contraction must be one of {CONTRACTIONS}, got {contraction!r}')
 
 
 def bspline_basis(x, lo: float, hi: float, grid_size: int, order: int) -> jax.Array:
@@ -93,38 +84,8 @@ def rbf_basis(x, lo: float, hi: float, grid_size: int) -> jax.Array:
   return jnp.exp(-jnp.square((x - centres) / h))
 
 
-def dreamer_init(fan_in_axes=(0,)):
-  """DreamerV3's weight init: truncated normal on [-2, 2], std 1.1368 / sqrt(fan_in)."""
-  def init(key, shape, dtype=jnp.float32):
-    fan_in = int(np.prod([shape[a] for a in fan_in_axes]))
-    std = 1.1368 * np.sqrt(1.0 / fan_in)
-    return std * jax.random.truncated_normal(key, -2.0, 2.0, shape, dtype)
-  return init
-
-
 def _flatten(x):
   return x.reshape(-1, x.shape[-1]), x.shape[:-1]
-
-
-RMS_EPS = 1e-4      # DreamerV3's RMSNorm epsilon
-
-
-class RMSNorm(nn.Module):
-  """x * rsqrt(mean(x^2) + eps) * scale, in float32; scale only (DreamerV3)."""
-  eps: float = RMS_EPS
-  dtype: Any = jnp.float32
-
-  @nn.compact
-  def __call__(self, x):
-    scale = self.param('scale', nn.initializers.ones, (x.shape[-1],), jnp.float32)
-    return rms_norm(x, scale, self.eps, self.dtype)
-
-
-def rms_norm(x, scale, eps: float = RMS_EPS, dtype=jnp.float32):
-  """RMSNorm's arithmetic on given parameters (the module above; rssm.py's merged layers)."""
-  x32 = x.astype(jnp.float32)
-  y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + eps) * scale
-  return y.astype(dtype)
 
 
 class KAN(nn.Module):
@@ -135,14 +96,12 @@ class KAN(nn.Module):
   grid_range: tuple = KAN_RANGE
   coef_init_scale: float = 0.1
   spline_scale: str = 'fixed'       # 'fixed' | 'per_edge' (see the module docstring)
-  contraction: str = 'einsum'       # 'einsum' | 'per_basis' (see the module docstring)
   dtype: Any = jnp.float32          # compute dtype; parameters stay float32
 
   @nn.compact
   def __call__(self, x):
     if self.spline_scale not in SPLINE_SCALES:
       raise ValueError(f'KAN spline_scale must be one of {SPLINE_SCALES}, got {self.spline_scale!r}')
-    _check_contraction(self.contraction, 'KAN')
     x, lead = _flatten(x)
     d_in, nb = x.shape[-1], self.grid_size + self.order
     base_std = 0.5 / np.sqrt(d_in)
@@ -157,12 +116,8 @@ class KAN(nn.Module):
                          jnp.float32)
       coef, w_s = coef * scale[..., None], 1.0          # folded into the coefficients: one einsum
     base = nn.silu(x.astype(self.dtype)) @ w_b.astype(self.dtype)
-    if self.contraction == 'per_basis':
-      spline = fused_kan.bspline_contract(x, coef, *self.grid_range, self.grid_size, self.order,
-                                          dtype=self.dtype, impl='xla')
-    else:
-      basis = bspline_basis(x, *self.grid_range, self.grid_size, self.order).astype(self.dtype)
-      spline = jnp.einsum('nib,iob->no', basis, coef.astype(self.dtype))
+    basis = bspline_basis(x, *self.grid_range, self.grid_size, self.order).astype(self.dtype)
+    spline = jnp.einsum('nib,iob->no', basis, coef.astype(self.dtype))
     y = base + (w_s * spline).astype(self.dtype)
     return y.reshape(*lead, self.features)
 
@@ -173,22 +128,17 @@ class FastKAN(nn.Module):
   grid_size: int = FASTKAN_GRID
   grid_range: tuple = FASTKAN_RANGE
   input_norm: bool = True           # RMSNorm of one feature keeps only its sign: off for 1-D inputs
-  contraction: str = 'einsum'       # 'einsum' | 'per_basis' (see the module docstring)
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    _check_contraction(self.contraction, 'FastKAN')
     x, lead = _flatten(x)
     d_in = x.shape[-1]
     normed = RMSNorm(dtype=jnp.float32, name='rbf_norm')(x) if self.input_norm else x
-    w = self.param('rbf_weight', dreamer_init((0, 1)), (d_in, self.grid_size, self.features),
+    w = self.param('rbf_weight', dreamer_init(), (d_in, self.grid_size, self.features),
                    jnp.float32)
-    if self.contraction == 'per_basis':
-      rbf = fused_kan.rbf_contract(normed, w, *self.grid_range, dtype=self.dtype, impl='xla')
-    else:
-      basis = rbf_basis(normed, *self.grid_range, self.grid_size).astype(self.dtype)  # [N, D, G]
-      rbf = jnp.einsum('ndg,dgo->no', basis, w.astype(self.dtype))
+    basis = rbf_basis(normed, *self.grid_range, self.grid_size).astype(self.dtype)  # [N, D, G]
+    rbf = jnp.einsum('ndg,dgo->no', basis, w.astype(self.dtype))
     base = nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32,
                     kernel_init=dreamer_init(), bias_init=nn.initializers.zeros,
                     name='base')(nn.silu(x.astype(self.dtype)))

@@ -10,10 +10,10 @@ each iteration
   4. runs the updates the train ratio asks for (replayed steps per agent step): the credit
      grows by train_ratio * num_envs / (B * T) per iteration once the replay holds B * T
      steps; each update samples B windows, trains, and writes the fresh latents back.
-With `fused=False` (train.fuse_updates = false) step 4 only adds to the credit and the host
+With `fused=False` (impl.fuse_updates = false) step 4 only adds to the credit and the host
 runs the due updates afterwards, one jitted `update_step` each: XLA:CPU runs convolution
-gradients ~15x slower inside a loop body than as a top-level program (measured: 3.07 s vs
-0.20 s for the smoke encoder's gradient), so the CPU smoke config uses this form.
+gradients far slower inside a loop body than as a top-level program (BENCHMARKS.md), so the
+CPU smoke config uses this form.
 An update whose loss or gradient is not finite is not applied; `state.nonfinite` says so and
 the host stops the run without saving it. The host receives only metric sums.
 """
@@ -45,7 +45,7 @@ def updates_per_iteration(cfg) -> float:
   return t.train_ratio * t.num_envs / (t.batch_size * t.batch_length)
 
 
-def _window(cfg) -> tuple[int, int]:
+def window(cfg) -> tuple[int, int]:
   """(sequence length K + T, replayed steps needed before training starts: B * T)."""
   t = cfg.train
   return t.batch_length + t.replay_context, t.batch_size * t.batch_length
@@ -55,7 +55,7 @@ def replay_capacity(cfg, total_agent_steps: int) -> int:
   """Steps per environment: the config's capacity, or the whole run where that is smaller
   (a FIFO that never evicts before the run ends needs no more)."""
   t = cfg.train
-  steps = min(t.replay_capacity, max(total_agent_steps, t.num_envs * _window(cfg)[0]))
+  steps = min(t.replay_capacity, max(total_agent_steps, t.num_envs * window(cfg)[0]))
   return -(-steps // t.num_envs)
 
 
@@ -86,7 +86,7 @@ def zero_sums():
 def _make_one_update(agent: Agent, cfg, constrain=None):
   """`constrain` (parallel.batch_constraint) splits the sampled batch over the devices."""
   t = cfg.train
-  length, _ = _window(cfg)
+  length, _ = window(cfg)
   classes = cfg.model.classes
 
   def one_update(carry):
@@ -129,7 +129,7 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
                     constrain=None):
   """state -> (state, metric sums) over `iterations` loop iterations (jit it)."""
   t = cfg.train
-  length, min_steps = _window(cfg)
+  length, min_steps = window(cfg)
   per_iter = updates_per_iteration(cfg)
   step_env = jax.vmap(env.step)
   one_update = _make_one_update(agent, cfg, constrain)
@@ -176,7 +176,7 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
 def due_updates(state: TrainState, cfg) -> int:
   """Updates the host owes after a `fused=False` train step. With a leading seed axis (train.py
   --seeds) every seed follows the same schedule, so the first seed's count serves all."""
-  ready = lambda r: replay_lib.ready(r, *_window(cfg))
+  ready = lambda r: replay_lib.ready(r, *window(cfg))
   if state.credit.ndim:
     return int(state.credit[0]) if bool(jax.vmap(ready)(state.replay).all()) else 0
   return int(state.credit) if bool(ready(state.replay)) else 0
@@ -209,7 +209,7 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
 def make_openloop(agent: Agent, cfg, sequences: int = 4):
   """(params, replay, key) -> (true, model) uint8 [n, T, H, W, 3]: Agent.openloop on `n` windows
   drawn from the replay (n = min(sequences, batch_size))."""
-  length, _ = _window(cfg)
+  length, _ = window(cfg)
   n = min(sequences, cfg.train.batch_size)
 
   def openloop(params, replay, key):

@@ -16,8 +16,10 @@ for a conv and G * I for the block kernel; biases zero; RMSNorm scale one). Deli
 difference: the decoder's sigmoid runs in float32 (the official code applies it in the compute
 dtype before the float32 loss).
 
-`make_backbone(module, kind, ...)` is the one factory; a wrong combination fails at build time
-with a ValueError naming the module and the kinds it allows.
+`make_backbone(module, kind, ...)` is the one factory. BACKBONES is the table of kinds: each
+kind maps the roles it can fill ('vector', 'encoder', 'decoder') to a builder, so a new kind
+is its module class and one line there. A wrong combination fails at build time with a
+ValueError naming the module and the kinds it allows.
 """
 
 from __future__ import annotations
@@ -29,25 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_kandreamer.kan import KAN, FastKAN, RMSNorm, dreamer_init
+from mjx_kandreamer.kan import KAN, FastKAN
+from mjx_kandreamer.layers import BlockLinear, Linear, RMSNorm, dreamer_init
 
 VECTOR_MODULES = ('reward', 'continue', 'actor', 'critic')
 IMAGE_MODULES = ('encoder', 'decoder')
-VECTOR_KINDS = ('mlp', 'kan', 'fastkan')
-IMAGE_KINDS = ('cnn', 'kan', 'fastkan')
-
-
-class Linear(nn.Module):
-  """Dense layer with DreamerV3's init; float32 parameters, compute in `dtype`."""
-  features: int
-  dtype: Any = jnp.float32
-  kernel_init: Any = None
-
-  @nn.compact
-  def __call__(self, x):
-    return nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32,
-                    kernel_init=self.kernel_init or dreamer_init(),
-                    bias_init=nn.initializers.zeros, name='dense')(x.astype(self.dtype))
 
 
 class MLP(nn.Module):
@@ -65,43 +53,26 @@ class MLP(nn.Module):
 
 
 class KANStack(nn.Module):
-  """`depth` KAN or FastKAN layers of `width` units."""
+  """`depth` KAN or FastKAN layers of `width` units; `layer_kwargs` are the layer's options
+  (grid_size, grid_range, and order / spline_scale for KAN or input_norm for FastKAN)."""
   width: int
   depth: int
   kind: str = 'kan'
-  grid_size: int | None = None      # None: the layer's default (the paper's values, kan.py)
-  order: int | None = None          # KAN only
-  grid_range: Sequence[float] | None = None
-  spline_scale: str | None = None   # KAN only: 'fixed' | 'per_edge'
-  input_norm: bool | None = None    # FastKAN only
-  contraction: str | None = None    # 'einsum' | 'per_basis' (kan.py)
+  layer_kwargs: Any = None
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    kw = {k: v for k, v in (('grid_size', self.grid_size), ('grid_range', self.grid_range),
-                            ('contraction', self.contraction)) if v is not None}
-    if 'grid_range' in kw:
-      kw['grid_range'] = tuple(kw['grid_range'])
-    if self.kind == 'kan':
-      kw.update({k: v for k, v in (('order', self.order), ('spline_scale', self.spline_scale))
-                 if v is not None})
-    elif self.input_norm is not None:
-      kw['input_norm'] = self.input_norm
     layer = KAN if self.kind == 'kan' else FastKAN
     for i in range(self.depth):
-      x = layer(self.width, **kw, dtype=self.dtype, name=f'{self.kind}{i}')(x)
+      x = layer(self.width, **(self.layer_kwargs or {}), dtype=self.dtype,
+                name=f'{self.kind}{i}')(x)
     return x
 
 
 class Conv(nn.Module):
   """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters ('kernel'
   [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
-
-  With `channel_multiple` m > 1, input and output channels are zero-padded to multiples of m for
-  the convolution and the output is sliced back: the same values and gradients (the padded
-  weights are constant zeros, not parameters), but GPU convolution libraries pick tensor-core
-  kernels for channel counts like 8 where 3 (the RGB image in, the image out) gets generic ones.
 
   With `upsample` the layer is the decoder's nearest-2x upsample followed by the conv,
   computed in its sub-pixel form (`_subpixel_kernel`): one conv on the low-resolution input
@@ -112,26 +83,17 @@ class Conv(nn.Module):
   features: int
   kernel: int = 5
   dtype: Any = jnp.float32
-  channel_multiple: int = 1
   upsample: bool = False
 
   @nn.compact
   def __call__(self, x):
     k, cin, cout = self.kernel, x.shape[-1], self.features
-    w = self.param('kernel', dreamer_init((0, 1, 2)), (k, k, cin, cout), jnp.float32)
+    w = self.param('kernel', dreamer_init(), (k, k, cin, cout), jnp.float32)
     b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
     if self.upsample:            # taps summed in float32, before the cast
       w = _subpixel_kernel(w)
-    x, w = x.astype(self.dtype), w.astype(self.dtype)
-    conv_out = w.shape[-1]
-    m = self.channel_multiple
-    pad_in, pad_out = -cin % m, -conv_out % m
-    if pad_in:
-      x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad_in)])
-    if pad_in or pad_out:
-      w = jnp.pad(w, ((0, 0), (0, 0), (0, pad_in), (0, pad_out)))
-    y = jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME',
-                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))[..., :conv_out]
+    y = jax.lax.conv_general_dilated(x.astype(self.dtype), w.astype(self.dtype), (1, 1), 'SAME',
+                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
     if self.upsample:            # [N, H, W, (p, q, C)] -> [N, 2H, 2W, C]: phase p of row 2i + p
       n, h, wd = y.shape[:3]
       y = y.reshape(n, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * wd, cout)
@@ -182,7 +144,6 @@ class ConvEncoder(nn.Module):
   depth: int = 16
   mults: Sequence[int] = (2, 3, 4, 4)
   kernel: int = 5
-  channel_multiple: int = 1
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -191,7 +152,7 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = Conv(self.depth * m, self.kernel, self.dtype, self.channel_multiple, name=f'conv{i}')(x)
+      x = Conv(self.depth * m, self.kernel, self.dtype, name=f'conv{i}')(x)
       x = _max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
@@ -213,13 +174,11 @@ class ConvDecoder(nn.Module):
   kernel: int = 5
   stoch_units: int = 512
   blocks: int = 8
-  channel_multiple: int = 1
   subpixel: bool = True
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, feat):
-    from mjx_kandreamer.rssm import BlockLinear      # rssm imports this module
     lead = feat.shape[:-1]
     feat = feat.reshape(-1, feat.shape[-1])
     deter, stoch = feat[:, :self.deter], feat[:, self.deter:]
@@ -250,114 +209,139 @@ class ConvDecoder(nn.Module):
     """Nearest-2x upsample, then Conv 5x5: in one sub-pixel conv (Conv's `upsample`) unless
     `subpixel` is off."""
     if self.subpixel:
-      return Conv(features, self.kernel, self.dtype, self.channel_multiple, upsample=True,
-                  name=name)(x)
+      return Conv(features, self.kernel, self.dtype, upsample=True, name=name)(x)
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    return Conv(features, self.kernel, self.dtype, self.channel_multiple, name=name)(x)
+    return Conv(features, self.kernel, self.dtype, name=name)(x)
 
 
 class KANEncoder(nn.Module):
-  """Flattened image (12288 values) -> KAN / FastKAN stack."""
-  width: int
-  depth: int
-  kind: str = 'kan'
-  layer_kwargs: Any = None
-  dtype: Any = jnp.float32
+  """Flattened image (12288 values) -> `stack` (a KANStack)."""
+  stack: nn.Module
 
   @nn.compact
   def __call__(self, image):
     x = _image_in(image)
-    x = x.reshape(*x.shape[:-3], -1)
-    return KANStack(self.width, self.depth, self.kind, dtype=self.dtype,
-                    **(self.layer_kwargs or {}), name='stack')(x)
+    return self.stack(x.reshape(*x.shape[:-3], -1))
 
 
 class KANDecoder(nn.Module):
-  """Features -> `depth` KAN / FastKAN layers -> Linear to 12288 -> image, sigmoid.
+  """Features -> `stack` (a KANStack) -> Linear to 12288 -> image, sigmoid.
 
   The flat output is a Linear map of the KAN features: with a KAN layer there the paper's
   KAN-Vis / FKAN-Vis totals are exceeded by ~1.2M (derivation in configs/kan_vis.toml).
   """
-  width: int
-  depth: int
-  kind: str = 'kan'
+  stack: nn.Module
   image_shape: Sequence[int] = (64, 64, 3)
-  layer_kwargs: Any = None
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, feat):
-    x = KANStack(self.width, self.depth, self.kind, dtype=self.dtype,
-                 **(self.layer_kwargs or {}), name='stack')(feat)
-    x = Linear(int(np.prod(self.image_shape)), self.dtype, name='out')(x)
+    x = Linear(int(np.prod(self.image_shape)), self.dtype, name='out')(self.stack(feat))
     x = jax.nn.sigmoid(x.astype(jnp.float32))
     return x.reshape(*feat.shape[:-1], *self.image_shape)
 
 
-def _check(module, kind, width, depth, allowed):
-  if kind not in allowed:
-    raise ValueError(f'{module}: backbone kind {kind!r} is not allowed for this module; '
-                     f'allowed: {", ".join(allowed)}')
-  for name, v in (('width', width), ('depth', depth)):
-    if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1):
-      raise ValueError(f'{module}: {name} must be a positive integer, got {v!r}')
+def _kan_options(kind, grid_size, order, grid_range, spline_scale, input_norm) -> dict:
+  """The KAN / FastKAN layer options that are set (None keeps the layer's default)."""
+  names = ('grid_size', 'grid_range') + (('order', 'spline_scale') if kind == 'kan' else ('input_norm',))
+  given = dict(grid_size=grid_size, order=order, grid_range=grid_range,
+               spline_scale=spline_scale, input_norm=input_norm)
+  kw = {k: given[k] for k in names if given[k] is not None}
+  if 'grid_range' in kw:
+    kw['grid_range'] = tuple(kw['grid_range'])
+  return kw
+
+
+def _mlp(a):
+  return MLP(a['width'], a['depth'], dtype=a['dtype'], name=a['module'])
+
+
+def _kan_stack(a):
+  return KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype'], name=a['module'])
+
+
+def _conv_encoder(a):
+  return ConvEncoder(a['cnn_depth'], tuple(a['cnn_mults']), a['cnn_kernel'], dtype=a['dtype'],
+                     name=a['module'])
+
+
+def _conv_decoder(a):
+  if a['deter'] is None:
+    raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
+  return ConvDecoder(a['deter'], tuple(a['image_shape']), a['cnn_depth'], tuple(a['cnn_mults']),
+                     a['cnn_kernel'], a['decoder_stoch_units'], a['decoder_blocks'],
+                     a['cnn_decoder_subpixel'], dtype=a['dtype'], name=a['module'])
+
+
+def _kan_encoder(a):
+  return KANEncoder(KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype']),
+                    name=a['module'])
+
+
+def _kan_decoder(a):
+  return KANDecoder(KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype']),
+                    tuple(a['image_shape']), a['dtype'], name=a['module'])
+
+
+# kind -> {role: builder}; the role of a vector module is 'vector', of an image module its name.
+# A builder takes make_backbone's arguments as a dict.
+BACKBONES = {
+    'mlp': {'vector': _mlp},
+    'cnn': {'encoder': _conv_encoder, 'decoder': _conv_decoder},
+    'kan': {'vector': _kan_stack, 'encoder': _kan_encoder, 'decoder': _kan_decoder},
+    'fastkan': {'vector': _kan_stack, 'encoder': _kan_encoder, 'decoder': _kan_decoder},
+}
+UNSIZED = ('cnn',)          # kinds that [model.cnn] sizes: width and depth are 0
+
+
+def allowed_kinds(module: str) -> tuple[str, ...]:
+  """The kinds that can fill `module` ('reward', ..., 'decoder'), in BACKBONES' order."""
+  role = _role(module)
+  return tuple(k for k, roles in BACKBONES.items() if role in roles)
+
+
+def _role(module: str) -> str:
+  if module == 'sequence':
+    raise ValueError('sequence: the GRU sequence model is never swapped (rssm.py builds it)')
+  if module in VECTOR_MODULES:
+    return 'vector'
+  if module in IMAGE_MODULES:
+    return module
+  raise ValueError(f'unknown module {module!r}; known: {", ".join(VECTOR_MODULES + IMAGE_MODULES)}')
+
+
+def _check_size(module: str, name: str, v):
+  if v is None or isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+    raise ValueError(f'{module}: {name} must be a positive integer, got {v!r}')
 
 
 def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
                   *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
-                  cnn_kernel: int = 5, cnn_channel_multiple: int = 1,
-                  cnn_decoder_subpixel: bool = True,
+                  cnn_kernel: int = 5, cnn_decoder_subpixel: bool = True,
                   image_shape: Sequence[int] = (64, 64, 3),
                   deter: int | None = None, decoder_stoch_units: int = 512,
                   decoder_blocks: int = 8, grid_size: int | None = None,
                   order: int | None = None, grid_range: Sequence[float] | None = None,
                   spline_scale: str | None = None, input_norm: bool | None = None,
-                  contraction: str | None = None, dtype: Any = jnp.float32) -> nn.Module:
+                  dtype: Any = jnp.float32) -> nn.Module:
   """The backbone of DreamerV3 module `module` ('reward', ..., 'decoder') of kind `kind`.
 
   `width` / `depth` size MLP and KAN stacks; `cnn_*` size the CNNs; the CNN decoder also needs
   `deter` (the size of the deter part of its input) and its stoch projection width.
-  `grid_size`, `order`, `grid_range`, `spline_scale`, `input_norm` and `contraction` override
-  the KAN / FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True; 'einsum').
+  `grid_size`, `order`, `grid_range`, `spline_scale` and `input_norm` override the KAN /
+  FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True).
   """
-  if module == 'sequence':
-    raise ValueError('sequence: the GRU sequence model is never swapped (rssm.py builds it)')
-  if module in VECTOR_MODULES:
-    allowed = VECTOR_KINDS
-  elif module in IMAGE_MODULES:
-    allowed = IMAGE_KINDS
-  else:
-    raise ValueError(f'unknown module {module!r}; known: {", ".join(VECTOR_MODULES + IMAGE_MODULES)}')
-  needs_size = kind != 'cnn'
-  _check(module, kind, width if needs_size else None, depth if needs_size else None, allowed)
-  if needs_size and (width is None or depth is None):
-    raise ValueError(f'{module}: kind {kind!r} needs width and depth')
-  kw = {}
-  if kind in ('kan', 'fastkan'):
-    if grid_size is not None:
-      kw['grid_size'] = grid_size
-    if grid_range is not None:
-      kw['grid_range'] = tuple(grid_range)
-    if contraction is not None:
-      kw['contraction'] = contraction
-    if kind == 'kan':
-      kw.update({k: v for k, v in (('order', order), ('spline_scale', spline_scale))
-                 if v is not None})
-    elif input_norm is not None:
-      kw['input_norm'] = input_norm
-  if kind == 'mlp':
-    return MLP(width, depth, dtype=dtype, name=module)
-  if module in VECTOR_MODULES:
-    return KANStack(width, depth, kind, dtype=dtype, **kw, name=module)
-  if module == 'encoder':
-    if kind == 'cnn':
-      return ConvEncoder(cnn_depth, tuple(cnn_mults), cnn_kernel, cnn_channel_multiple,
-                         dtype=dtype, name=module)
-    return KANEncoder(width, depth, kind, kw, dtype=dtype, name=module)
-  if kind == 'cnn':
-    if deter is None:
-      raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
-    return ConvDecoder(deter, tuple(image_shape), cnn_depth, tuple(cnn_mults), cnn_kernel,
-                       decoder_stoch_units, decoder_blocks, cnn_channel_multiple,
-                       cnn_decoder_subpixel, dtype=dtype, name=module)
-  return KANDecoder(width, depth, kind, tuple(image_shape), kw, dtype=dtype, name=module)
+  allowed = allowed_kinds(module)
+  if kind not in allowed:
+    raise ValueError(f'{module}: backbone kind {kind!r} is not allowed for this module; '
+                     f'allowed: {", ".join(allowed)}')
+  if kind not in UNSIZED:
+    _check_size(module, 'width', width)
+    _check_size(module, 'depth', depth)
+  args = dict(module=module, kind=kind, width=width, depth=depth, cnn_depth=cnn_depth,
+              cnn_mults=cnn_mults, cnn_kernel=cnn_kernel,
+              cnn_decoder_subpixel=cnn_decoder_subpixel, image_shape=image_shape, deter=deter,
+              decoder_stoch_units=decoder_stoch_units, decoder_blocks=decoder_blocks,
+              dtype=dtype,
+              layer=_kan_options(kind, grid_size, order, grid_range, spline_scale, input_norm))
+  return BACKBONES[kind][_role(module)](args)

@@ -6,13 +6,7 @@
 3. Learning rate from 0 to `lr` linearly over `warmup` updates (optax.linear_schedule, so the
    very first update has rate 0); no weight decay, no global-norm clip.
 
-`make_optimizer` writes these as three optax transformations over the parameter tree: the
-readable reference. `make_packed_optimizer` computes the same on every tensor at once, the
-tensors packed end to end in one float32 vector (`pack`): AGC's per-tensor norms are one
-reduction over fixed-size chunks and a segment sum, and LaProp and the learning rate are the
-same two transformations applied to that vector (two packed moment vectors). On a GPU the
-tree form runs a few kernels per tensor (90 tensors in the baseline: ~400 launches per update);
-the packed form a handful.
+`make_optimizer` chains the three as optax transformations over the parameter tree.
 """
 
 from __future__ import annotations
@@ -21,10 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-
-CHUNK = 256   # pack(): each tensor starts at a multiple of this, zero-padded up to the next
 
 
 def adaptive_grad_clip(clip: float, pmin: float = 1e-3) -> optax.GradientTransformation:
@@ -81,70 +72,3 @@ def make_optimizer(lr: float, warmup: int, agc: float, eps: float, beta1: float,
   schedule = optax.linear_schedule(0.0, lr, warmup) if warmup > 0 else lr
   return optax.chain(adaptive_grad_clip(agc, pmin), scale_by_laprop(beta1, beta2, eps),
                      optax.scale_by_learning_rate(schedule))
-
-
-# ------------------------------------------------------------------ packed: all tensors at once
-
-def _sizes(tree, chunk: int):
-  """Per leaf: (size, size padded up to a multiple of `chunk`)."""
-  sizes = [int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree)]
-  return sizes, [-(-n // chunk) * chunk or chunk for n in sizes]
-
-
-def pack(tree, chunk: int = CHUNK) -> jax.Array:
-  """The leaves of `tree` as one float32 vector, each flattened and zero-padded to a multiple
-  of `chunk` (a leaf of size 0 takes one chunk of zeros)."""
-  leaves = jax.tree_util.tree_leaves(tree)
-  _, padded = _sizes(tree, chunk)
-  return jnp.concatenate([jnp.pad(x.reshape(-1).astype(jnp.float32), (0, p - x.size))
-                          for x, p in zip(leaves, padded)])
-
-
-def unpack(flat: jax.Array, like, chunk: int = CHUNK):
-  """The inverse of `pack`: a tree shaped and typed like `like`."""
-  leaves, treedef = jax.tree_util.tree_flatten(like)
-  sizes, padded = _sizes(like, chunk)
-  starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
-  return jax.tree_util.tree_unflatten(treedef, [
-      flat[s:s + n].reshape(x.shape).astype(x.dtype) for x, s, n in zip(leaves, starts, sizes)])
-
-
-def tensor_norms(flat: jax.Array, like, chunk: int = CHUNK) -> jax.Array:
-  """[leaves] the L2 norm of each leaf of a `pack`ed vector: sums of squares per chunk, then
-  summed per leaf (the padding is zero)."""
-  per_chunk = jnp.sum(jnp.square(flat).reshape(-1, chunk), axis=1)
-  leaves = len(jax.tree_util.tree_leaves(like))
-  return jnp.sqrt(jax.ops.segment_sum(per_chunk, _leaf_of_chunk(like, chunk), leaves,
-                                      indices_are_sorted=True))
-
-
-def _leaf_of_chunk(like, chunk: int) -> np.ndarray:
-  """[chunks] the leaf each chunk of a `pack`ed vector belongs to."""
-  _, padded = _sizes(like, chunk)
-  return np.repeat(np.arange(len(padded)), np.asarray(padded) // chunk)
-
-
-def make_packed_optimizer(lr: float, warmup: int, agc: float, eps: float, beta1: float,
-                          beta2: float, pmin: float = 1e-3,
-                          chunk: int = CHUNK) -> optax.GradientTransformation:
-  """`make_optimizer` on the packed tensors: AGC with per-tensor norms of the packed vectors,
-  then the same LaProp and learning-rate transformations applied to the one vector (their
-  state is two packed moment vectors and the counts). The same updates up to the order of
-  float summation in the norms (tests/test_dists_optim.py), returned as a tree."""
-  schedule = optax.linear_schedule(0.0, lr, warmup) if warmup > 0 else lr
-  inner = optax.chain(scale_by_laprop(beta1, beta2, eps), optax.scale_by_learning_rate(schedule))
-
-  def init(params):
-    return inner.init(jnp.zeros(sum(_sizes(params, chunk)[1]), jnp.float32))
-
-  def update(updates, state, params=None):
-    if params is None:
-      raise ValueError('make_packed_optimizer needs params: call update(grads, state, params)')
-    g, p = pack(updates, chunk), pack(params, chunk)
-    limit = agc * jnp.maximum(pmin, tensor_norms(p, params, chunk))
-    factor = 1.0 / jnp.maximum(1.0, tensor_norms(g, params, chunk) / limit)
-    g = (g.reshape(-1, chunk) * factor[_leaf_of_chunk(params, chunk)][:, None]).reshape(-1)
-    step, state = inner.update(g, state)
-    return unpack(step, updates, chunk), state
-
-  return optax.GradientTransformation(init, update)

@@ -1,8 +1,7 @@
 """The posterior scan with a hand-written backward recurrence (`observe_fused`).
 
-Autodiff of `rssm.observe` puts a step's whole transposed graph into the backward loop, and
-XLA runs each posterior step as ~29 GPU kernels forward and ~20 backward (BENCHMARKS.md,
-"Kernels per posterior step"): the update's ~3,100 smallest launches. Here the step is written
+Autodiff of `rssm.observe` puts a step's whole transposed graph into the backward loop, where
+XLA runs it as tens of small GPU kernels per step, forward and backward. Here the step is written
 out as its few matrix products and their elementwise prologues and epilogues, forward
 (`forward_step`, which also returns what the backward needs) and backward (`backward_step`,
 the chain rule written by hand). What runs in each sequential step is only what the
@@ -11,33 +10,27 @@ recurrence needs:
 - forward: the step itself, from (h, z) to (h', z', posterior logits);
 - backward: the cotangents of (h, z) from those of (h', z', logits); nothing else.
 
-Everything that is not sequential is computed over all B x T steps at once, as in
-`rssm._scan_with_batched_param_grads`: the embeddings' share of the posterior layer before the
-scan, and after the backward scan one vjp of `RSSM.post_step` over all rows, with each step's
-total output cotangent, for the gradients of the parameters, the action features and the
-embeddings. The same function and gradient as `rssm.observe` (tests/test_rssm_fused.py), up
-to rounding: the products accumulate in float32, and the first posterior layer adds its two
-halves (h' W_h + e W_e) before rounding.
-
-`forward_step` and `backward_step` are the reference forms of the Pallas kernels in
-`rssm_pallas.py` (`impl="pallas"`); `impl="manual"` runs them as XLA array code. A step
-implementation (`StepImpl`) may carry more than the state between steps: the Pallas one
-carries the products of h' and z' that the next step's input layers start from.
+Everything that is not sequential is computed over all B x T steps at once: the embeddings'
+share of the posterior layer before the scan, and after the backward scan one vjp of
+`RSSM.post_step` over all rows, with each step's total output cotangent, for the gradients of
+the parameters, the action features and the embeddings. The backward loop so carries no
+parameter gradients. The same function and gradient as `rssm.observe`
+(tests/test_rssm_fused.py), up to rounding: the products accumulate in float32, and the first
+posterior layer adds its two halves (h' W_h + e W_e) before rounding.
 Scope: one posterior layer (model.obs_layers = 1, the paper's value).
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from mjx_kandreamer import dists, mixed
+from mjx_kandreamer import dists
+from mjx_kandreamer import layers
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer.kan import RMS_EPS, rms_norm
-
-IMPLS = ('manual', 'pallas')
+from mjx_kandreamer.layers import RMS_EPS, rms_norm
 
 
 class Dims(NamedTuple):
@@ -84,7 +77,7 @@ class Residuals(NamedTuple):
 
 def dims_of(rssm: rssm_lib.RSSM) -> Dims:
   if rssm.obs_layers != 1:
-    raise ValueError(f'train.observe_impl manual/pallas computes one posterior layer; '
+    raise ValueError(f'the manual posterior scan computes one posterior layer; '
                      f'model.obs_layers is {rssm.obs_layers}')
   return Dims(rssm.deter, rssm.hidden, rssm.stoch, rssm.classes, rssm.blocks, rssm.unimix,
               rssm.dtype)
@@ -111,8 +104,7 @@ def step_weights(params, dims: Dims) -> StepWeights:
 # ------------------------------------------------------------------ arithmetic pieces
 
 def _norm_silu(a, scale):
-  """silu(RMSNorm(a) * scale) in float32, the hidden layers' epilogue (rssm_pallas's kernels
-  call it too: its operations lower to Triton)."""
+  """silu(RMSNorm(a) * scale) in float32, the hidden layers' epilogue."""
   return jax.nn.silu(rms_norm(a, scale))
 
 
@@ -163,20 +155,20 @@ def forward_step(w: StepWeights, dims: Dims, deter, stoch, keep, action_feat, em
   d, g, dt = dims.deter, dims.blocks, dims.dtype
   h_in = deter * keep
   z_in = stoch.reshape(stoch.shape[0], -1) * keep
-  a_in = mixed.matmul(h_in, w.w_in, dt) + w.b_in
-  a_st = mixed.matmul(z_in, w.w_s, dt) + w.b_s
+  a_in = layers.matmul(h_in, w.w_in, dt) + w.b_in
+  a_st = layers.matmul(z_in, w.w_s, dt) + w.b_s
   x = jnp.concatenate([_norm_silu(a_in, w.s_in), _norm_silu(a_st, w.s_s),
                        action_feat.astype(jnp.float32)], -1)
   x = jnp.broadcast_to(x[:, None, :], (x.shape[0], g, x.shape[-1]))
   inp = jnp.concatenate([_blocks(h_in, g), x], -1).astype(dt)
-  u = mixed.einsum('rgi,gio->rgo', inp, w.w_h, dt)
+  u = layers.einsum('rgi,gio->rgo', inp, w.w_h, dt)
   u = u.reshape(-1, d) + w.b_h
   v = _blocks(_norm_silu(u, w.s_c), g).astype(dt)
-  gates = mixed.einsum('rgi,gio->rgo', v, w.w_g, dt)
+  gates = layers.einsum('rgi,gio->rgo', v, w.w_g, dt)
   gates = gates + w.b_g.reshape(g, -1)
   deter_new = _gru(gates, h_in, g)
-  p = mixed.matmul(deter_new, w.w_p, dt) + embed_proj
-  logits = mixed.matmul(_norm_silu(p, w.s_p), w.w_o, dt) + w.b_o
+  p = layers.matmul(deter_new, w.w_p, dt) + embed_proj
+  logits = layers.matmul(_norm_silu(p, w.s_p), w.w_o, dt) + w.b_o
   logits = logits.reshape(-1, dims.stoch, dims.classes)
   stoch_new = dists.straight_through_from_noise(gumbel, dists.unimix_probs(logits, dims.unimix))
   return deter_new, stoch_new, logits, Residuals(keep, h_in, a_in, a_st, u, gates, p, logits)
@@ -192,113 +184,76 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
   sm = jax.nn.softmax(res.logits, -1)
   gp = (1.0 - dims.unimix) * d_stoch
   d_log = sm * (gp - jnp.sum(sm * gp, -1, keepdims=True)) + d_logits
-  d_pf = mixed.matmul(d_log.reshape(d_log.shape[0], -1), tr(w.w_o), dt)
+  d_pf = layers.matmul(d_log.reshape(d_log.shape[0], -1), tr(w.w_o), dt)
   d_p = _norm_silu_bwd(res.p, w.s_p, d_pf)
-  d_new = d_deter + mixed.matmul(d_p, tr(w.w_p), dt)
+  d_new = d_deter + layers.matmul(d_p, tr(w.w_p), dt)
   d_gates, d_h = _gru_bwd(res.gates, res.h_in, d_new, g)
-  d_v = mixed.einsum('rgo,gio->rgi', d_gates, w.w_g, dt)
+  d_v = layers.einsum('rgo,gio->rgi', d_gates, w.w_g, dt)
   d_u = _blocks(_norm_silu_bwd(res.u, w.s_c, d_v.reshape(-1, d)), g).astype(dt)
-  d_inp = mixed.einsum('rgo,gio->rgi', d_u, w.w_h, dt)
+  d_inp = layers.einsum('rgo,gio->rgi', d_u, w.w_h, dt)
   d_h = d_h + d_inp[..., :d // g].reshape(-1, d)
   d_x = jnp.sum(d_inp[..., d // g:], 1)
   d_a_in = _norm_silu_bwd(res.a_in, w.s_in, d_x[:, :h])
   d_a_st = _norm_silu_bwd(res.a_st, w.s_s, d_x[:, h:2 * h])
-  d_h = d_h + mixed.matmul(d_a_in, tr(w.w_in), dt)
-  d_z = mixed.matmul(d_a_st, tr(w.w_s), dt).reshape(d_stoch.shape)
+  d_h = d_h + layers.matmul(d_a_in, tr(w.w_in), dt)
+  d_z = layers.matmul(d_a_st, tr(w.w_s), dt).reshape(d_stoch.shape)
   return d_h * res.keep, d_z * res.keep[..., None]
 
 
 # ------------------------------------------------------------------ the scan
 
-class StepImpl(NamedTuple):
-  """How the scan runs a step. `prepare(w, dims)` arranges the weights once, outside the scan;
-  the carry may hold more than the state (cached products); `forward` returns (carry,
-  RSSMState, logits, Residuals) and `backward` is backward_step's contract."""
-  prepare: Callable
-  init: Callable          # (kw, dims, RSSMState) -> carry
-  forward: Callable       # (kw, dims, carry, keep, action_feat, embed_proj, gumbel)
-  backward: Callable      # (kw, dims, residuals, d_next, taps) -> (d_prev, totals), where
-                          # d_next = (d_h', d_z') from the next step, taps = the cotangents of
-                          # this step's (h', z', logits) outputs, totals = d_next + taps[:2]
-                          # and d_prev = (d_h, d_z) as backward_step returns them
-
-
-def _manual_forward(w, dims, state, keep, action_feat, embed_proj, gumbel):
-  deter, stoch, logits, res = forward_step(w, dims, state.deter, state.stoch, keep, action_feat,
-                                           embed_proj, gumbel)
-  new = rssm_lib.RSSMState(deter, stoch)
-  return new, new, logits, res
-
-
-def _manual_backward(w, dims, res, d_next, taps):
-  total = (d_next[0] + taps[0], d_next[1] + taps[1])
-  return backward_step(w, dims, res, *total, taps[2]), total
-
-
-MANUAL = StepImpl(lambda w, dims: w, lambda w, dims, state: state, _manual_forward,
-                  _manual_backward)
-
-
 def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
-                  is_first, key, unroll: int = 1, impl: str = 'manual', pallas_options=None):
+                  is_first, key, unroll: int = 1):
   """rssm.observe's outputs (states [B, T], posterior and prior logits [B, T, S, C], the last
-  state) with the step of `impl`: 'manual' (forward_step / backward_step as array code) or
-  'pallas' (rssm_pallas's kernels). The same sampling noise as rssm.observe for the same key."""
-  if impl not in IMPLS:
-    raise ValueError(f'train.observe_impl: {impl!r} is not one of {IMPLS}')
+  state) with the hand-written backward; the same sampling noise for the same key."""
   dims = dims_of(rssm)
   swap = lambda x: jnp.swapaxes(x, 0, 1)
   b, t = is_first.shape
   gumbel = rssm.latent_noise(key, (t, b))
   keep = 1.0 - is_first.astype(jnp.float32)[..., None]
   action_feat = rssm.apply(params, prev_actions * keep, method=rssm_lib.RSSM.action_features)
-  if impl == 'pallas':
-    from mjx_kandreamer import rssm_pallas
-    step = rssm_pallas.step_impl(dims, **(pallas_options or {}))
-  else:
-    step = MANUAL
-  run = _posterior_scan(rssm, dims, step, unroll)
+  run = _posterior_scan(rssm, dims, unroll)
   last, (states, post) = run(params, start, swap(action_feat), swap(embeds), swap(is_first), gumbel)
   states = jax.tree_util.tree_map(swap, states)
   prior = rssm.apply(params, states.deter, method=rssm_lib.RSSM.prior_logits)
   return states, swap(post), prior, last
 
 
-def _posterior_scan(rssm, dims: Dims, step: StepImpl, unroll: int):
+def _posterior_scan(rssm, dims: Dims, unroll: int):
   """run(params, start, action_feat, embeds, is_first, gumbel), all time-major, returning
   (last state, (states, posterior logits)); its vjp is the hand-written one below."""
   Step = rssm_lib.RSSMState
 
   def forward(params, start, a, e, f, g):
-    kw = step.prepare(step_weights(params, dims), dims)
+    w = step_weights(params, dims)
     e_proj = rssm.apply(params, e, method=rssm_lib.RSSM.embed_projection)
     keep = 1.0 - f.astype(jnp.float32)[..., None]
 
-    def body(carry, inputs):
+    def body(state, inputs):
       a_t, e_t, k_t, g_t = inputs
-      carry, new, logits, res = step.forward(kw, dims, carry, k_t, a_t, e_t, g_t)
-      return carry, (new, logits, res)
-    carry0 = step.init(kw, dims, start)
-    _, (states, post, res) = jax.lax.scan(body, carry0, (a, e_proj, keep, g), unroll=unroll)
-    last = jax.tree_util.tree_map(lambda s: s[-1], states)
-    return last, (states, post), (kw, res)
+      deter, stoch, logits, res = forward_step(w, dims, state.deter, state.stoch, k_t, a_t,
+                                               e_t, g_t)
+      new = Step(deter, stoch)
+      return new, (new, logits, res)
+    last, (states, post, res) = jax.lax.scan(body, start, (a, e_proj, keep, g), unroll=unroll)
+    return last, (states, post), (w, res)
 
   @jax.custom_vjp
   def run(params, start, a, e, f, g):
     return forward(params, start, a, e, f, g)[:2]
 
   def run_fwd(params, start, a, e, f, g):
-    last, out, (kw, res) = forward(params, start, a, e, f, g)   # kw: the weights, arranged once
-    return (last, out), (params, kw, start, out[0], res, a, e, f, g)
+    last, out, (w, res) = forward(params, start, a, e, f, g)    # w: the weights, arranged once
+    return (last, out), (params, w, start, out[0], res, a, e, f, g)
 
   def run_bwd(saved, ct):
-    params, kw, start, states, res, a, e, f, g = saved
+    params, w, start, states, res, a, e, f, g = saved
     ct_last, (ct_states, ct_post) = ct
 
     def body(d_next, inputs):                         # d_next: from the step after this one
-      res_t, *taps = inputs
-      d_prev, totals = step.backward(kw, dims, res_t, d_next, taps)
-      return d_prev, totals                           # totals: this step's output cotangents
+      res_t, tap_h, tap_z, tap_logits = inputs
+      total = (d_next[0] + tap_h, d_next[1] + tap_z)  # this step's output cotangents
+      return backward_step(w, dims, res_t, *total, tap_logits), total
     carry0 = (ct_last.deter, ct_last.stoch)
     (d_h0, d_z0), (d_deter, d_stoch) = jax.lax.scan(
         body, carry0, (res, ct_states.deter, ct_states.stoch, ct_post), reverse=True,

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,28 +23,15 @@ OFFICIAL_FILE = os.path.join(os.path.dirname(__file__), 'dreamerv3_walker_walk.j
 OFFICIAL_MARKS = (50_000, 100_000, 150_000, 200_000, 250_000, 300_000, 500_000)
 
 
-@dataclasses.dataclass(frozen=True)
-class Official:
-  """frames [N]; returns [seeds, N]; mean, sd (population, over seeds), low and high (the
-  lowest and highest seed at each point) [N]."""
+class Official(NamedTuple):
+  """frames [N]; returns [seeds, N]; over the seeds at each point: mean, sd (population), and
+  the lowest and highest seed's return [N]."""
   frames: np.ndarray
   returns: np.ndarray
-
-  @property
-  def mean(self):
-    return self.returns.mean(0)
-
-  @property
-  def sd(self):
-    return self.returns.std(0)
-
-  @property
-  def low(self):
-    return self.returns.min(0)
-
-  @property
-  def high(self):
-    return self.returns.max(0)
+  mean: np.ndarray
+  sd: np.ndarray
+  low: np.ndarray
+  high: np.ndarray
 
   def at(self, frames: int) -> int:
     """The index of the point at `frames`."""
@@ -56,8 +44,8 @@ class Official:
 def official() -> Official:
   with open(OFFICIAL_FILE) as f:
     data = json.load(f)
-  returns = np.array([data['seeds'][k] for k in sorted(data['seeds'], key=int)], np.float64)
-  return Official(np.array(data['frames'], np.float64), returns)
+  r = np.array([data['seeds'][k] for k in sorted(data['seeds'], key=int)], np.float64)
+  return Official(np.array(data['frames'], np.float64), r, r.mean(0), r.std(0), r.min(0), r.max(0))
 
 
 @dataclasses.dataclass

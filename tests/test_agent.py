@@ -225,17 +225,16 @@ def test_baseline_init_follows_the_official_fans():
 
 
 def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frames):
-  # train.observe_impl changes how the posterior scan is differentiated, not what it computes:
-  # Agent.observe with "pallas" (rssm_fused.observe_fused; "manual" takes the same path) gives
-  # the states, logits and gradients of "autodiff" (float32 smoke sizes Triton can block).
-  sizes = ('train.batch_size=2', 'train.batch_length=4', 'run.video_every=0', 'model.blocks=2',
-           'model.classes=16')
+  # impl.observe_impl changes how the posterior scan is differentiated, not what it computes:
+  # Agent.observe with "manual" (rssm_fused.observe_fused) gives the states, logits and
+  # gradients of "autodiff" (float32 smoke sizes).
+  sizes = ('train.batch_size=2', 'train.batch_length=4', 'run.video_every=0')
   out = {}
-  for impl in ('autodiff', 'pallas'):
-    cfg = _smoke('baseline', *sizes, f'train.observe_impl={impl}')
+  for impl in ('autodiff', 'manual'):
+    cfg = _smoke('baseline', *sizes, f'impl.observe_impl={impl}')
     agent = agent_lib.Agent(cfg, 6)
     params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
-    start, prev, obs = agent._split_context(_batch(cfg, walker_frames))
+    start, prev, obs = agent.split_context(_batch(cfg, walker_frames))
     embed = agent.encoder.apply({'params': params['encoder']}, obs['image'])
 
     def loss(p):
@@ -243,5 +242,5 @@ def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frame
                                              jax.random.PRNGKey(1))
       return jnp.sum(states.deter ** 2) + jnp.sum(post * prior), (states, post, prior)
     out[impl] = jax.jit(jax.value_and_grad(loss, has_aux=True))(params['rssm'])
-  for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['pallas'])):
+  for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['manual'])):
     np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)

@@ -135,35 +135,6 @@ def test_full_optimizer_warmup():
   np.testing.assert_allclose(upd['w'], -4e-5 * 1 / 1000 * 1.0, rtol=1e-4)
 
 
-def test_packed_optimizer_equals_the_tree_optimizer():
-  """make_packed_optimizer gives make_optimizer's updates (AGC clipping some tensors and not
-  others, the warm-up, LaProp's moments) over several steps, tensors of odd sizes included;
-  pack / unpack are inverse."""
-  keys = jax.random.split(jax.random.PRNGKey(0), 8)
-  params = {'a': jax.random.normal(keys[0], (3, 300)), 'b': {'c': jax.random.normal(keys[1], (7,)),
-            'd': jnp.zeros((2, 2))}, 'e': jax.random.normal(keys[2], (256,))}
-  flat = optim.pack(params)
-  assert flat.shape == (1024 + 256 + 256 + 256,) and flat.dtype == jnp.float32
-  jax.tree.map(np.testing.assert_array_equal, optim.unpack(flat, params), params)
-  np.testing.assert_allclose(optim.tensor_norms(flat, params),
-                             [np.linalg.norm(x) for x in jax.tree_util.tree_leaves(params)], rtol=1e-6)
-  kw = dict(lr=1e-2, warmup=3, agc=0.3, eps=1e-20, beta1=0.9, beta2=0.999)
-  ref, packed = optim.make_optimizer(**kw), optim.make_packed_optimizer(**kw)
-  p_ref, p_packed = params, params
-  s_ref, s_packed = ref.init(params), packed.init(params)
-  for i in range(5):
-    scale = 10.0 if i % 2 else 0.01        # large grads are clipped, small ones are not
-    grads = jax.tree.map(lambda x, k: scale * jax.random.normal(k, x.shape), params,
-                         {'a': keys[3], 'b': {'c': keys[4], 'd': keys[5]}, 'e': keys[6 + i % 2]})
-    u_ref, s_ref = ref.update(grads, s_ref, p_ref)
-    u_packed, s_packed = jax.jit(packed.update)(grads, s_packed, p_packed)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-9), u_packed, u_ref)
-    p_ref, p_packed = optax.apply_updates(p_ref, u_ref), optax.apply_updates(p_packed, u_packed)
-  assert int(s_packed[0].count) == 5                 # LaProp's count in the chain's state
-  with pytest.raises(ValueError, match='params'):
-    packed.update(grads, s_packed)
-
-
 def test_twohot_mean_is_exactly_zero_for_uniform_probabilities_at_any_optimisation_level():
   # A zero-initialised reward / critic head predicts exactly 0. XLA:CPU at its default
   # optimisation level reassociates a sum of mirrored pairs (b_i p_i + b_-i p_-i) into partial

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_kandreamer import kan, nets
+from mjx_kandreamer import kan, layers, nets
 
 
 def count(params):
@@ -13,7 +13,7 @@ def count(params):
 
 
 @pytest.mark.parametrize('module', nets.VECTOR_MODULES)
-@pytest.mark.parametrize('kind', nets.VECTOR_KINDS)
+@pytest.mark.parametrize('kind', nets.allowed_kinds('reward'))
 def test_vector_backbones(module, kind):
   net = nets.make_backbone(module, kind, width=12, depth=2)
   x = jnp.ones((2, 5, 40))
@@ -53,34 +53,33 @@ def test_cnn_encoder_and_decoder_shapes_and_counts():
   assert count(q) == expected
 
 
-def test_conv_matches_flax_and_channel_padding_changes_nothing():
-  """nets.Conv is flax's nn.Conv (same parameter names, init and values); padding the channels
-  to multiples of 8 gives the same outputs and gradients; the 2x2 pool equals flax's."""
+def test_conv_matches_flax():
+  """nets.Conv is flax's nn.Conv (same parameter names, init and values, outputs and
+  gradients); the 2x2 pool equals flax's."""
   import flax.linen as nn
   x = jax.random.normal(jax.random.PRNGKey(0), (2, 8, 8, 3))
-  ref = nn.Conv(5, (5, 5), padding='SAME', kernel_init=kan.dreamer_init((0, 1, 2)))
+  ref = nn.Conv(5, (5, 5), padding='SAME', kernel_init=layers.dreamer_init())
   p = ref.init(jax.random.PRNGKey(1), x)
   loss = lambda f: lambda p, x: jnp.sum(jnp.sin(f(p, x)))
   want = jax.value_and_grad(loss(ref.apply), argnums=(0, 1))(p, x)
-  for m in (1, 8):
-    conv = nets.Conv(5, 5, channel_multiple=m)
-    assert jax.tree.map(jnp.shape, conv.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)
-    np.testing.assert_array_equal(conv.init(jax.random.PRNGKey(1), x)['params']['kernel'],
-                                  p['params']['kernel'])
-    got = jax.value_and_grad(loss(conv.apply), argnums=(0, 1))(p, x)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), got, want)
+  conv = nets.Conv(5, 5)
+  assert jax.tree.map(jnp.shape, conv.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)
+  np.testing.assert_array_equal(conv.init(jax.random.PRNGKey(1), x)['params']['kernel'],
+                                p['params']['kernel'])
+  got = jax.value_and_grad(loss(conv.apply), argnums=(0, 1))(p, x)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), got, want)
   y = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 8, 4))
   np.testing.assert_array_equal(nets._max_pool2(y), nn.max_pool(y, (2, 2), (2, 2)))
 
 
-@pytest.mark.parametrize('kernel,multiple', [(5, 1), (5, 8), (3, 1), (7, 1)])
-def test_subpixel_conv_is_upsample_then_conv(kernel, multiple):
+@pytest.mark.parametrize('kernel', [5, 3, 7])
+def test_subpixel_conv_is_upsample_then_conv(kernel):
   """Conv(upsample=True) of x equals Conv of x nearest-2x upsampled (the direct form the
   decoder had): values and gradients, borders included, same parameters."""
   x = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 6, 5))
   up = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-  direct = nets.Conv(3, kernel, channel_multiple=multiple)
-  sub = nets.Conv(3, kernel, channel_multiple=multiple, upsample=True)
+  direct = nets.Conv(3, kernel)
+  sub = nets.Conv(3, kernel, upsample=True)
   p = direct.init(jax.random.PRNGKey(1), up)
   p = jax.tree.map(lambda t: t + jax.random.normal(jax.random.PRNGKey(2), t.shape), p)
   assert jax.tree.map(jnp.shape, sub.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)

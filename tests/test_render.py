@@ -76,7 +76,7 @@ def test_render_jits_vmaps_and_scans():
 def test_render_options_change_the_image():
   env_full = envs.make('walker_walk', image_size=32)
   env_flat = envs.make('walker_walk', image_size=32, shadows=False, reflection=False)
-  data = jax.jit(env_full._reset_data)(jax.random.PRNGKey(3))
+  data = jax.jit(env_full.reset_data)(jax.random.PRNGKey(3))
   full, flat = np.asarray(env_full.render(data)), np.asarray(env_flat.render(data))
   assert np.any(full != flat)
   ss = envs.make('walker_walk', image_size=32, supersample=2).render(data)
@@ -90,18 +90,10 @@ def test_pallas_kernel_draws_what_the_xla_render_draws(shadows, reflection):
   kw = dict(image_size=32, shadows=shadows, reflection=reflection)
   xla, pallas = envs.make('walker_walk', **kw), envs.make('walker_walk', render_backend='pallas', **kw)
   # Reset poses: random joint angles (DMC's walker reset), the walker off the floor.
-  data = jax.jit(jax.vmap(xla._reset_data))(jax.random.split(jax.random.PRNGKey(5), 3))
+  data = jax.jit(jax.vmap(xla.reset_data))(jax.random.split(jax.random.PRNGKey(5), 3))
   ref = np.asarray(jax.jit(jax.vmap(xla.render))(data), np.int32)
   out = np.asarray(jax.jit(jax.vmap(pallas.render))(data), np.int32)
   assert out.shape == ref.shape == (3, 32, 32, 3)
-  # Tiles that see no mirrored capsule may skip it: the same frames. Of these poses' 24
-  # tiles, 2 show the reflection (frame 1's lowest), so both branches run.
-  if reflection:
-    from envs import render_pallas
-    skip = jax.vmap(lambda d: render_pallas.render(
-        pallas.scene, pallas.render_options, d.geom_xpos, d.geom_xmat, d.subtree_com,
-        skip_empty_reflection=True))
-    np.testing.assert_array_equal(np.asarray(jax.jit(skip)(data), np.int32), out)
   diff = np.abs(out - ref)
   # The same formulas in the same order; only rounding (fused multiply-adds) may differ.
   assert diff.max() <= 1 and np.mean(diff > 0) < 0.005
@@ -115,7 +107,7 @@ def test_pallas_backend_rejects_what_it_cannot_draw():
     envs.make('walker_walk', render_backend='opengl')
   from envs import render_pallas
   env = envs.make('walker_walk', image_size=16)
-  data = jax.jit(env._reset_data)(jax.random.PRNGKey(0))
+  data = jax.jit(env.reset_data)(jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match='Scene.capsule_ids is traced'):
     jax.jit(lambda scene: render_pallas.render(scene, env.render_options, data.geom_xpos,
                                                 data.geom_xmat, data.subtree_com))(env.scene)
@@ -127,13 +119,13 @@ def test_pallas_backend_rejects_what_it_cannot_draw():
 def test_config_knows_the_render_backends_the_env_has():
   from envs.walker import RENDER_BACKENDS
   from mjx_kandreamer import config
-  assert config.CHOICES['env.render_backend'] == RENDER_BACKENDS
+  assert config.CHOICES['impl.render_backend'] == RENDER_BACKENDS
   import train
-  cfg = config.load('smoke', ['env.render_backend="pallas"'])
+  cfg = config.load('smoke', ['impl.render_backend="pallas"'])
   assert train.make_env(cfg).render_backend == 'pallas'          # the key reaches the env
   assert train.make_env(config.load('smoke')).render_backend == 'auto'
-  with pytest.raises(config.ConfigError, match='env.render_backend'):
-    config.load('smoke', ['env.render_backend="opengl"'])
+  with pytest.raises(config.ConfigError, match='impl.render_backend'):
+    config.load('smoke', ['impl.render_backend="opengl"'])
 
 
 def test_auto_backend_draws_the_array_code_frames_off_the_gpu():

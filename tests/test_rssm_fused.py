@@ -1,6 +1,5 @@
-"""The posterior scan with a hand-written backward (rssm_fused.py) and its steps as Pallas
-kernels (rssm_pallas.py, interpret mode here): the same values and gradients as autodiff of
-rssm.observe, resets mid-sequence and a live start state included."""
+"""The posterior scan with a hand-written backward (rssm_fused.py): the same values and
+gradients as autodiff of rssm.observe, resets mid-sequence and a live start state included."""
 
 import jax
 import jax.numpy as jnp
@@ -8,14 +7,9 @@ import numpy as np
 import pytest
 
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer import rssm_fused, rssm_pallas
+from mjx_kandreamer import rssm_fused
 
 D, H, S, C, G, A, E = 16, 8, 4, 3, 4, 2, 5
-# Sizes the Triton kernels can block (powers of two >= 16): deter / blocks 32, hidden 16,
-# classes 16; with small tiles, so that every kernel runs on several programs.
-PALLAS_SIZES = dict(D=64, H=16, S=4, C=16, G=2)
-PALLAS_OPTIONS = dict(core_tile=16, post_tile=16, post_k_split=4, latents_per_program=2,
-                      bwd_tile=16, k_chunk=16)
 
 
 def _make(d, h, s, c, g):
@@ -35,11 +29,6 @@ def model():
   return _make(D, H, S, C, G)
 
 
-@pytest.fixture(scope='module')
-def pallas_model():
-  return _make(*(PALLAS_SIZES[k] for k in 'DHSCG'))
-
-
 def _inputs(net, b, t):
   d, s, c = net.deter, net.stoch, net.classes
   acts = jax.random.normal(jax.random.PRNGKey(5), (b, t, A))
@@ -51,18 +40,14 @@ def _inputs(net, b, t):
   return acts, embs, first, start
 
 
-def _loss_fn(net, first, impl):
+def _loss_fn(net, first, scan):
   b, t = first.shape
   d, s, c = net.deter, net.stoch, net.classes
   shapes = [(b, t, d), (b, t, s, c), (b, t, s, c), (b, t, s, c), (b, d), (b, s, c)]
   w = [jax.random.normal(jax.random.PRNGKey(10 + i), s) for i, s in enumerate(shapes)]
 
   def loss(p, e, a, s0):
-    if impl == 'autodiff':
-      out = rssm_lib.observe(net, p, s0, a, e, first, jax.random.PRNGKey(9), unroll=2)
-    else:
-      out = rssm_fused.observe_fused(net, p, s0, a, e, first, jax.random.PRNGKey(9), unroll=2,
-                                     impl=impl, pallas_options=PALLAS_OPTIONS if impl == 'pallas' else None)
+    out = scan(net, p, s0, a, e, first, jax.random.PRNGKey(9), unroll=2)
     states, post, prior, last = out
     value = (jnp.sum(states.deter * w[0]) + jnp.sum(states.stoch * w[1]) + jnp.sum(post * w[2])
              + jnp.sum(jnp.tanh(prior) * w[3]) + jnp.sum(last.deter * w[4])
@@ -71,10 +56,11 @@ def _loss_fn(net, first, impl):
   return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True))
 
 
-def _compare(net, params, impl, b=3, t=6, atol=2e-5):
+def test_manual_backward_equals_autodiff(model, b=3, t=6, atol=2e-5):
+  net, params = model
   acts, embs, first, start = _inputs(net, b, t)
-  (v_ref, out_ref), g_ref = _loss_fn(net, first, 'autodiff')(params, embs, acts, start)
-  (v_new, out_new), g_new = _loss_fn(net, first, impl)(params, embs, acts, start)
+  (v_ref, out_ref), g_ref = _loss_fn(net, first, rssm_lib.observe)(params, embs, acts, start)
+  (v_new, out_new), g_new = _loss_fn(net, first, rssm_fused.observe_fused)(params, embs, acts, start)
   for r, n in zip(jax.tree_util.tree_leaves(out_ref), jax.tree_util.tree_leaves(out_new)):
     np.testing.assert_allclose(n, r, rtol=1e-5, atol=atol)
   flat_ref, tree_ref = jax.tree_util.tree_flatten(g_ref)
@@ -86,62 +72,6 @@ def _compare(net, params, impl, b=3, t=6, atol=2e-5):
   d_start = g_ref[3]
   assert float(jnp.max(jnp.abs(d_start.deter))) > 1e-3      # the start state's gradient is live
   assert float(jnp.max(jnp.abs(d_start.stoch))) > 1e-3
-
-
-def test_manual_backward_equals_autodiff(model):
-  net, params = model
-  _compare(net, params, 'manual')
-
-
-def test_pallas_steps_equal_autodiff(pallas_model):
-  # Values and gradients through the five kernels (interpret mode), 3 rows padded to 16.
-  net, params = pallas_model
-  _compare(net, params, 'pallas', b=3, t=5)
-
-
-def test_pallas_forward_equals_the_manual_step(pallas_model):
-  # Kernel by kernel the same arithmetic as forward_step: its outputs and residuals agree.
-  net, params = pallas_model
-  dims = rssm_fused.dims_of(net)
-  impl = rssm_pallas.step_impl(dims, **PALLAS_OPTIONS)
-  w = rssm_fused.step_weights(params, dims)
-  kw = impl.prepare(w, dims)
-  r = 5
-  ks = jax.random.split(jax.random.PRNGKey(4), 6)
-  state = rssm_lib.RSSMState(jax.random.normal(ks[0], (r, dims.deter)),
-                             jax.nn.one_hot(jax.random.randint(ks[1], (r, dims.stoch), 0, dims.classes), dims.classes))
-  keep = jnp.array([[1.0], [0.0], [1.0], [1.0], [0.0]])
-  a_feat = jax.random.normal(ks[2], (r, dims.hidden))
-  e_proj = jax.random.normal(ks[3], (r, dims.hidden))
-  gumbel = jax.random.gumbel(ks[4], (r, dims.stoch, dims.classes))
-  ref = rssm_fused.forward_step(w, dims, state.deter, state.stoch, keep, a_feat, e_proj, gumbel)
-  carry, new, logits, res = jax.jit(lambda c: impl.forward(kw, dims, c, keep, a_feat, e_proj, gumbel))(
-      impl.init(kw, dims, state))
-  got = (new.deter, new.stoch, logits, rssm_pallas.to_residuals(res, dims, r))
-  for n, rf in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
-    np.testing.assert_allclose(n, rf, rtol=1e-5, atol=1e-5)
-  assert carry.state.deter.shape == (16, dims.deter)       # the carry keeps its padded rows
-
-
-def test_default_tiles_shrink_to_fit_and_are_the_defaults_at_the_paper_sizes():
-  paper = rssm_fused.Dims(2048, 256, 32, 16, 8, 0.01, jnp.bfloat16)
-  assert rssm_pallas.resolve(paper, rssm_pallas.Options())._asdict() == dict(
-      rssm_pallas.DEFAULTS, num_warps=4, num_stages=1)
-  small = rssm_fused.Dims(*(PALLAS_SIZES[k] for k in 'DHSCG'), 0.01, jnp.float32)
-  opts = rssm_pallas.resolve(small, rssm_pallas.Options(core_tile=16))
-  assert (opts.core_tile, opts.post_tile, opts.bwd_tile, opts.k_chunk) == (16, 32, 32, 16)
-  rssm_pallas.check_dims(small, opts)
-
-
-def test_pallas_sizes_are_checked(model):
-  net, _ = model                       # deter / blocks = 4, hidden = 8: not Triton blocks
-  with pytest.raises(ValueError, match='model.deter / model.blocks'):
-    rssm_pallas.step_impl(rssm_fused.dims_of(net))
-  dims = rssm_fused.dims_of(_make(*(PALLAS_SIZES[k] for k in 'DHSCG'))[0])
-  with pytest.raises(ValueError, match='core_tile'):
-    rssm_pallas.step_impl(dims, core_tile=64)
-  with pytest.raises(ValueError, match='post_k_split'):
-    rssm_pallas.step_impl(dims, post_tile=16, bwd_tile=16, post_k_split=3)
 
 
 def test_backward_step_is_the_vjp_of_forward_step(model):
@@ -174,62 +104,47 @@ def test_backward_step_is_the_vjp_of_forward_step(model):
   assert np.all(np.asarray(got[0][1]) == 0)               # the reset row passes nothing back
 
 
-def test_bad_impl_and_layers_are_named(model):
-  net, params = model
-  acts, embs, first, start = _inputs(net, 2, 3)
-  with pytest.raises(ValueError, match='train.observe_impl'):
-    rssm_fused.observe_fused(net, params, start, acts, embs, first, jax.random.PRNGKey(0),
-                             impl='cuda')
+def test_more_posterior_layers_are_named():
   deep = rssm_lib.RSSM(deter=D, hidden=H, stoch=S, classes=C, blocks=G, obs_layers=2)
   with pytest.raises(ValueError, match='model.obs_layers'):
     rssm_fused.dims_of(deep)
+  from mjx_kandreamer import config
+  with pytest.raises(config.ConfigError, match='model.obs_layers'):
+    config.load('smoke', ['impl.observe_impl=manual', 'model.obs_layers=2'])
+  config.load('smoke', ['impl.observe_impl=autodiff', 'model.obs_layers=2'])
 
 
 def test_bf16_runs_on_the_cpu_when_the_scan_unrolls_whole():
-  # XLA:CPU has no top-level bf16 x bf16 -> f32 product (mixed.py); with the scan unrolled
+  # XLA:CPU has no top-level bf16 x bf16 -> f32 product (layers.einsum); with the scan unrolled
   # whole (unroll >= T) the products leave the loop. Both forms must still run, and agree.
   net = rssm_lib.RSSM(deter=64, hidden=16, stoch=4, classes=16, blocks=2, dtype=jnp.bfloat16)
   state = rssm_lib.RSSMState(jnp.zeros((2, 64)), jnp.zeros((2, 4, 16)))
   params = net.init(jax.random.PRNGKey(0), state, jnp.zeros((2, A)), jnp.zeros((2, E)),
                     jnp.zeros((2,), bool), jax.random.PRNGKey(1))
   acts, embs, first, start = _inputs(net, 2, 3)
-  grads = {}
-  for impl in ('manual', 'pallas'):
+  grads = []
+  for scan in (rssm_lib.observe, rssm_fused.observe_fused):
     def loss(p):
-      states, post, _, _ = rssm_fused.observe_fused(net, p, start, acts, embs, first,
-                                                    jax.random.PRNGKey(9), unroll=4, impl=impl,
-                                                    pallas_options=PALLAS_OPTIONS)
+      states, post, _, _ = scan(net, p, start, acts, embs, first, jax.random.PRNGKey(9), unroll=4)
       return jnp.sum(states.deter) + jnp.sum(post)
-    grads[impl] = jax.jit(jax.grad(loss))(params)
-  for a, b in zip(jax.tree_util.tree_leaves(grads['manual']), jax.tree_util.tree_leaves(grads['pallas'])):
+    grads.append(jax.jit(jax.grad(loss))(params))
+  for a, b in zip(*(jax.tree_util.tree_leaves(g) for g in grads)):
     assert np.all(np.isfinite(np.asarray(a)))
     np.testing.assert_allclose(b, a, rtol=2e-2, atol=2e-2 * (float(jnp.max(jnp.abs(a))) + 1e-6))
 
 
-def test_config_names_the_size_the_kernels_cannot_block():
-  # Checked when the config loads, before anything is built: smoke's classes = 4.
-  from mjx_kandreamer import config
-  with pytest.raises(config.ConfigError, match='model.classes'):
-    config.load('smoke', ['train.observe_impl=pallas'])
-  with pytest.raises(config.ConfigError, match='model.obs_layers'):
-    config.load('smoke', ['train.observe_impl=manual', 'model.obs_layers=2'])
-  config.load('smoke', ['train.observe_impl=pallas', 'model.classes=16', 'model.blocks=2'])
-
-
-def test_pallas_scan_under_vmap_equals_each_seed_alone(pallas_model):
-  # train.py --seeds K vmaps the update: the kernels' batching rule adds the seeds to their grids.
-  net, params = pallas_model
+def test_manual_scan_under_vmap_equals_each_seed_alone(model):
+  # train.py --seeds K vmaps the update, the custom vjp of the scan included.
+  net, params = model
   acts, embs, first, start = _inputs(net, 2, 3)
   keys = jax.random.split(jax.random.PRNGKey(3), 2)
 
   def run(p, key):
-    states, post, _, _ = rssm_fused.observe_fused(net, p, start, acts, embs, first, key,
-                                                  unroll=1, impl='pallas',
-                                                  pallas_options=PALLAS_OPTIONS)
-    return states.deter, post
+    loss = lambda q: jnp.sum(rssm_fused.observe_fused(net, q, start, acts, embs, first, key)[0].deter)
+    return jax.value_and_grad(loss)(p)
   stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.1 * x]), params)
   both = jax.jit(jax.vmap(run))(stacked, keys)
   for i, scale in enumerate((1.0, 1.1)):
     alone = jax.jit(run)(jax.tree_util.tree_map(lambda x: scale * x, params), keys[i])
-    for b, a in zip(both, alone):
+    for b, a in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(alone)):
       np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5)

@@ -66,15 +66,15 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
 
 @pytest.mark.xdist_group('full_run')
 def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run, tmp_path):
-  """A resume whose config gives the state another structure (here the packed optimizer
-  state instead of the per-tensor one) stops with a clear error; the run's config, metrics and
+  """A resume whose config gives the state another structure (here a wider reward head)
+  stops with a clear error; the run's config, metrics and
   checkpoints stay as they were."""
   logdir = str(tmp_path / 'other')
   shutil.copytree(full_run, logdir)
   before = {name: open(os.path.join(logdir, name)).read() for name in ('config.json', 'metrics.jsonl')}
-  with pytest.raises(SystemExit, match='another structure.*optim.packed'):
+  with pytest.raises(SystemExit, match='another structure.*model sizes'):
     train.main(TINY + ['--steps', '320', '--logdir', logdir, '--resume',
-                       '--set', 'optim.packed=true'])
+                       '--set', 'model.reward.width=48'])
   for name, text in before.items():
     assert open(os.path.join(logdir, name)).read() == text, name
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
@@ -87,9 +87,11 @@ def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsy
   single = _metrics(full_run)
   seed0, seed1 = _metrics(os.path.join(logdir, 'seed0')), _metrics(os.path.join(logdir, 'seed1'))
   assert [r['seed'] for r in seed0] == [0, 0] and [r['seed'] for r in seed1] == [1, 1]
-  # Seed 0 of the vmapped program is the single-seed run; seed 1 is another agent.
+  # Seed 0 of the vmapped program is the single-seed run; seed 1 is another agent. Batched
+  # products round differently in the last bits, which flips a few sampled latents, as in
+  # test_two_devices_match_one: the value loss moves by ~2e-3 relative (measured 1.7e-3).
   for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
-    np.testing.assert_allclose(seed0[1][key], single[1][key], rtol=1e-3, atol=1e-5, err_msg=key)
+    np.testing.assert_allclose(seed0[1][key], single[1][key], rtol=5e-3, atol=1e-5, err_msg=key)
   assert abs(seed1[1]['loss/total'] - seed0[1]['loss/total']) > 1e-3 * abs(seed0[1]['loss/total'])
   assert seed0[1]['params/total'] == single[1]['params/total']       # counted once, not per seed
   # A resume must keep the seed count its checkpoints hold.
@@ -128,9 +130,10 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
   assert "'train.batch_sise'" in capsys.readouterr().err
   assert train.main(['--config', 'smoke', '--set', 'train.replay_capacity=10', '--dry-run']) == 2
   assert 'train.replay_capacity' in capsys.readouterr().err
-  assert train.main(['--config', 'smoke', '--set', 'train.observe_param_grads=loop',
-                     '--dry-run']) == 2
-  assert "train.observe_param_grads: 'loop' is not one of 'scan', 'batched'" in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--set', 'impl.observe_impl=pallas', '--dry-run']) == 2
+  assert "impl.observe_impl: 'pallas' is not one of manual, autodiff" in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--set', 'model.reward.kind=cnn', '--dry-run']) == 2
+  assert "model.reward.kind: 'cnn' is not allowed for reward" in capsys.readouterr().err
   assert train.main(['--config', 'nonexistent', '--dry-run']) == 2
   assert 'known: baseline' in capsys.readouterr().err
   blocker = tmp_path / 'file'

@@ -85,7 +85,7 @@ def test_one_control_step_matches_dm_control(rollout):
 def test_reset_distribution_matches_dm_control():
   env = envs.make('walker_walk')
   keys = jax.random.split(jax.random.PRNGKey(1), 2000)
-  data = jax.jit(jax.vmap(env._reset_data))(keys)
+  data = jax.jit(jax.vmap(env.reset_data))(keys)
   ours = np.asarray(data.qpos)
   assert np.all(np.asarray(data.qvel) == 0)
   dm = _dm_env()
