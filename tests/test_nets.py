@@ -156,3 +156,18 @@ def test_per_edge_spline_scale_is_trainable_and_counted():
 def test_bad_combinations_fail_at_build_time(args, match):
   with pytest.raises(ValueError, match=match):
     nets.make_backbone(*args)
+
+
+def test_a_new_kind_is_a_class_and_one_line_in_the_table(monkeypatch):
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config
+  monkeypatch.setitem(nets.BACKBONES, 'linear',
+                      {'vector': lambda a: layers.Linear(a['width'], a['dtype'], name=a['module'])})
+  assert nets.allowed_kinds('reward') == ('mlp', 'kan', 'fastkan', 'linear')
+  assert 'linear' not in nets.allowed_kinds('encoder')
+  cfg = config.load('smoke', ['model.reward.kind=linear', 'model.reward.width=5'])
+  agent = agent_lib.Agent(cfg, 6)                   # check_config reads the table
+  counts = agent.param_counts(jax.eval_shape(agent.init_params, jax.random.PRNGKey(0)))
+  assert counts['reward'] == agent.feat_size * 5 + 5 + 5 * 255 + 255
+  with pytest.raises(config.ConfigError, match="model.encoder.kind: 'linear' is not allowed"):
+    agent_lib.check_config(config.load('smoke', ['model.encoder.kind=linear']))
