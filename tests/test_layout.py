@@ -1,0 +1,46 @@
+"""The package's shape: imports run one way and no module reads another's private names."""
+
+import ast
+import os
+import re
+
+PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'mjx_kandreamer')
+# Each module may import only modules before it. Leaves (no package imports) come first.
+ORDER = ('config', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel', 'video',
+         'runs', 'layers', 'kan', 'nets', 'rssm', 'rssm_fused', 'heads', 'agent', 'loop')
+
+
+def _modules():
+  return sorted(f[:-3] for f in os.listdir(PACKAGE) if f.endswith('.py') and f != '__init__.py')
+
+
+def _imports(name):
+  """{module: local alias} of the package modules `name` imports."""
+  tree = ast.parse(open(os.path.join(PACKAGE, f'{name}.py')).read())
+  out = {}
+  for node in ast.walk(tree):
+    if isinstance(node, ast.ImportFrom) and node.module == 'mjx_kandreamer':
+      out.update({a.name: a.asname or a.name for a in node.names})
+    elif isinstance(node, ast.ImportFrom) and (node.module or '').startswith('mjx_kandreamer.'):
+      out.setdefault(node.module.split('.', 1)[1], None)
+  return out
+
+
+def test_every_module_is_placed_and_imports_only_earlier_ones():
+  assert sorted(ORDER) == _modules()
+  for name in ORDER:
+    for dep in _imports(name):
+      assert ORDER.index(dep) < ORDER.index(name), f'{name} imports {dep}, which comes after it'
+
+
+def test_no_module_reads_another_modules_private_names():
+  for name in ORDER:
+    text = open(os.path.join(PACKAGE, f'{name}.py')).read()
+    for dep, alias in _imports(name).items():
+      if alias:
+        assert not re.search(rf'\b{alias}\._[a-z]', text), f'{name} reads a private name of {dep}'
+    tree = ast.parse(text)
+    for node in ast.walk(tree):
+      if isinstance(node, ast.ImportFrom) and (node.module or '').startswith('mjx_kandreamer'):
+        private = [a.name for a in node.names if a.name.startswith('_')]
+        assert not private, f'{name} imports {private} from {node.module}'
