@@ -18,6 +18,9 @@ import os
 import sys
 
 LOSSES = ('loss/image', 'loss/reward', 'loss/continue', 'loss/policy', 'loss/value')
+LOSS_UNITS = {'loss/image': 'squared error, summed over pixels', 'loss/reward': 'NLL (nats)',
+              'loss/continue': 'NLL (nats)', 'loss/policy': 'REINFORCE loss',
+              'loss/value': 'NLL (nats)'}
 
 
 def _colours(runs):
@@ -36,9 +39,10 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
     if not len(y):
       continue
     c = colours[run.config]
-    ax.plot(x, y, color=c, alpha=0.25, linewidth=0.8)
-    ax.plot(x, runs_lib.smooth(y, smoothing), color=c, linewidth=1.8,
-            label=None if run.config in labelled else run.config)
+    marker = 'o' if len(y) <= 30 else None        # a short run's points stay visible
+    ax.plot(x, y, color=c, alpha=0.25, linewidth=0.8, marker=marker, markersize=3)
+    ax.plot(x, runs_lib.smooth(y, smoothing), color=c, linewidth=1.8, marker=marker,
+            markersize=4, label=None if run.config in labelled else run.config)
     labelled.add(run.config)
   if labelled:
     ax.legend(fontsize=8)
@@ -50,7 +54,10 @@ def _reference(ax, runs):
   a +-1 sd band, and the lowest and highest seed at each point."""
   from mjx_kandreamer import runs as runs_lib
   ref = runs_lib.official()
-  keep = ref.frames <= max(runs_lib.last_point(r)[0] for r in runs) + 50_000
+  last = max(runs_lib.last_point(r)[0] for r in runs)
+  keep = ref.frames <= last + ref.frames[0]
+  if not keep.any():
+    return
   x = ref.frames[keep]
   ax.fill_between(x, (ref.mean - ref.sd)[keep], (ref.mean + ref.sd)[keep], color='black',
                   alpha=0.12, linewidth=0, label='DreamerV3 official: 10-seed mean +- sd')
@@ -59,6 +66,27 @@ def _reference(ax, runs):
           label='DreamerV3 official: lowest / highest seed')
   ax.plot(x, ref.high[keep], color='black', linestyle=':', linewidth=0.9)
   ax.legend(fontsize=8)
+
+
+def return_figure(runs, by_time: bool, smoothing: float, colours, reference: bool):
+  """(figure, axes) of the return against env frames (with the official reference, clipped
+  to our runs) or against training time (minutes for runs under two hours)."""
+  import matplotlib.pyplot as plt
+  from mjx_kandreamer import runs as runs_lib
+  fig, ax = plt.subplots(figsize=(6, 4))
+  minutes = max(runs_lib.last_point(r)[1] for r in runs) < 2.0
+  scale = (60.0 if minutes else 1.0) if by_time else 1.0
+  _curves(ax, runs, runs_lib.return_key, 1 if by_time else 0, smoothing, colours, scale)
+  if not by_time and reference:
+    _reference(ax, runs)
+    # The axis spans our runs; the reference is clipped to them, never the other way round.
+    ax.set_xlim(0, 1.05 * max(runs_lib.last_point(r)[0] for r in runs))
+  ax.set_xlabel(('minutes (training)' if minutes else 'hours (training)') if by_time
+                else 'env frames')
+  ax.set_ylabel('episode return (eval where logged)')
+  ax.set_title('walker_walk')
+  fig.tight_layout()
+  return fig, ax
 
 
 def _fmt(v, f):
@@ -97,7 +125,8 @@ def config_table(groups) -> str:
            'frames to threshold (mean) | hours to threshold (mean) | FPS(Pol.) | FPS(Trn.) | '
            'parameters |', '| --- ' * 9 + '|']
   for g in groups:
-    score = '-' if g['final_mean'] is None else f'{g["final_mean"]:.1f} +- {g["final_std"]:.1f}'
+    score = ('-' if g['final_mean'] is None else f'{g["final_mean"]:.1f}' if g['finals'] < 2
+             else f'{g["final_mean"]:.1f} +- {g["final_std"]:.1f}')
     lines.append(f'| {g["config"]} | {g["seeds"]} | {score} | {g["reached"]}/{g["seeds"]} | '
                  f'{_fmt(g["frames_to_threshold"], ",.0f")} | {_fmt(g["hours_to_threshold"], ".2f")} | '
                  f'{_fmt(g["fps_policy"], ".1f")} | {_fmt(g["fps_train"], ",.0f")} | '
@@ -129,20 +158,8 @@ def main(argv=None) -> int:
   import matplotlib.pyplot as plt
   os.makedirs(args.out, exist_ok=True)
   colours = _colours(runs)
-  ret = runs_lib.return_key
-  # Runs shorter than two hours read better in minutes.
-  minutes = max(runs_lib.last_point(r)[1] for r in runs) < 2.0
-  time_label = 'minutes (training)' if minutes else 'hours (training)'
-  for x_index, name, xlabel, x_scale in ((0, 'return_vs_frames', 'env frames', 1.0),
-                                         (1, 'return_vs_hours', time_label, 60.0 if minutes else 1.0)):
-    fig, ax = plt.subplots(figsize=(6, 4))
-    _curves(ax, runs, ret, x_index, args.smoothing, colours, x_scale)
-    if x_index == 0 and args.reference:
-      _reference(ax, runs)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel('episode return (eval where logged)')
-    ax.set_title('walker_walk')
-    fig.tight_layout()
+  for by_time, name in ((False, 'return_vs_frames'), (True, 'return_vs_hours')):
+    fig, _ = return_figure(runs, by_time, args.smoothing, colours, args.reference)
     fig.savefig(os.path.join(args.out, f'{name}.png'), dpi=120)
     plt.close(fig)
   fig, axes = plt.subplots(1, len(LOSSES), figsize=(4 * len(LOSSES), 3.2))
@@ -150,6 +167,7 @@ def main(argv=None) -> int:
     _curves(ax, runs, lambda run, key=key: key, 0, args.smoothing, colours)
     ax.set_title(key.split('/')[1])
     ax.set_xlabel('env frames')
+    ax.set_ylabel(LOSS_UNITS[key])
   fig.tight_layout()
   fig.savefig(os.path.join(args.out, 'losses.png'), dpi=110)
   plt.close(fig)

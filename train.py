@@ -3,14 +3,20 @@
   python train.py                                  # the paper's baseline
   python train.py --config fkan_pred --seed 1      # a variant (configs/*.toml)
   python train.py --config smoke --set train.batch_size=8 --logdir runs/smoke
+  python train.py --logdir runs/smoke --resume     # continue a run with its own config
   python train.py --config kan_ac --dry-run        # build, print parameter counts, exit
 
 --dry-run ends with one JSON line {"config": NAME, "total": N, "modules": {...}}.
+Exit status: 0 trained (or the run was already complete), 2 a bad argument, config or logdir
+(one line names it; nothing is changed), 3 a non-finite loss or gradient, 130 / 143 stopped
+by SIGINT / SIGTERM. A first signal stops the run after the jitted call in flight and saves a
+checkpoint; a second one quits at once, keeping the last checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import signal
@@ -18,9 +24,15 @@ import sys
 import time
 
 
+class UsageError(Exception):
+  """A bad argument, config or logdir: main prints it in one line and exits 2."""
+
+
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument('--config', default='baseline', help='configs/NAME.toml or a path to a .toml')
+  p.add_argument('--config', default=None,
+                 help='configs/NAME.toml or a path to a .toml (default: baseline; with --resume '
+                      "the run's own config.json)")
   p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE',
                  help='dotted override, e.g. train.batch_size=32 (repeatable)')
   p.add_argument('--logdir', default=None, help='default: runs/CONFIG-seedSEED')
@@ -30,9 +42,65 @@ def parse_args(argv=None):
   p.add_argument('--seeds', type=int, default=None, metavar='K',
                  help='train K independent agents (seeds run.seed .. run.seed + K - 1) in one '
                       'program; each logs to LOGDIR/seedN')
+  p.add_argument('--allow-cpu', action='store_true',
+                 help='train on a CPU-only machine even when the estimate runs to hours')
   p.add_argument('--dry-run', action='store_true', help='build the agent, print parameter counts')
   return p.parse_args(argv)
 
+
+# ---------------------------------------------------------------------- stopping
+
+class Stop:
+  """SIGINT / SIGTERM: the first asks the run to stop after the jitted call in flight (the
+  loop checks `signum` between calls); a second quits at once, keeping the last checkpoint."""
+
+  def __init__(self):
+    self.signum = None
+    self.waiting = False            # in `wait`, which reports the stop itself
+    self._old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+  @property
+  def status(self) -> int:
+    return 130 if self.signum == signal.SIGINT else 143
+
+  def _on_signal(self, signum, frame):
+    del frame
+    if self.signum is not None:
+      quit_now(self.status, f'signal {signum} again: quitting now; the last checkpoint is kept')
+    self.signum = signum
+    if not self.waiting:
+      print(f'\ntrain.py: signal {signum}: stopping after the current call (again to quit at '
+            'once)', file=sys.stderr, flush=True)
+
+  def wait(self, future, what: str, on_stop):
+    """future.result(), checking for a signal every 0.1 s; on one, `on_stop(what)` (which
+    quits)."""
+    self.waiting = True
+    try:
+      while True:
+        if self.signum is not None:
+          on_stop(what)
+        try:
+          return future.result(timeout=0.1)
+        except concurrent.futures.TimeoutError:
+          pass
+    finally:
+      self.waiting = False
+
+  def restore(self):
+    for s, handler in self._old.items():
+      signal.signal(s, handler)
+
+
+def quit_now(status: int, message: str):
+  """Ends the process at once with `status` after one line on stderr: no interpreter teardown,
+  which would wait for (or crash in) a compilation still running in a background thread."""
+  print(f'\ntrain.py: {message}', file=sys.stderr, flush=True)
+  sys.stdout.flush()
+  os._exit(status)
+
+
+# ---------------------------------------------------------------------- config and logdir
 
 def make_env(cfg):
   import envs
@@ -42,6 +110,89 @@ def make_env(cfg):
                    solver_iterations=i.solver_iterations, ls_iterations=i.ls_iterations,
                    matmul_precision=i.physics_precision, render_backend=i.render_backend)
 
+
+def load_config(args):
+  """The run's config: --config (default baseline) with the overrides; with --resume the
+  config.json the run wrote, with the overrides (a --config that gives another is an error
+  naming both)."""
+  from mjx_kandreamer import config
+  overrides = list(args.overrides)
+  if args.steps is not None:
+    overrides.append(f'run.steps={args.steps}')
+  if args.seed is not None:
+    overrides.append(f'run.seed={args.seed}')
+  if not (args.resume and args.logdir):
+    return config.load(args.config or 'baseline', overrides)
+  path = os.path.join(args.logdir, 'config.json')
+  if not os.path.isfile(path):
+    raise UsageError(f'--resume: no config.json in {args.logdir}')
+  cfg = config.load_run(path, overrides)
+  if args.config is not None:
+    given = config.load(args.config, overrides)
+    diff = config.differences(given, cfg)
+    if diff:
+      raise UsageError(f'--resume: --config {args.config} differs from the run\'s own config '
+                       f'({cfg.name}, {path}) in {", ".join(diff[:6])}'
+                       + (f' and {len(diff) - 6} more' if len(diff) > 6 else '')
+                       + '; leave out --config to continue the run as it was')
+  return cfg
+
+
+def checkpoint_steps(logdir: str) -> list[int]:
+  """The env frames of the checkpoints in logdir (folder names), without opening them."""
+  folder = os.path.join(logdir, 'checkpoints')
+  names = os.listdir(folder) if os.path.isdir(folder) else []
+  return sorted(int(n) for n in names if n.isdigit())
+
+
+def check_logdir(path: str, resume: bool):
+  """UsageError where `path` cannot hold this run; creates nothing."""
+  if os.path.exists(path) and not os.path.isdir(path):
+    raise UsageError(f'--logdir {path} exists and is not a directory')
+  has_run = bool(checkpoint_steps(path))
+  if has_run and not resume:
+    raise UsageError(f'{path} already holds a run; pass --resume to continue it or choose '
+                     'another --logdir')
+  if resume and not has_run:
+    raise UsageError(f'--resume: no checkpoint in {path}')
+
+
+def prepare_logdir(path: str):
+  """Creates the logdir and proves it writable, before anything is compiled."""
+  try:
+    os.makedirs(path, exist_ok=True)
+    probe = os.path.join(path, '.write-test')
+    with open(probe, 'w') as f:
+      f.write('ok')
+    os.remove(probe)
+  except OSError as e:
+    raise UsageError(f'--logdir {path} is not writable: {e}') from None
+
+
+def run_facts(cfg, logdir: str, resume: bool, seeds) -> dict:
+  """The run's fixed facts (replay capacity per env, seed count): fresh, or on --resume those
+  the run wrote to run_state.json, so a resumed run keeps the buffer and state shape its
+  checkpoints hold."""
+  from mjx_kandreamer import loop
+  path = os.path.join(logdir, 'run_state.json')
+  if resume and os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    saved.setdefault('seeds', 1)
+    if seeds is not None and seeds != saved['seeds']:
+      raise UsageError(f'--seeds {seeds}: the run in {logdir} was started with '
+                       f'--seeds {saved["seeds"]}')
+    return saved
+  total_agent_steps = total_iterations(cfg) * cfg.train.num_envs
+  return {'replay_capacity_per_env': loop.replay_capacity(cfg, total_agent_steps),
+          'seeds': seeds or 1}
+
+
+def total_iterations(cfg) -> int:
+  return -(-cfg.run.steps // (cfg.train.num_envs * cfg.env.action_repeat))
+
+
+# ---------------------------------------------------------------------- before training
 
 def dry_run(cfg) -> dict:
   import jax
@@ -60,10 +211,11 @@ def dry_run(cfg) -> dict:
   return line
 
 
-def cpu_estimate(cfg, agent, seeds: int = 1) -> str:
-  """A lower bound on the run's time here: the updates' FLOPs (XLA's cost analysis of one
-  update, no compilation) over this CPU's measured float32 matmul rate. Environment stepping
-  and the policy come on top; the progress bar's ETA is the measured figure."""
+def cpu_estimate(cfg, agent, seeds: int = 1) -> tuple[float, str]:
+  """(seconds, text): a lower bound on the run's time here, the updates' FLOPs (XLA's cost
+  analysis of one update, no compilation) over this CPU's measured float32 matmul rate.
+  Environment stepping and the policy come on top; the progress bar's ETA is the measured
+  figure."""
   import jax
   import jax.numpy as jnp
   from mjx_kandreamer import loop, replay as replay_lib
@@ -87,86 +239,70 @@ def cpu_estimate(cfg, agent, seeds: int = 1) -> str:
   for _ in range(5):
     mm(x).block_until_ready()
   rate = 5 * 2 * 1024 ** 3 / (time.perf_counter() - t0)
-  iters = -(-cfg.run.steps // (t.num_envs * e.action_repeat))
-  updates = iters * loop.updates_per_iteration(cfg) * seeds
+  updates = total_iterations(cfg) * loop.updates_per_iteration(cfg) * seeds
   seconds = updates * flops / rate
   span = f'{seconds / 3600:,.1f} h' if seconds >= 3600 else f'{seconds / 60:.1f} min'
-  return (f'Estimate: {updates:,.0f} updates x {flops / 1e9:,.1f} GFLOP (XLA cost analysis) at '
-          f'this CPU\'s {rate / 1e9:,.0f} GFLOP/s matmul rate: at least {span} of updates '
-          'alone (a lower bound; the progress bar gives the measured ETA).')
+  return seconds, (f'{updates:,.0f} updates x {flops / 1e9:,.1f} GFLOP (XLA cost analysis) at '
+                   f'this CPU\'s {rate / 1e9:,.0f} GFLOP/s matmul rate: at least {span} of '
+                   'updates alone (a lower bound; the progress bar gives the measured ETA)')
 
 
-def write_videos(logdir: str, frames: int, eval_frames, true, model):
-  """videos/eval_FRAMES.gif (env 0's eval episode) and videos/openloop_FRAMES.gif. A failed
-  write warns and training goes on: a video is never worth the run."""
-  from mjx_kandreamer import video
-  path = os.path.join(logdir, 'videos')
+def host_memory_available() -> int | None:
+  """Bytes of memory the machine has available (Linux MemAvailable), or None where unknown."""
   try:
-    os.makedirs(path, exist_ok=True)
-    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), eval_frames)
-    video.write_gif(os.path.join(path, f'openloop_{frames:09d}.gif'),
-                    video.openloop_grid(true, model), fps=10)
-  except OSError as e:
-    print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
+    with open('/proc/meminfo') as f:
+      for line in f:
+        if line.startswith('MemAvailable:'):
+          return int(line.split()[1]) * 1024
+  except OSError:
+    pass
+  return None
 
 
-def _compile_in_background(jitted, *example_args):
-  """A callable that runs `jitted`, compiled ahead of time in a background thread for
-  arguments shaped like `example_args` (XLA releases the GIL while it compiles). A failed
-  background compile falls back to compiling at the first call."""
-  import concurrent.futures
+def check_device_memory(cfg, env, facts: dict, n_dev: int):
+  """Prints the device and the replay's size; UsageError before a replay is allocated that
+  would not fit the device's memory (on a CPU: the machine's available memory, with room for
+  the copy its first update makes)."""
   import jax
-  specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), example_args)
-  pool = concurrent.futures.ThreadPoolExecutor(1)
-  future = pool.submit(lambda: jitted.lower(*specs).compile())
-  pool.shutdown(wait=False)
-
-  def call(*args):
-    try:
-      compiled = future.result()
-    except Exception:                     # noqa: BLE001 - the plain jit path reports it
-      return jitted(*args)
-    return compiled(*args)
-  return call
-
-
-def _prepare_logdir(path: str, resume: bool):
-  """Creates the logdir and proves it writable, before anything is compiled."""
-  if os.path.exists(path) and not os.path.isdir(path):
-    raise SystemExit(f'train.py: --logdir {path} exists and is not a directory')
-  has_run = os.path.isdir(os.path.join(path, 'checkpoints')) and os.listdir(os.path.join(path, 'checkpoints'))
-  if has_run and not resume:
-    raise SystemExit(f'train.py: {path} already holds a run; pass --resume to continue it or '
-                     'choose another --logdir')
-  if resume and not has_run:
-    raise SystemExit(f'train.py: --resume: no checkpoint in {path}')
-  try:
-    os.makedirs(path, exist_ok=True)
-    probe = os.path.join(path, '.write-test')
-    with open(probe, 'w') as f:
-      f.write('ok')
-    os.remove(probe)
-  except OSError as e:
-    raise SystemExit(f'train.py: --logdir {path} is not writable: {e}') from None
+  from mjx_kandreamer import replay
+  device = jax.devices()[0]
+  seeds, capacity = facts['seeds'], facts['replay_capacity_per_env']
+  mem = seeds * replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
+                              env.action_size, cfg.model.deter, cfg.model.stoch,
+                              jax.numpy.bfloat16)
+  print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
+        f'{capacity:,} steps x {cfg.train.num_envs} envs'
+        + (f' x {seeds} seeds' if seeds > 1 else '') + f' = {mem / 2**30:.2f} GiB', flush=True)
+  if n_dev > 1:
+    split = 'seeds' if seeds > 1 else 'environments and batch'
+    print(f'data-parallel over {n_dev} devices ({split} split); replay per device '
+          f'{mem / n_dev / 2**30:.2f} GiB', flush=True)
+    mem /= n_dev
+  if device.platform == 'cpu':
+    limit, need = host_memory_available(), 2 * mem
+  else:
+    limit, need = (device.memory_stats() or {}).get('bytes_limit'), mem / 0.8
+  if limit and need > limit:
+    raise UsageError(f'the replay needs {mem / 2**30:.1f} GiB but the '
+                     f'{"machine has" if device.platform == "cpu" else "device has"} '
+                     f'{limit / 2**30:.1f} GiB available: lower train.replay_capacity, '
+                     'train.num_envs, run.steps or --seeds')
 
 
-def _run_state(logdir: str, resume: bool, fresh: dict, seeds) -> dict:
-  """The run's fixed facts (replay capacity, seed count), written when it starts and read back
-  on --resume, so a resumed run keeps the buffer and the state shape its checkpoints hold."""
-  path = os.path.join(logdir, 'run_state.json')
-  if resume and os.path.exists(path):
-    with open(path) as f:
-      saved = json.load(f)
-    saved.setdefault('seeds', 1)
-    if seeds is not None and seeds != saved['seeds']:
-      raise SystemExit(f'train.py: --seeds {seeds}: the run in {logdir} was started with '
-                       f'--seeds {saved["seeds"]}')
-    return saved
-  fresh = dict(fresh, seeds=seeds or 1)
-  with open(path, 'w') as f:
-    json.dump(fresh, f)
-  return fresh
+def check_cpu_time(cfg, agent, seeds: int, allow_cpu: bool):
+  """On a CPU-only machine: prints the estimate; UsageError where it runs to hours and
+  --allow-cpu was not given."""
+  import jax
+  if jax.devices()[0].platform != 'cpu':
+    return
+  seconds, text = cpu_estimate(cfg, agent, seeds)
+  if seconds > 3600 and not allow_cpu:
+    raise UsageError(f'no GPU found, and on this CPU the run takes {text}. Pass --allow-cpu to '
+                     'train here anyway, or run it on a GPU')
+  print(f'train.py: no GPU found, training on the CPU. Estimate: {text}.', flush=True)
 
+
+# ---------------------------------------------------------------------- the run
 
 class Seeds:
   """How one program runs K independent seeds: with K > 1 the functions are vmapped over a
@@ -195,30 +331,6 @@ class Seeds:
     return [{k: v[i] for k, v in sums.items()} for i in range(self.n)] if self.n > 1 else [sums]
 
 
-def _check_replay_memory(cfg, env, capacity: int, seeds: Seeds, n_dev: int):
-  """Prints the device and the replay's size; stops before allocating a replay that would not
-  fit in the device's memory."""
-  import jax
-  from mjx_kandreamer import replay
-  device = jax.devices()[0]
-  mem = seeds.n * replay.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
-                                env.action_size, cfg.model.deter, cfg.model.stoch,
-                                jax.numpy.bfloat16)
-  print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
-        f'{capacity:,} steps x {cfg.train.num_envs} envs'
-        + (f' x {seeds.n} seeds' if seeds.n > 1 else '') + f' = {mem / 2**30:.2f} GiB', flush=True)
-  if n_dev > 1:
-    split = 'seeds' if seeds.n > 1 else 'environments and batch'
-    print(f'data-parallel over {n_dev} devices ({split} split); replay per device '
-          f'{mem / n_dev / 2**30:.2f} GiB', flush=True)
-    mem /= n_dev
-  limit = (device.memory_stats() or {}).get('bytes_limit')
-  if limit and mem > 0.8 * limit:
-    raise SystemExit(f'train.py: the replay needs {mem / 2**30:.1f} GiB but the device has '
-                     f'{limit / 2**30:.1f} GiB: lower train.replay_capacity, train.num_envs '
-                     'or --seeds')
-
-
 class Placement:
   """Where the state lives: one device (every field None), or sharded over a mesh of all of
   them (parallel.py): the state's shardings, the batch constraint and the jit placements."""
@@ -230,7 +342,7 @@ class Placement:
     try:
       parallel.check_divisible(cfg, n_dev, seeds.n)
     except ValueError as e:
-      raise SystemExit(f'train.py: {e}') from None
+      raise UsageError(str(e)) from None
     self.mesh = parallel.make_mesh() if n_dev > 1 else None
     self.shardings = self.constrain = None
     self.train_jit, self.update_jit = {}, {}
@@ -254,32 +366,51 @@ class Placement:
     return state if self.mesh is None else jax.device_put(state, self.shardings)
 
 
-def _restore(ckpt, state, logdir: str, placement: Placement):
-  """(state, host counters) of the newest readable checkpoint, or SystemExit."""
-  from mjx_kandreamer import checkpoint
+def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
+  """(state, host counters) of the newest readable checkpoint. The metric lines past it are
+  dropped, so that the resumed run writes none twice."""
+  from mjx_kandreamer import checkpoint, logger
   try:
     restored = ckpt.restore(state)
   except checkpoint.StateMismatch as e:
-    raise SystemExit(f'train.py: --resume: {e}') from None
+    raise UsageError(f'--resume: {e}') from None
   if restored is None:
-    raise SystemExit(f'train.py: --resume: no readable checkpoint in {logdir}')
+    raise UsageError(f'--resume: no readable checkpoint in {logdir}')
   state, host, step = restored
-  print(f'resumed from checkpoint at {step:,} env frames', flush=True)
+  dropped = sum(logger.drop_after(p, step) for p in log_paths)
+  print(f'resumed from checkpoint at {step:,} env frames'
+        + (f' ({dropped} metric lines past it dropped)' if dropped else ''), flush=True)
   return placement.put(state), host
 
 
-class Programs:
-  """The run's jitted programs: the training call (`iterations` loop iterations), the
-  host-driven update (impl.fuse_updates = false), evaluation and the open-loop video."""
+def largest_divisor(n: int, at_most: int) -> int:
+  return max(d for d in range(1, min(n, at_most) + 1) if n % d == 0)
 
-  def __init__(self, cfg, agent, env, seeds: Seeds, placement: Placement, iterations: int, state):
+
+def merge_sums(a: dict | None, b: dict) -> dict:
+  """Metric sums of two calls (host numpy values, any leading seed axis): added, the return
+  maximum maxed."""
+  import numpy as np
+  if a is None:
+    return b
+  return {k: (np.maximum(a[k], b[k]) if k == 'episode_return_max' else a[k] + b[k]) for k in b}
+
+
+class Programs:
+  """The run's jitted programs: the training call (`chunk` loop iterations, compiled in the
+  background so that a signal can stop the run while it compiles), the host-driven update
+  (impl.fuse_updates = false), evaluation and the open-loop video."""
+
+  def __init__(self, cfg, agent, env, seeds: Seeds, placement: Placement, chunk: int, state):
     import jax
     from mjx_kandreamer import loop
     b = seeds.batched
-    self.fused = cfg.impl.fuse_updates
-    self.train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, iterations, self.fused,
-                                                     placement.constrain)),
-                              donate_argnums=0, **placement.train_jit)
+    self.cfg, self.chunk, self.fused = cfg, chunk, cfg.impl.fuse_updates
+    train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, chunk, self.fused,
+                                                placement.constrain)),
+                         donate_argnums=0, **placement.train_jit)
+    self._compiling = _compile_in_background(train_step, state)
+    self.train_step = None
     self.update_step = (None if self.fused else jax.jit(
         b(loop.make_update_step(agent, cfg, placement.constrain)), donate_argnums=0,
         **placement.update_jit))
@@ -292,20 +423,73 @@ class Programs:
       # stalling the run at the first evaluation.
       key = seeds.fold_in(seeds.k_eval, 0)
       if self.evaluate is not None:
-        self.evaluate = _compile_in_background(self.evaluate, state.agent.params, key)
+        self.evaluate = _run_compiled(self.evaluate, _compile_in_background(
+            self.evaluate, state.agent.params, key))
       if self.openloop is not None:
-        self.openloop = _compile_in_background(self.openloop, state.agent.params, state.replay,
-                                               key)
+        self.openloop = _run_compiled(self.openloop, _compile_in_background(
+            self.openloop, state.agent.params, state.replay, key))
 
-  def call(self, state, cfg):
-    """One training call, and with host-driven updates the updates it made due."""
+  def compiled(self, stop: Stop, on_stop):
+    """Waits for the training call's compilation, checking for a signal."""
+    if self.train_step is None:
+      self.train_step = stop.wait(self._compiling, 'compiling', on_stop)
+
+  def call(self, state, iterations: int, stop: Stop):
+    """`iterations` loop iterations as calls of `chunk` (and with host-driven updates the
+    updates they made due); stops early at a signal. Returns (state, host metric sums,
+    iterations done)."""
     import jax
     from mjx_kandreamer import loop
-    state, sums = self.train_step(state)
-    if not self.fused:
-      for _ in range(loop.due_updates(state, cfg)):
-        state, sums = self.update_step(state, sums)
-    return state, jax.device_get(sums)
+    sums, done = None, 0
+    while done < iterations:
+      state, chunk_sums = self.train_step(state)
+      if not self.fused:
+        for _ in range(loop.due_updates(state, self.cfg)):
+          state, chunk_sums = self.update_step(state, chunk_sums)
+      while not all(x.is_ready() for x in jax.tree_util.tree_leaves(chunk_sums)):
+        time.sleep(0.01)            # the call runs on; a signal is noted meanwhile
+      sums, done = merge_sums(sums, jax.device_get(chunk_sums)), done + self.chunk
+      if stop.signum is not None:
+        break
+    return state, sums, done
+
+
+def _compile_in_background(jitted, *example_args):
+  """A future of `jitted` compiled ahead of time for arguments shaped like `example_args`, in
+  a background thread (XLA releases the GIL while it compiles)."""
+  import jax
+  specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(
+      x, 'sharding', None)), example_args)
+  pool = concurrent.futures.ThreadPoolExecutor(1)
+  future = pool.submit(lambda: jitted.lower(*specs).compile())
+  pool.shutdown(wait=False)
+  return future
+
+
+def _run_compiled(jitted, future):
+  """A callable that runs the compiled program of `future`, or `jitted` where that compile
+  failed (the plain jit path then reports the error)."""
+  def call(*args):
+    try:
+      compiled = future.result()
+    except Exception:                     # noqa: BLE001
+      return jitted(*args)
+    return compiled(*args)
+  return call
+
+
+def write_videos(logdir: str, frames: int, eval_frames, true, model):
+  """videos/eval_FRAMES.gif (env 0's eval episode) and videos/openloop_FRAMES.gif. A failed
+  write warns and training goes on: a video is never worth the run."""
+  from mjx_kandreamer import video
+  path = os.path.join(logdir, 'videos')
+  try:
+    os.makedirs(path, exist_ok=True)
+    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), eval_frames)
+    video.write_gif(os.path.join(path, f'openloop_{frames:09d}.gif'),
+                    video.openloop_grid(true, model), fps=10)
+  except OSError as e:
+    print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
 
 
 def _seed_metrics(cfg, sums: dict, dt: float, fps: float, wall_s: float, counts: dict,
@@ -331,15 +515,20 @@ def _seed_metrics(cfg, sums: dict, dt: float, fps: float, wall_s: float, counts:
 
 def _write_logs(logs, frames: int, rows: list, evaluated, fps: float):
   """Each seed's metric line (with the eval return where one ran) and videos; the progress
-  bar with the seeds' mean training return."""
+  bar with the seeds' mean training and eval returns."""
   for i, (log, metrics) in enumerate(zip(logs, rows)):
     if evaluated is not None:
       metrics['eval/return'] = float(evaluated[0][i].mean())
     log.write(frames, metrics)
     if evaluated is not None and evaluated[1] is not None:
       write_videos(log.logdir, frames, *evaluated[1][i])
-  known = [m['train/return'] for m in rows if m['train/return'] is not None]
-  logs[0].progress(frames, sum(known) / len(known) if known else None, fps)
+  mean = lambda key: _mean([m.get(key) for m in rows])
+  logs[0].progress(frames, mean('train/return'), mean('eval/return'), fps)
+
+
+def _mean(values):
+  known = [v for v in values if v is not None]
+  return sum(known) / len(known) if known else None
 
 
 def _evaluate(programs: Programs, state, seeds: Seeds, host: dict, cfg):
@@ -358,118 +547,156 @@ def _nonfinite_seeds(state, seeds: Seeds) -> list:
   return [s for s, flag in zip(seeds.ids, seeds.split(state.nonfinite)) if flag]
 
 
-def _on_signals():
-  """Records SIGINT / SIGTERM in the returned dict (the loop stops at its next check) and
-  returns (record, restore)."""
-  stop = {'signal': None}
-  def on_signal(signum, frame):
-    stop['signal'] = signum
-  old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-  return stop, lambda: [signal.signal(s, h) for s, h in old.items()]
 
 
-def train(cfg, logdir: str, resume: bool, seeds: int | None = None) -> int:
-  """Trains `seeds` independent agents (seeds run.seed, run.seed + 1, ...) in one program:
-  with several, the state gets a leading seed axis (vmap) and each seed logs to seedN/.
-  Returns the exit status: 0 done, 3 a non-finite update, 130 / 143 stopped by a signal."""
+# ---------------------------------------------------------------------- training
+
+
+def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -> int:
+  """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
+  program: with several, the state gets a leading seed axis (vmap) and each seed logs to
+  seedN/. Returns the exit status (train.py's docstring)."""
   import jax
   from mjx_kandreamer import checkpoint, config, logger, loop
-  from mjx_kandreamer.agent import Agent
-
   frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
-  total_iters = -(-cfg.run.steps // frames_per_iter)
-  iters_per_call = max(1, cfg.run.log_every // frames_per_iter)
-  env = make_env(cfg)
-  agent = Agent(cfg, env.action_size)
-  facts = _run_state(logdir, resume, {'replay_capacity_per_env': loop.replay_capacity(
-      cfg, total_iters * cfg.train.num_envs)}, seeds)
-  capacity, run_seeds = facts['replay_capacity_per_env'], Seeds(
-      [cfg.run.seed + i for i in range(facts['seeds'])])
-  init = run_seeds.batched(lambda k: loop.init_state(agent, env, cfg, capacity, k))
+  total_iters = total_iterations(cfg)
+  iters_per_log = max(1, cfg.run.log_every // frames_per_iter)
+  run_seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
+  init = run_seeds.batched(lambda k: loop.init_state(agent, env, cfg,
+                                                     facts['replay_capacity_per_env'], k))
   placement = Placement(cfg, run_seeds, init)
-  _check_replay_memory(cfg, env, capacity, run_seeds, jax.device_count())
-  if jax.devices()[0].platform == 'cpu':
-    print('train.py: no GPU found, training on the CPU. ' + cpu_estimate(cfg, agent, run_seeds.n),
-          flush=True)
-  state = placement.init(init, run_seeds.k_init)
   ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
+  if not resume:
+    with open(os.path.join(logdir, 'run_state.json'), 'w') as f:
+      json.dump(facts, f)
+
+  def on_stop(what):
+    kept = ckpt.steps()
+    if not kept and not resume:          # nothing was trained: the logdir holds no run
+      os.remove(os.path.join(logdir, 'run_state.json'))
+    quit_now(stop.status, f'signal {stop.signum} while {what}: nothing new saved; '
+             + (f'the last checkpoint ({kept[-1]:,} env frames) is kept' if kept
+                else 'no checkpoint yet'))
+
+  pool = concurrent.futures.ThreadPoolExecutor(1)    # initialised aside, so a signal is heard
+  state = stop.wait(pool.submit(placement.init, init, run_seeds.k_init), 'initialising', on_stop)
+  pool.shutdown(wait=False)
+  log_dirs = ([logdir] if run_seeds.n == 1 else
+              [os.path.join(logdir, f'seed{s}') for s in run_seeds.ids])
   host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
   if resume:
-    state, host = _restore(ckpt, state, logdir, placement)
+    state, host = restore(ckpt, state, logdir, placement,
+                          [os.path.join(d, 'metrics.jsonl') for d in log_dirs])
   # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
   with open(os.path.join(logdir, 'config.json'), 'w') as f:
     f.write(config.to_json(cfg))
   counts = agent.param_counts(run_seeds.first(state.agent.params))
-  programs = Programs(cfg, agent, env, run_seeds, placement, iters_per_call, state)
-  logs = ([logger.Logger(logdir, cfg.run.steps, seed=run_seeds.ids[0])] if run_seeds.n == 1 else
-          [logger.Logger(os.path.join(logdir, f'seed{s}'), cfg.run.steps, seed=s)
-           for s in run_seeds.ids])
-  stop, restore_signals = _on_signals()
-  status = 0
+  programs = Programs(cfg, agent, env, run_seeds, placement,
+                      largest_divisor(iters_per_log, cfg.impl.call_iterations), state)
+  logs = [logger.Logger(d, cfg.run.steps, seed=s) for d, s in zip(log_dirs, run_seeds.ids)]
+
+  status, box = 0, {'state': state}        # the state moves on in box (its buffers are donated)
   try:
-    while host['iterations'] < total_iters:
-      t0 = time.time()
-      state, sums = programs.call(state, cfg)
-      dt = time.time() - t0
-      bad = _nonfinite_seeds(state, run_seeds)
-      if bad:
-        print(f'\ntrain.py: a non-finite loss or gradient (seed {", ".join(map(str, bad))}) at '
-              f'about {(host["iterations"] + iters_per_call) * frames_per_iter:,} env frames; '
-              f'stopping. The last good checkpoint is kept ({ckpt.steps()[-1:] or "none yet"}).',
-              file=sys.stderr)
-        status = 3
-        break
-      host['iterations'] += iters_per_call
-      host['wall_s'] += dt
-      frames = host['iterations'] * frames_per_iter
-      last = host['iterations'] >= total_iters
-      due = lambda every: every and frames // every > (frames - iters_per_call * frames_per_iter) // every
-      fps = iters_per_call * frames_per_iter / dt
-      peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
-      evaluated = (_evaluate(programs, state, run_seeds, host, cfg)
-                   if programs.evaluate is not None and (due(cfg.run.eval_every) or last)
-                   else None)
-      rows = [_seed_metrics(cfg, seed_sums, dt, fps, host['wall_s'], counts, peak)
-              for seed_sums in run_seeds.sums(sums)]
-      _write_logs(logs, frames, rows, evaluated, fps)
-      if due(cfg.run.checkpoint_every) or last or stop['signal']:
-        ckpt.save(frames, state, host)
-      if stop['signal']:
-        print(f'\ntrain.py: signal {stop["signal"]}: checkpoint saved at {frames:,} env frames',
-              file=sys.stderr)
-        status = 130 if stop['signal'] == signal.SIGINT else 143
-        break
+    programs.compiled(stop, on_stop)
+    while host['iterations'] < total_iters and status == 0:
+      status = _one_log_interval(cfg, programs, box, host, run_seeds, logs, ckpt, counts, stop,
+                                 iters_per_log)
   finally:
-    restore_signals()
     for log in logs:
       log.close()
     ckpt.close()
+  if status == 0:
+    _report_done(cfg, logdir, host, logs[0])
   return status
+
+
+def _one_log_interval(cfg, programs, box, host, run_seeds, logs, ckpt, counts, stop,
+                      iters_per_log) -> int:
+  """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due.
+  Returns the exit status so far (0: go on)."""
+  import jax
+  frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
+  t0 = time.time()
+  box['state'], sums, done = programs.call(box['state'], iters_per_log, stop)
+  dt = time.time() - t0
+  bad = _nonfinite_seeds(box['state'], run_seeds)
+  if bad:
+    print(f'\ntrain.py: a non-finite loss or gradient (seed {", ".join(map(str, bad))}) at '
+          f'about {(host["iterations"] + done) * frames_per_iter:,} env frames; stopping. The '
+          f'last good checkpoint is kept ({ckpt.steps()[-1:] or "none yet"}).', file=sys.stderr)
+    return 3
+  host['iterations'] += done
+  host['wall_s'] += dt
+  frames = host['iterations'] * frames_per_iter
+  last = host['iterations'] >= total_iterations(cfg)
+  due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
+  fps = done * frames_per_iter / dt
+  peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
+  evaluated = (_evaluate(programs, box['state'], run_seeds, host, cfg)
+               if programs.evaluate is not None and stop.signum is None
+               and (due(cfg.run.eval_every) or last) else None)
+  rows = [_seed_metrics(cfg, seed_sums, dt, fps, host['wall_s'], counts, peak)
+          for seed_sums in run_seeds.sums(sums)]
+  _write_logs(logs, frames, rows, evaluated, fps)
+  if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
+    ckpt.save(frames, box['state'], host)
+  if stop.signum is not None:
+    print(f'\ntrain.py: signal {stop.signum}: checkpoint saved at {frames:,} env frames',
+          file=sys.stderr)
+    return stop.status
+  return 0
+
+
+def _report_done(cfg, logdir: str, host: dict, log):
+  frames = host['iterations'] * cfg.train.num_envs * cfg.env.action_repeat
+  ret = log.last_eval
+  print(f'\ntrain.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
+        + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}',
+        flush=True)
 
 
 def main(argv=None):
   args = parse_args(argv)
-  from mjx_kandreamer import agent, config
-  overrides = list(args.overrides)
-  if args.steps is not None:
-    overrides.append(f'run.steps={args.steps}')
-  if args.seed is not None:
-    overrides.append(f'run.seed={args.seed}')
+  stop = Stop()
   try:
-    cfg = config.load(args.config, overrides)
-    agent.check_config(cfg)
-  except config.ConfigError as e:
-    print(f'train.py: config error: {e}', file=sys.stderr)
+    return _main(args, stop)
+  except UsageError as e:
+    print(f'train.py: {e}', file=sys.stderr)
     return 2
+  finally:
+    if stop.signum is None:      # after a stop, a late second signal still quits quietly
+      stop.restore()
+
+
+def _main(args, stop: Stop) -> int:
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import checkpoint, config
+  if args.seeds is not None and args.seeds < 1:
+    raise UsageError(f'--seeds {args.seeds}: must be >= 1')
+  try:
+    cfg = load_config(args)
+    agent_lib.check_config(cfg)
+  except config.ConfigError as e:
+    raise UsageError(f'config error: {e}') from None
   if args.dry_run:
     dry_run(cfg)
     return 0
   logdir = args.logdir or os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
-  if args.seeds is not None and args.seeds < 1:
-    print(f'train.py: --seeds {args.seeds}: must be >= 1', file=sys.stderr)
-    return 2
-  _prepare_logdir(logdir, args.resume)
-  return train(cfg, logdir, args.resume, args.seeds)
+  check_logdir(logdir, args.resume)
+  newest = checkpoint_steps(logdir)[-1:]
+  if (args.resume and newest[0] >= cfg.run.steps
+      and checkpoint.intact(os.path.join(logdir, 'checkpoints', str(newest[0])))):
+    print(f'train.py: the run in {logdir} is complete ({newest[0]:,} env frames of run.steps = '
+          f'{cfg.run.steps:,}); nothing to do (--steps N continues it)')
+    return 0
+  import jax
+  env = make_env(cfg)
+  agent = agent_lib.Agent(cfg, env.action_size)
+  facts = run_facts(cfg, logdir, args.resume, args.seeds)
+  check_cpu_time(cfg, agent, facts['seeds'], args.allow_cpu)
+  check_device_memory(cfg, env, facts, jax.device_count())
+  prepare_logdir(logdir)
+  return train(cfg, env, agent, logdir, args.resume, facts, stop)
 
 
 if __name__ == '__main__':

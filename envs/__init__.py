@@ -4,9 +4,28 @@ Each task is an `envs.base.PixelEnv` subclass in its own file (the episode proto
 relies on is written once there) and a line in _TASKS.
 """
 
+import contextlib
 import inspect
+import io
+import re
+import sys
 
-from envs.walker import Walker
+
+def _import_mjx_quietly():
+  """Imports MuJoCo MJX, dropping the two lines it prints when its optional Warp backend is not
+  installed ("Failed to import warp: No module named 'warp'", and mujoco_warp's): this project
+  uses MJX's JAX backend. Anything else MJX prints is passed on."""
+  out = io.StringIO()
+  with contextlib.redirect_stdout(out):
+    import mujoco.mjx  # noqa: F401
+  for line in out.getvalue().splitlines():
+    if not re.fullmatch(r"Failed to import (mujoco_)?warp: No module named '(mujoco_)?warp'", line):
+      print(line, file=sys.stdout)
+
+
+_import_mjx_quietly()
+
+from envs.walker import Walker  # noqa: E402
 
 _TASKS = {
     'walker_stand': (Walker, {'task': 'stand'}),

@@ -11,6 +11,7 @@ Policies: random (uniform in [-1, 1]), zero, sine (a fixed gait-like open-loop p
 
 import argparse
 import os
+import sys
 import time
 
 import jax
@@ -78,9 +79,13 @@ def main(argv=None):
   if args.num_envs < 1 or args.steps < 1:
     p.error('--num-envs and --steps must be positive')
   out_dir = os.path.dirname(os.path.abspath(args.out))
-  os.makedirs(out_dir, exist_ok=True)
-  if not os.access(out_dir, os.W_OK):
-    p.error(f'--out: cannot write to {out_dir}')
+  try:
+    os.makedirs(out_dir, exist_ok=True)
+    if not os.access(out_dir, os.W_OK):
+      raise PermissionError('not writable')
+  except OSError as e:
+    print(f'envs.collect: --out {args.out}: cannot write to {out_dir}: {e}', file=sys.stderr)
+    return 2
 
   env = envs.make(args.env, action_repeat=args.action_repeat, image_size=args.image_size,
                   render_backend=args.render_backend)
@@ -103,7 +108,8 @@ def main(argv=None):
   if resets:
     print(f'{resets} episodes restarted after non-finite physics')
   print(f'wrote {args.out}')
+  return 0
 
 
 if __name__ == '__main__':
-  main()
+  sys.exit(main())

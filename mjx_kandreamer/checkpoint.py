@@ -1,9 +1,13 @@
 """Checkpoints of the whole TrainState with orbax-checkpoint's CheckpointManager.
 
 `save` writes the state and a small JSON of host-side counters, waits until the write is
-complete (so a crash right after keeps it), and keeps the last `keep`. `restore` tries the
-newest checkpoint first and falls back to older ones, with a warning, when one is truncated or
-corrupt. A non-finite state is never saved (the loop refuses before calling `save`).
+complete (so a crash right after keeps it), then writes a manifest of the step's files and
+their sizes, and keeps the last `keep`. Orbax writes a step into a temporary folder and renames
+it when complete, so a kill during a save leaves no step that restores wrong. `restore` tries
+the newest checkpoint first; one whose files do not match its manifest, or that orbax cannot
+read, is moved aside into `<checkpoints>_corrupt/` (never deleted), reported in one line, and
+the previous one is tried. A non-finite state is never saved (the loop refuses before calling
+`save`).
 
 The state is stored as its non-empty leaves keyed by position (orbax cannot store zero-size
 arrays, and mjx.Data has some); restoring fills them into a template state of the same
@@ -15,8 +19,10 @@ before any array is read, instead of looking like a corrupt checkpoint.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
-import warnings
+import shutil
+import sys
 
 import jax
 import orbax.checkpoint as ocp
@@ -33,12 +39,40 @@ def structure_digest(state) -> str:
   return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+MANIFEST = 'manifest.json'
+
+
+def _files(folder: str) -> dict:
+  """{path relative to folder: size in bytes} of every file below `folder` but the manifest."""
+  out = {}
+  for root, _, names in os.walk(folder):
+    for name in names:
+      path = os.path.join(root, name)
+      rel = os.path.relpath(path, folder)
+      if not rel.startswith(MANIFEST):
+        out[rel] = os.path.getsize(path)
+  return out
+
+
+def intact(folder: str) -> bool:
+  """Whether a step folder's files are those its manifest lists, with their sizes (True where
+  the step has no manifest: orbax's own read decides then)."""
+  path = os.path.join(folder, MANIFEST)
+  if not os.path.isfile(path):
+    return True
+  try:
+    with open(path) as f:
+      return json.load(f) == _files(folder)
+  except ValueError:
+    return False
+
+
 class Checkpointer:
 
   def __init__(self, directory: str, keep: int):
     self.directory = os.path.abspath(directory)
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
-    self.manager = ocp.CheckpointManager(self.directory, options=options)
+    self.options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+    self.manager = ocp.CheckpointManager(self.directory, options=self.options)
 
   def steps(self) -> list[int]:
     return sorted(self.manager.all_steps())
@@ -49,6 +83,30 @@ class Checkpointer:
     self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(payload),
                                                     meta=ocp.args.JsonSave(meta)), force=True)
     self.manager.wait_until_finished()
+    folder = self._folder(step)
+    if os.path.isdir(folder):
+      files, tmp = _files(folder), os.path.join(folder, MANIFEST + '.tmp')
+      with open(tmp, 'w') as f:
+        json.dump(files, f)
+      os.replace(tmp, os.path.join(folder, MANIFEST))
+
+  def _folder(self, step: int) -> str:
+    return os.path.join(self.directory, str(step))
+
+  def intact(self, step: int) -> bool:
+    return intact(self._folder(step))
+
+  def move_aside(self, step: int, why: str):
+    """Moves a corrupt step into <directory>_corrupt/ and says so in one line."""
+    dest_root = self.directory + '_corrupt'
+    os.makedirs(dest_root, exist_ok=True)
+    dest, n = os.path.join(dest_root, str(step)), 1
+    while os.path.exists(dest):
+      dest, n = os.path.join(dest_root, f'{step}.{n}'), n + 1
+    shutil.move(self._folder(step), dest)
+    print(f'checkpoint: step {step} is corrupt ({why}); moved to {dest}', file=sys.stderr,
+          flush=True)
+    self.manager.reload()
 
   def restore(self, template):
     """(state, meta, step) of the newest readable checkpoint, or None if there is none.
@@ -59,6 +117,9 @@ class Checkpointer:
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, payload)
     digest = structure_digest(template)
     for step in reversed(self.steps()):
+      if not self.intact(step):
+        self.move_aside(step, 'its files differ from its manifest')
+        continue
       try:
         meta = dict(self.manager.restore(step, args=ocp.args.Composite(
             meta=ocp.args.JsonRestore())).meta)
@@ -73,9 +134,8 @@ class Checkpointer:
         return jax.tree_util.tree_unflatten(treedef, filled), meta, step
       except StateMismatch:
         raise
-      except Exception as e:  # a truncated or corrupt checkpoint: fall back to the previous one
-        warnings.warn(f'checkpoint {step} in {self.directory} is unreadable ({type(e).__name__}: '
-                      f'{str(e)[:200]}); trying the previous one')
+      except Exception as e:  # noqa: BLE001 - unreadable: move it aside, try the previous one
+        self.move_aside(step, f'{type(e).__name__}: {str(e).splitlines()[0][:160]}')
     return None
 
   def close(self):

@@ -164,6 +164,7 @@ class ImplConfig:
   observe_unroll: int
   imagine_unroll: int
   fuse_updates: bool
+  call_iterations: int
   decoder_subpixel: bool
   render_backend: str
   physics_precision: str
@@ -325,7 +326,8 @@ def _check_values(cfg: Config):
   if cfg.impl.observe_impl == 'manual' and cfg.model.obs_layers != 1:
     raise ConfigError(f'impl.observe_impl "manual" computes one posterior layer; '
                       f'model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
-  for k in ('observe_unroll', 'imagine_unroll', 'solver_iterations', 'ls_iterations'):
+  for k in ('observe_unroll', 'imagine_unroll', 'call_iterations', 'solver_iterations',
+            'ls_iterations'):
     if getattr(cfg.impl, k) < 1:
       raise ConfigError(f'impl.{k}: must be >= 1')
   for k in ('steps', 'log_every', 'checkpoint_every', 'keep_checkpoints', 'eval_episodes'):
@@ -350,6 +352,38 @@ def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:
   cfg = _build(Config, raw, '')
   _check_values(cfg)
   return cfg
+
+
+def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
+  """The config a run wrote to its logdir (config.json), with dotted `overrides` applied."""
+  try:
+    with open(path) as f:
+      raw = json.load(f)
+  except (OSError, ValueError) as e:
+    raise ConfigError(f'{path}: cannot read the run\'s config: {e}') from None
+  name = raw.pop('name', None)
+  if not isinstance(name, str):
+    raise ConfigError(f'{path}: no "name" in the run\'s config')
+  for o in overrides:
+    raw = apply_override(raw, o)
+  raw['name'] = name
+  try:
+    cfg = _build(Config, raw, '')
+  except ConfigError as e:
+    raise ConfigError(f'{path}: {e}') from None
+  _check_values(cfg)
+  return cfg
+
+
+def differences(a: Config, b: Config) -> list[str]:
+  """The dotted keys whose values differ between two configs (the description aside)."""
+  def flat(d, prefix=''):
+    out = {}
+    for k, v in d.items():
+      out.update(flat(v, f'{prefix}{k}.') if isinstance(v, dict) else {prefix + k: v})
+    return out
+  fa, fb = flat(to_dict(a)), flat(to_dict(b))
+  return sorted(k for k in set(fa) | set(fb) if k != 'description' and fa.get(k) != fb.get(k))
 
 
 def to_dict(cfg: Config) -> dict:

@@ -210,6 +210,7 @@ def by_config(summaries_and_runs) -> list[dict]:
     out.append({
         'config': config, 'seeds': len(rows),
         'final_mean': mean(finals), 'final_std': float(np.std(finals)) if finals else None,
+        'finals': len(finals),
         'reached': len(reached),
         'frames_to_threshold': mean([r['frames_to_threshold'] for r in reached]),
         'hours_to_threshold': mean([r['hours_to_threshold'] for r in reached]),

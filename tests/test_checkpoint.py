@@ -2,7 +2,6 @@
 error for a state of another structure."""
 
 import os
-import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 from mjx_kandreamer import checkpoint
 
 
-def test_restore_falls_back_past_corrupt_and_refuses_another_structure(tmp_path):
+def test_restore_falls_back_past_corrupt_and_refuses_another_structure(tmp_path, capsys):
   ckpt = checkpoint.Checkpointer(str(tmp_path), keep=3)
   template = {'a': jnp.ones(3), 'b': jnp.zeros((2, 2)), 'empty': jnp.zeros((0,))}
   ckpt.save(1, template, {'frames': 1})
@@ -24,13 +23,34 @@ def test_restore_falls_back_past_corrupt_and_refuses_another_structure(tmp_path)
     ckpt.restore({'a': jnp.ones(4), 'b': jnp.zeros((2, 2)), 'empty': jnp.zeros((0,))})
   with pytest.raises(checkpoint.StateMismatch):
     ckpt.restore({'a': jnp.ones(3), 'b': jnp.zeros((2, 2))})
-  # The newest checkpoint's arrays lost: it warns and restores the one before.
+  # The newest checkpoint's arrays lost: it is moved aside, said in one line, and the one
+  # before is restored.
   for root, _, files in os.walk(os.path.join(str(tmp_path), '2')):
     if 'state' in root:
       for f in files:
         os.remove(os.path.join(root, f))
-  with warnings.catch_warnings(record=True) as caught:
-    warnings.simplefilter('always')
-    state, meta, step = ckpt.restore(template)
+  state, meta, step = ckpt.restore(template)
   assert (step, meta) == (1, {'frames': 1})
-  assert any('unreadable' in str(w.message) for w in caught)
+  err = capsys.readouterr().err
+  assert err.count('\n') == 1 and 'checkpoint: step 2 is corrupt' in err
+  assert os.path.isdir(str(tmp_path) + '_corrupt/2') and ckpt.steps() == [1]
+
+
+def test_a_step_orbax_cannot_read_is_moved_aside_and_a_half_written_one_is_never_read(tmp_path,
+                                                                                     capsys):
+  # Without a manifest to compare (a step saved before manifests), orbax's read decides. A save
+  # killed midway leaves only orbax's temporary folder, which no restore lists.
+  ckpt = checkpoint.Checkpointer(str(tmp_path), keep=3)
+  template = {'a': jnp.ones(3)}
+  ckpt.save(1, template, {'frames': 1})
+  ckpt.save(2, {'a': jnp.full(3, 2.0)}, {'frames': 2})
+  os.remove(os.path.join(str(tmp_path), '2', checkpoint.MANIFEST))
+  for root, _, files in os.walk(os.path.join(str(tmp_path), '2', 'state')):
+    for f in files:
+      os.remove(os.path.join(root, f))
+  os.makedirs(os.path.join(str(tmp_path), '3.orbax-checkpoint-tmp-1', 'state'))
+  ckpt = checkpoint.Checkpointer(str(tmp_path), keep=3)
+  assert ckpt.steps() == [1, 2]
+  state, meta, step = ckpt.restore(template)
+  assert (step, meta) == (1, {'frames': 1})
+  assert capsys.readouterr().err.count('checkpoint: step 2 is corrupt') == 1

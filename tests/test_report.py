@@ -60,7 +60,7 @@ def test_report_writes_figures_and_table(tmp_path, capsys):
   assert 'fkan_pred (seed 0)' in capsys.readouterr().out
   # Table 1's form: per config over seeds (baseline: finals 700 and 650).
   assert '| baseline | 2 | 675.0 +- 25.0 | 0/2 | - | - |' in table
-  assert '| fkan_pred | 1 | 920.0 +- 0.0 | 1/1 | 3,000 | 0.30 |' in table
+  assert '| fkan_pred | 1 | 920.0 | 1/1 | 3,000 | 0.30 |' in table       # one seed: no +- 0
 
 
 def test_report_marks_runs_the_sweep_saw_diverge(tmp_path):
@@ -126,3 +126,25 @@ def test_official_reference_holds_the_score_files_ten_seeds():
   assert (first[0], np.median(first), first[-1]) == (130_000, 190_000, 330_000)
   with pytest.raises(ValueError, match='no point at 255000'):
     ref.at(255_000)
+
+
+def test_a_one_point_run_is_drawn_with_markers_on_its_own_axis(tmp_path):
+  # The README's smoke run: one eval point at 1,200 frames. Its point is a marker, the axis
+  # spans the run (the reference clipped to it), the time axis is in minutes.
+  import matplotlib
+  matplotlib.use('Agg')
+  os.makedirs(tmp_path / 'r')
+  with open(tmp_path / 'r' / 'config.json', 'w') as f:
+    json.dump({'name': 'smoke'}, f)
+  with open(tmp_path / 'r' / 'metrics.jsonl', 'w') as f:
+    f.write(json.dumps({'env_frames': 1200, 'eval/return': 26.8, 'perf/wall_s': 146.0}) + '\n')
+  (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
+  colours = report._colours([run])
+  fig, ax = report.return_figure([run], False, 0.8, colours, True)
+  assert ax.lines[0].get_marker() == 'o' and ax.get_xlim()[1] <= 1.05 * 1200 + 1e-6
+  assert ax.get_ylabel()
+  fig, ax = report.return_figure([run], True, 0.8, colours, True)
+  assert ax.get_xlabel() == 'minutes (training)' and ax.lines[0].get_marker() == 'o'
+  np.testing.assert_allclose(ax.lines[0].get_xdata(), [146.0 / 60])
+  assert report.main([str(tmp_path / 'r'), '--out', str(tmp_path / 'figs')]) == 0
+  assert '| smoke | 1 | 26.8 | 0/1 |' in (tmp_path / 'figs' / 'table.md').read_text()

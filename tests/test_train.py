@@ -3,6 +3,7 @@ two devices against one, the non-finite guard and the bad-input errors."""
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -49,32 +50,45 @@ def test_metrics_config_and_checkpoints(full_run):
 
 
 @pytest.mark.xdist_group('full_run')
-def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
-  # The full run's logdir as it stood after 160 frames: its checkpoint 160, its metrics to 160.
+def test_resume_past_a_truncated_checkpoint_reproduces_the_uninterrupted_run(full_run, tmp_path,
+                                                                            capsys):
+  # The newest checkpoint truncated (its largest file cut to 1000 bytes): the resume moves it
+  # aside in one line, restores 160 with the run's own config (no --config), drops the metric
+  # line of 240 and retrains it to the uninterrupted run's numbers, writing each line once.
   logdir = str(tmp_path / 'resumed')
   shutil.copytree(full_run, logdir)
-  shutil.rmtree(os.path.join(logdir, 'checkpoints', '240'))
-  rows = _metrics(logdir)
-  with open(os.path.join(logdir, 'metrics.jsonl'), 'w') as f:
-    f.writelines(json.dumps(r) + '\n' for r in rows if r['env_frames'] <= 160)
-  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume']) == 0
+  step = os.path.join(logdir, 'checkpoints', '240')
+  largest = max((os.path.join(r, f) for r, _, fs in os.walk(step) for f in fs), key=os.path.getsize)
+  os.truncate(largest, 1000)
+  assert train.main(['--logdir', logdir, '--resume']) == 0
+  out = capsys.readouterr()
+  assert 'checkpoint: step 240 is corrupt (its files differ from its manifest); moved to' in out.err
+  assert 'resumed from checkpoint at 160 env frames (1 metric lines past it dropped)' in out.out
+  assert os.path.isdir(os.path.join(logdir, 'checkpoints_corrupt', '240'))
   a, b = _metrics(full_run)[-1], _metrics(logdir)[-1]
-  assert b['env_frames'] == 240 and len(_metrics(logdir)) == 3
+  assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160, 240]
   for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
     np.testing.assert_allclose(b[key], a[key], rtol=1e-4, err_msg=key)
+  assert train.main(['--logdir', logdir, '--resume']) == 0          # now complete: says so
+  assert 'is complete (240 env frames of run.steps = 240); nothing to do' in capsys.readouterr().out
 
 
 @pytest.mark.xdist_group('full_run')
-def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run, tmp_path):
+def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run, tmp_path,
+                                                                      capsys):
   """A resume whose config gives the state another structure (here a wider reward head)
-  stops with a clear error; the run's config, metrics and
-  checkpoints stay as they were."""
+  stops with a clear error; so does a --config other than the run's own; the run's config,
+  metrics and checkpoints stay as they were."""
   logdir = str(tmp_path / 'other')
   shutil.copytree(full_run, logdir)
   before = {name: open(os.path.join(logdir, name)).read() for name in ('config.json', 'metrics.jsonl')}
-  with pytest.raises(SystemExit, match='another structure.*model sizes'):
-    train.main(TINY + ['--steps', '320', '--logdir', logdir, '--resume',
-                       '--set', 'model.reward.width=48'])
+  assert train.main(['--steps', '320', '--logdir', logdir, '--resume',
+                     '--set', 'model.reward.width=48']) == 2
+  assert re.search('another structure.*model sizes', capsys.readouterr().err)
+  assert train.main(['--config', 'baseline', '--logdir', logdir, '--resume']) == 2
+  err = capsys.readouterr().err
+  assert '--config baseline differs from the run\'s own config (smoke' in err
+  assert 'impl.compute_dtype' in err and err.count('\n') == 1
   for name, text in before.items():
     assert open(os.path.join(logdir, name)).read() == text, name
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
@@ -95,8 +109,8 @@ def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsy
   assert abs(seed1[1]['loss/total'] - seed0[1]['loss/total']) > 1e-3 * abs(seed0[1]['loss/total'])
   assert seed0[1]['params/total'] == single[1]['params/total']       # counted once, not per seed
   # A resume must keep the seed count its checkpoints hold.
-  with pytest.raises(SystemExit, match='started with --seeds 2'):
-    train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3'])
+  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3']) == 2
+  assert 'started with --seeds 2' in capsys.readouterr().err
 
 
 @pytest.mark.xdist_group('full_run')
@@ -138,16 +152,20 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
   assert 'known: baseline' in capsys.readouterr().err
   blocker = tmp_path / 'file'
   blocker.write_text('x')
-  with pytest.raises(SystemExit, match='not a directory'):
-    train.main(['--config', 'smoke', '--logdir', str(blocker)])
-  with pytest.raises(SystemExit, match='no checkpoint'):
-    train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'empty'), '--resume'])
+  assert train.main(['--config', 'smoke', '--logdir', str(blocker)]) == 2
+  assert 'not a directory' in capsys.readouterr().err
+  os.makedirs(tmp_path / 'empty')
+  assert train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'empty'), '--resume']) == 2
+  assert 'no config.json' in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'none'), '--resume']) == 2
+  assert 'no config.json' in capsys.readouterr().err
+  assert not os.path.exists(tmp_path / 'none')                     # nothing was created
 
 
 @pytest.mark.xdist_group('full_run')
-def test_existing_run_needs_resume(full_run):
-  with pytest.raises(SystemExit, match='--resume'):
-    train.main(TINY + ['--logdir', full_run])
+def test_existing_run_needs_resume(full_run, capsys):
+  assert train.main(TINY + ['--logdir', full_run]) == 2
+  assert 'pass --resume' in capsys.readouterr().err
 
 
 def test_dry_run_prints_the_json_line(capsys):
@@ -161,7 +179,7 @@ def test_cpu_estimate_counts_the_runs_updates():
   from mjx_kandreamer import config
   from mjx_kandreamer.agent import Agent
   cfg = config.load('smoke')                    # 1200 frames / (4 envs x 2) x 2 updates each
-  text = train.cpu_estimate(cfg, Agent(cfg, 6), seeds=2)
-  assert text.startswith('Estimate: 600 updates x ') and 'lower bound' in text
+  seconds, text = train.cpu_estimate(cfg, Agent(cfg, 6), seeds=2)
+  assert text.startswith('600 updates x ') and 'lower bound' in text and seconds > 0
   gflop = float(text.split(' x ')[1].split(' GFLOP')[0])
   assert gflop > 0.1

@@ -1,0 +1,122 @@
+"""Faults a run must survive, and a new user's first commands: signals at every phase (real
+signals to a subprocess), the CPU guard, CLI errors in one line, a quiet `import envs`.
+Corrupt checkpoints and resuming: tests/test_train.py and tests/test_checkpoint.py."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ['--config', 'smoke', '--set', 'run.log_every=80', '--set', 'run.eval_every=0',
+        '--set', 'run.checkpoint_every=80', '--set', 'train.replay_capacity=80']
+
+
+def _env():
+  return dict(os.environ, JAX_PLATFORMS='cpu', PYTHONPATH=ROOT, PYTHONUNBUFFERED='1',
+              XLA_FLAGS='--xla_backend_optimization_level=0')
+
+
+def _start(logdir, *extra):
+  return subprocess.Popen([sys.executable, os.path.join(ROOT, 'train.py'), *TINY, '--logdir',
+                           logdir, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, env=_env())
+
+
+def _wait_for(pred, timeout):
+  end = time.time() + timeout
+  while time.time() < end:
+    if pred():
+      return True
+    time.sleep(0.2)
+  return False
+
+
+def _metrics(logdir):
+  with open(os.path.join(logdir, 'metrics.jsonl')) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+@pytest.mark.parametrize('phase', ['compiling', 'between calls'])
+def test_a_signal_stops_the_run_cleanly(tmp_path, phase):
+  # While compiling: within seconds, nothing saved, no run left behind. Between calls (after
+  # the first metric line): a checkpoint at the frames reached, exit 130 / 143.
+  logdir = str(tmp_path / 'run')
+  proc = _start(logdir, '--steps', '100000')
+  if phase == 'compiling':
+    assert _wait_for(lambda: os.path.exists(os.path.join(logdir, 'run_state.json')), 240)
+    time.sleep(2)
+    sig, status = signal.SIGTERM, 143
+  else:
+    metrics = os.path.join(logdir, 'metrics.jsonl')
+    assert _wait_for(lambda: os.path.exists(metrics) and os.path.getsize(metrics) > 0, 600)
+    sig, status = signal.SIGINT, 130
+  t0 = time.time()
+  proc.send_signal(sig)
+  out, err = proc.communicate(timeout=300)
+  took = time.time() - t0
+  assert proc.returncode == status, err[-3000:]
+  assert 'Traceback' not in err, err[-3000:]
+  if phase == 'compiling':
+    assert took < 20, took
+    assert re.fullmatch(r'\s*train.py: signal 15 while (initialising|compiling): nothing new '
+                        r'saved; no checkpoint yet\s*', err), err
+    assert not os.path.exists(os.path.join(logdir, 'run_state.json'))
+  else:
+    assert 'checkpoint saved at' in err
+    frames = train.checkpoint_steps(logdir)[-1]
+    assert frames == _metrics(logdir)[-1]['env_frames'] and frames % 8 == 0
+
+
+def test_a_second_signal_quits_at_once(tmp_path):
+  # Inside a call (after the first metric line) the first signal waits for the call to end;
+  # the second quits without waiting, keeping the last checkpoint.
+  logdir = str(tmp_path / 'run')
+  proc = _start(logdir, '--steps', '100000')
+  metrics = os.path.join(logdir, 'metrics.jsonl')
+  assert _wait_for(lambda: os.path.exists(metrics) and os.path.getsize(metrics) > 0, 600)
+  proc.send_signal(signal.SIGINT)
+  time.sleep(0.5)
+  t0 = time.time()
+  proc.send_signal(signal.SIGINT)
+  _, err = proc.communicate(timeout=120)
+  assert proc.returncode == 130, err[-2000:]
+  assert 'stopping after the current call' in err and 'Traceback' not in err, err[-2000:]
+  assert 'quitting now; the last checkpoint is kept' in err or 'checkpoint saved at' in err
+  assert time.time() - t0 < 5 or 'checkpoint saved at' in err
+
+
+def test_the_cpu_guard_asks_for_a_flag_before_allocating(tmp_path, capsys):
+  logdir = str(tmp_path / 'base')
+  assert train.main(['--config', 'baseline', '--logdir', logdir]) == 2
+  err = capsys.readouterr().err
+  assert 'no GPU found' in err and '--allow-cpu' in err and err.count('\n') == 1
+  assert not os.path.exists(logdir)
+  assert train.main(['--config', 'smoke', '--set', 'train.replay_capacity=100_000_000', '--set',
+                     'run.steps=1_000_000_000', '--allow-cpu', '--logdir', logdir]) == 2
+  assert 'the replay needs' in capsys.readouterr().err and not os.path.exists(logdir)
+
+
+def test_cli_errors_are_one_line_and_exit_2(tmp_path):
+  out = subprocess.run([sys.executable, '-m', 'envs.collect', '--out', '/proc/x/y.npz',
+                        '--steps', '2', '--num-envs', '2'], capture_output=True, text=True,
+                       env=_env(), cwd=ROOT, timeout=600)
+  assert out.returncode == 2 and out.stderr.count('\n') == 1 and '/proc/x/y.npz' in out.stderr, out.stderr
+  out = subprocess.run([sys.executable, os.path.join(ROOT, 'train.py'), '--config', 'smoke',
+                        '--logdir', '/proc/x'], capture_output=True, text=True, env=_env(),
+                       timeout=600)
+  assert out.returncode == 2 and 'not writable' in out.stderr, out.stderr[-2000:]
+
+
+def test_importing_envs_prints_nothing():
+  out = subprocess.run([sys.executable, '-c', 'import envs'], capture_output=True, text=True,
+                       env=_env(), cwd=ROOT, timeout=300)
+  assert out.returncode == 0 and out.stdout == '', out.stdout
+  assert 'warp' not in out.stderr, out.stderr
