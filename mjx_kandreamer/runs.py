@@ -160,39 +160,39 @@ def last_point(run: Run) -> tuple[int, float]:
   return (int(x[-1]), float(hours[-1])) if len(x) else (0, 0.0)
 
 
-def nearest(run: Run, frames: float):
-  """(env frames, return) of the return logged nearest to `frames`; None if the run logged none
-  or ended more than one logging interval short of `frames`."""
-  x, _, values = series(run, return_key(run))
-  if not len(x):
-    return None
-  gap = float(np.median(np.diff(x))) if len(x) > 1 else x[0]
-  if x[-1] + gap < frames:
-    return None
-  i = int(np.argmin(np.abs(x - frames)))
-  return int(x[i]), float(values[i])
+def window_mean(run: Run, key: str, frames: float, half: float = 10_000):
+  """The mean of `key` over the lines logged within +-`half` env frames of `frames` (the
+  official reference's window); None where the run logged none there."""
+  x, _, values = series(run, key)
+  inside = np.abs(x - frames) <= half
+  return float(values[inside].mean()) if inside.any() else None
 
 
 def reference_table(runs) -> str:
-  """Each run's return nearest each of OFFICIAL_MARKS, beside the official ten seeds' mean +- sd
-  and their lowest seed there."""
+  """Each run's eval and training-episode returns (means over +-10k env frames, the official
+  reference's window) at OFFICIAL_MARKS, beside the official ten seeds' mean +- sd and their
+  lowest seed (the official figures are training episodes)."""
   ref = official()
-  cells = {r.label: [nearest(r, f) for f in OFFICIAL_MARKS] for r in runs}
-  keep = [i for i in range(len(OFFICIAL_MARKS)) if any(c[i] for c in cells.values())]
+  rows = {}
+  for r in runs:
+    for key, what in (('eval/return', 'eval'), ('train/return', 'train episodes')):
+      cells = [window_mean(r, key, f) for f in OFFICIAL_MARKS]
+      if any(c is not None for c in cells):
+        rows[f'{r.label}, {what}'] = cells
+  keep = [i for i in range(len(OFFICIAL_MARKS)) if any(c[i] is not None for c in rows.values())]
   if not keep:
     return ''
   idx = [ref.at(OFFICIAL_MARKS[i]) for i in keep]
-  lines = ['| return at env frames (nearest logged) | ' +
+  lines = ['| return, mean over +-10k env frames | ' +
            ' | '.join(f'{OFFICIAL_MARKS[i] // 1000}k' for i in keep) + ' |',
            '| --- ' * (len(keep) + 1) + '|',
            '| DreamerV3 official, 10 seeds: mean +- sd | ' +
            ' | '.join(f'{ref.mean[j]:.0f} +- {ref.sd[j]:.0f}' for j in idx) + ' |',
            '| DreamerV3 official, lowest seed | ' +
            ' | '.join(f'{ref.low[j]:.0f}' for j in idx) + ' |']
-  for label, row in cells.items():
+  for label, cells in rows.items():
     lines.append(f'| {label} | ' + ' | '.join(
-        '-' if row[i] is None else f'{row[i][1]:.1f} ({row[i][0] / 1000:.0f}k)' for i in keep)
-        + ' |')
+        '-' if cells[i] is None else f'{cells[i]:.1f}' for i in keep) + ' |')
   return '\n'.join(lines)
 
 

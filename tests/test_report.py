@@ -90,27 +90,30 @@ def test_report_names_a_bad_logdir(tmp_path, capsys):
   assert 'metrics.jsonl:3: not a JSON line' in capsys.readouterr().err
 
 
-def test_reference_table_takes_the_return_nearest_each_official_mark(tmp_path):
-  # Evals every 20k frames from 25k: nearest 50k is 45k, nearest 100k is 105k; the run ends at
-  # 125k, so 150k (more than one 20k interval beyond) gets no cell and no column.
+def test_reference_table_gives_window_means_at_the_official_marks(tmp_path):
+  # Evals every 20k frames from 25k, training returns every 10k: the +-10k window around 50k
+  # holds the eval at 45k and the training lines at 45k and 55k; the run ends at 125k, so
+  # 150k gets no cell and no column.
   os.makedirs(tmp_path / 'r')
   with open(tmp_path / 'r' / 'config.json', 'w') as f:
     json.dump({'name': 'baseline'}, f)
   with open(tmp_path / 'r' / 'metrics.jsonl', 'w') as f:
-    for frames, ret in ((25_000, 270.0), (45_000, 425.0), (65_000, 570.0), (85_000, 500.0),
-                        (105_000, 567.0), (125_000, 593.0)):
-      f.write(json.dumps({'env_frames': frames, 'eval/return': ret}) + '\n')
+    for frames in range(25_000, 130_000, 10_000):
+      row = {'env_frames': frames, 'train/return': frames / 100}
+      if frames % 20_000 == 5_000:
+        row['eval/return'] = {25_000: 270.0, 45_000: 425.0, 65_000: 570.0, 85_000: 500.0,
+                              105_000: 567.0, 125_000: 593.0}[frames]
+      f.write(json.dumps(row) + '\n')
   (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
-  assert runs_lib.nearest(run, 100_000) == (105_000, 567.0)
-  assert runs_lib.nearest(run, 150_000) is None
   table = runs_lib.reference_table([run])
   assert '| DreamerV3 official, 10 seeds: mean +- sd | 418 +- 88 | 639 +- 111 |' in table
   assert '| DreamerV3 official, lowest seed | 196 | 454 |' in table
-  assert '| baseline | 425.0 (45k) | 567.0 (105k) |' in table
+  assert '| baseline, eval | 425.0 | 567.0 |' in table
+  assert '| baseline, train episodes | 500.0 | 1000.0 |' in table
   assert '150k' not in table
   out = tmp_path / 'figs'
   assert report.main([str(tmp_path / 'r'), '--out', str(out)]) == 0
-  assert '567.0 (105k)' in (out / 'table.md').read_text()
+  assert '| baseline, eval | 425.0 | 567.0 |' in (out / 'table.md').read_text()
   assert report.main([str(tmp_path / 'r'), '--out', str(out), '--no-reference']) == 0
   assert '639 +- 111' not in (out / 'table.md').read_text()
 
