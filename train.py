@@ -42,6 +42,10 @@ def parse_args(argv=None):
   p.add_argument('--seeds', type=int, default=None, metavar='K',
                  help='train K independent agents (seeds run.seed .. run.seed + K - 1) in one '
                       'program; each logs to LOGDIR/seedN')
+  p.add_argument('--compile-cache', default=None, metavar='DIR',
+                 help="JAX's persistent compilation cache, shared by the runs of a machine "
+                      '(default: $JAX_COMPILATION_CACHE_DIR, else ~/.cache/mjx-kandreamer/xla; '
+                      '"none": off)')
   p.add_argument('--allow-cpu', action='store_true',
                  help='train on a CPU-only machine even when the estimate runs to hours')
   p.add_argument('--dry-run', action='store_true', help='build the agent, print parameter counts')
@@ -109,6 +113,20 @@ def make_env(cfg):
                    camera=e.camera, shadows=e.shadows, reflection=e.reflection,
                    solver_iterations=i.solver_iterations, ls_iterations=i.ls_iterations,
                    matmul_precision=i.physics_precision, render_backend=i.render_backend)
+
+
+def configure_compile_cache(choice):
+  """Points JAX's persistent compilation cache at `choice` ("none": off; None: the
+  environment's JAX_COMPILATION_CACHE_DIR, else ~/.cache/mjx-kandreamer/xla), so that a run
+  after the first on a machine loads its programs instead of compiling them."""
+  import jax
+  if choice == 'none':
+    jax.config.update('jax_enable_compilation_cache', False)
+    return
+  path = choice or os.environ.get('JAX_COMPILATION_CACHE_DIR') or os.path.join(
+      os.path.expanduser('~'), '.cache', 'mjx-kandreamer', 'xla')
+  jax.config.update('jax_enable_compilation_cache', True)
+  jax.config.update('jax_compilation_cache_dir', path)
 
 
 def load_config(args):
@@ -690,6 +708,7 @@ def _main(args, stop: Stop) -> int:
           f'{cfg.run.steps:,}); nothing to do (--steps N continues it)')
     return 0
   import jax
+  configure_compile_cache(args.compile_cache)
   env = make_env(cfg)
   agent = agent_lib.Agent(cfg, env.action_size)
   facts = run_facts(cfg, logdir, args.resume, args.seeds)

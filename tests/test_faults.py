@@ -25,8 +25,9 @@ def _env():
 
 
 def _start(logdir, *extra):
+  # No compilation cache: the signal must find the run compiling.
   return subprocess.Popen([sys.executable, os.path.join(ROOT, 'train.py'), *TINY, '--logdir',
-                           logdir, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           logdir, '--compile-cache', 'none', *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True, env=_env())
 
 

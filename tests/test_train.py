@@ -25,10 +25,16 @@ def _metrics(logdir):
     return [json.loads(line) for line in f]
 
 
+def _cache(full_run):
+  """The compilation cache the full run filled (beside its logdir)."""
+  return os.path.join(os.path.dirname(full_run), 'xla_cache')
+
+
 @pytest.fixture(scope='module')
 def full_run(tmp_path_factory):
-  logdir = str(tmp_path_factory.mktemp('full'))
-  assert train.main(TINY + ['--steps', '240', '--logdir', logdir]) == 0
+  logdir = str(tmp_path_factory.mktemp('full') / 'run')
+  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--compile-cache',
+                            _cache(logdir)]) == 0
   return logdir
 
 
@@ -60,7 +66,10 @@ def test_resume_past_a_truncated_checkpoint_reproduces_the_uninterrupted_run(ful
   step = os.path.join(logdir, 'checkpoints', '240')
   largest = max((os.path.join(r, f) for r, _, fs in os.walk(step) for f in fs), key=os.path.getsize)
   os.truncate(largest, 1000)
-  assert train.main(['--logdir', logdir, '--resume']) == 0
+  cached = sorted(os.listdir(_cache(full_run)))
+  assert any(name.startswith('jit_train_step-') for name in cached)
+  assert train.main(['--logdir', logdir, '--resume', '--compile-cache', _cache(full_run)]) == 0
+  assert sorted(os.listdir(_cache(full_run))) == cached      # every program came from the cache
   out = capsys.readouterr()
   assert 'checkpoint: step 240 is corrupt (its files differ from its manifest); moved to' in out.err
   assert 'resumed from checkpoint at 160 env frames (1 metric lines past it dropped)' in out.out
