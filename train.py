@@ -574,7 +574,6 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
   """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
   program: with several, the state gets a leading seed axis (vmap) and each seed logs to
   seedN/. Returns the exit status (train.py's docstring)."""
-  import jax
   from mjx_kandreamer import checkpoint, config, logger, loop
   frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
   total_iters = total_iterations(cfg)

@@ -17,7 +17,7 @@ def _import_mjx_quietly():
   uses MJX's JAX backend. Anything else MJX prints is passed on."""
   out = io.StringIO()
   with contextlib.redirect_stdout(out):
-    import mujoco.mjx  # noqa: F401
+    import mujoco.mjx  # noqa: F401  (imported for its side effect: loaded once, quietly)
   for line in out.getvalue().splitlines():
     if not re.fullmatch(r"Failed to import (mujoco_)?warp: No module named '(mujoco_)?warp'", line):
       print(line, file=sys.stdout)

@@ -23,7 +23,6 @@ physics, reward, reset distribution and pixels.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
 from typing import Optional

@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import optax
 
 from mjx_kandreamer import dists, optim
 

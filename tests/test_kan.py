@@ -8,7 +8,7 @@ import optax
 import pytest
 from scipy.interpolate import BSpline
 
-from mjx_kandreamer import kan, nets
+from mjx_kandreamer import kan
 
 
 @pytest.mark.parametrize('grid_size,order', [(8, 3), (5, 2), (4, 1)])
