@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs several benchmark commands at once: they compile side by side on the host's cores and
-# take turns on the device for their timed parts (BENCH_LOCK, benchmarks/common.py). One
-# device call then measures several programs in about one compile time (100-170 s each).
+# take turns on the device for their timed parts (BENCH_LOCK, benchmarks/common.py), so that
+# several programs are measured in about one compile time.
 #
 #   bash benchmarks/together.sh LOGDIR 'python benchmarks/update.py --configs baseline' \
 #       'python benchmarks/update.py --configs baseline --set impl.observe_impl=autodiff'
