@@ -455,21 +455,33 @@ class Programs:
   def call(self, state, iterations: int, stop: Stop):
     """`iterations` loop iterations as calls of `chunk` (and with host-driven updates the
     updates they made due); stops early at a signal. Returns (state, host metric sums,
-    iterations done)."""
-    import jax
+    iterations done). With fused updates the next call is dispatched before the previous
+    one's sums are read, so the device never waits for the host between calls."""
     from mjx_kandreamer import loop
-    sums, done = None, 0
-    while done < iterations:
+    sums, done, queued = None, 0, []
+    while True:
       state, chunk_sums = self.train_step(state)
       if not self.fused:
         for _ in range(loop.due_updates(state, self.cfg)):
           state, chunk_sums = self.update_step(state, chunk_sums)
-      while not all(x.is_ready() for x in jax.tree_util.tree_leaves(chunk_sums)):
-        time.sleep(0.01)            # the call runs on; a signal is noted meanwhile
-      sums, done = merge_sums(sums, jax.device_get(chunk_sums)), done + self.chunk
-      if stop.signum is not None:
+      queued.append(chunk_sums)
+      done += self.chunk
+      if len(queued) > (1 if self.fused else 0):
+        sums = merge_sums(sums, _fetch(queued.pop(0)))
+      if done >= iterations or stop.signum is not None:
         break
+    for chunk_sums in queued:
+      sums = merge_sums(sums, _fetch(chunk_sums))
     return state, sums, done
+
+
+def _fetch(tree):
+  """The host values of a call's results, polling for them so that a signal is noted
+  meanwhile (a blocking read would hold the handler until the call ends)."""
+  import jax
+  while not all(x.is_ready() for x in jax.tree_util.tree_leaves(tree)):
+    time.sleep(0.01)
+  return jax.device_get(tree)
 
 
 def _compile_in_background(jitted, *example_args):
@@ -612,12 +624,12 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
                       largest_divisor(iters_per_log, cfg.impl.call_iterations), state)
   logs = [logger.Logger(d, cfg.run.steps, seed=s) for d, s in zip(log_dirs, run_seeds.ids)]
 
-  status, box = 0, {'state': state}        # the state moves on in box (its buffers are donated)
+  status = 0
   try:
     programs.compiled(stop, on_stop)
     while host['iterations'] < total_iters and status == 0:
-      status = _one_log_interval(cfg, programs, box, host, run_seeds, logs, ckpt, counts, stop,
-                                 iters_per_log)
+      state, status = _one_log_interval(cfg, programs, state, host, run_seeds, logs, ckpt,
+                                        counts, stop, iters_per_log)
   finally:
     for log in logs:
       log.close()
@@ -627,21 +639,21 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
   return status
 
 
-def _one_log_interval(cfg, programs, box, host, run_seeds, logs, ckpt, counts, stop,
-                      iters_per_log) -> int:
+def _one_log_interval(cfg, programs, state, host, run_seeds, logs, ckpt, counts, stop,
+                      iters_per_log):
   """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due.
-  Returns the exit status so far (0: go on)."""
+  Returns (state, the exit status so far: 0 to go on)."""
   import jax
   frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
   t0 = time.time()
-  box['state'], sums, done = programs.call(box['state'], iters_per_log, stop)
+  state, sums, done = programs.call(state, iters_per_log, stop)
   dt = time.time() - t0
-  bad = _nonfinite_seeds(box['state'], run_seeds)
+  bad = _nonfinite_seeds(state, run_seeds)
   if bad:
     print(f'\ntrain.py: a non-finite loss or gradient (seed {", ".join(map(str, bad))}) at '
           f'about {(host["iterations"] + done) * frames_per_iter:,} env frames; stopping. The '
           f'last good checkpoint is kept ({ckpt.steps()[-1:] or "none yet"}).', file=sys.stderr)
-    return 3
+    return state, 3
   host['iterations'] += done
   host['wall_s'] += dt
   frames = host['iterations'] * frames_per_iter
@@ -649,19 +661,19 @@ def _one_log_interval(cfg, programs, box, host, run_seeds, logs, ckpt, counts, s
   due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
   fps = done * frames_per_iter / dt
   peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
-  evaluated = (_evaluate(programs, box['state'], run_seeds, host, cfg)
+  evaluated = (_evaluate(programs, state, run_seeds, host, cfg)
                if programs.evaluate is not None and stop.signum is None
                and (due(cfg.run.eval_every) or last) else None)
   rows = [_seed_metrics(cfg, seed_sums, dt, fps, host['wall_s'], counts, peak)
           for seed_sums in run_seeds.sums(sums)]
   _write_logs(logs, frames, rows, evaluated, fps)
   if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
-    ckpt.save(frames, box['state'], host)
+    ckpt.save(frames, state, host)
   if stop.signum is not None:
     print(f'\ntrain.py: signal {stop.signum}: checkpoint saved at {frames:,} env frames',
           file=sys.stderr)
-    return stop.status
-  return 0
+    return state, stop.status
+  return state, 0
 
 
 def _report_done(cfg, logdir: str, host: dict, log):

@@ -93,9 +93,6 @@ class Checkpointer:
   def _folder(self, step: int) -> str:
     return os.path.join(self.directory, str(step))
 
-  def intact(self, step: int) -> bool:
-    return intact(self._folder(step))
-
   def move_aside(self, step: int, why: str):
     """Moves a corrupt step into <directory>_corrupt/ and says so in one line."""
     dest_root = self.directory + '_corrupt'
@@ -117,7 +114,7 @@ class Checkpointer:
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, payload)
     digest = structure_digest(template)
     for step in reversed(self.steps()):
-      if not self.intact(step):
+      if not intact(self._folder(step)):
         self.move_aside(step, 'its files differ from its manifest')
         continue
       try:

@@ -344,14 +344,10 @@ def _check_values(cfg: Config):
 def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:
   """The config `name` (configs/NAME.toml or a path) with dotted `overrides` applied."""
   raw = _read(name)
-  for o in overrides:
-    raw = apply_override(raw, o)
   if 'name' in raw:
     raise ConfigError(f'config {name!r}: "name" is not a key (it is the file name)')
-  raw['name'] = os.path.basename(name)[:-5] if name.endswith('.toml') else name
-  cfg = _build(Config, raw, '')
-  _check_values(cfg)
-  return cfg
+  return _resolve(raw, os.path.basename(name)[:-5] if name.endswith('.toml') else name,
+                  overrides)
 
 
 def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
@@ -364,13 +360,17 @@ def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
   name = raw.pop('name', None)
   if not isinstance(name, str):
     raise ConfigError(f'{path}: no "name" in the run\'s config')
-  for o in overrides:
-    raw = apply_override(raw, o)
-  raw['name'] = name
   try:
-    cfg = _build(Config, raw, '')
+    return _resolve(raw, name, overrides)
   except ConfigError as e:
     raise ConfigError(f'{path}: {e}') from None
+
+
+def _resolve(raw: dict, name: str, overrides) -> Config:
+  """The checked Config of a raw nested dict (without its name) and dotted overrides."""
+  for o in overrides:
+    raw = apply_override(raw, o)
+  cfg = _build(Config, dict(raw, name=name), '')
   _check_values(cfg)
   return cfg
 
