@@ -4,7 +4,8 @@
   python report.py runs/ --threshold 900 --smoothing 0.8
 
 Each argument is a run folder (with metrics.jsonl) or a folder of runs. Writes into --out:
-return_vs_frames.png (with the official DreamerV3 curve unless --no-reference),
+return_vs_frames.png (with the official DreamerV3 curve unless --no-reference; our runs' bold
+line is then the same centred +-10k-frame window mean as the official one),
 return_vs_hours.png (time in training calls, evaluation excluded; in minutes for runs under 2 h),
 losses.png (image, reward, continue, policy and value losses) and table.md; prints the table.
 Curves: the raw trace faint, its debiased exponential moving average (--smoothing) bold; runs
@@ -30,7 +31,9 @@ def _colours(runs):
   return {n: cycle[i % len(cycle)] for i, n in enumerate(names)}
 
 
-def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
+def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0, window=False):
+  """Each run's raw trace faint and its smoothed trace bold: the debiased EMA, or with `window`
+  the centred +-10k-frame mean the official reference uses."""
   from mjx_kandreamer import runs as runs_lib
   labelled = set()
   for run in runs:
@@ -41,7 +44,8 @@ def _curves(ax, runs, key_of, x_index, smoothing, colours, x_scale=1.0):
     c = colours[run.config]
     marker = 'o' if len(y) <= 30 else None        # a short run's points stay visible
     ax.plot(x, y, color=c, alpha=0.25, linewidth=0.8, marker=marker, markersize=3)
-    ax.plot(x, runs_lib.smooth(y, smoothing), color=c, linewidth=1.8, marker=marker,
+    bold = runs_lib.centred_mean(data[0], y) if window else runs_lib.smooth(y, smoothing)
+    ax.plot(x, bold, color=c, linewidth=1.8, marker=marker,
             markersize=4, label=None if run.config in labelled else run.config)
     labelled.add(run.config)
   if labelled:
@@ -76,7 +80,8 @@ def return_figure(runs, by_time: bool, smoothing: float, colours, reference: boo
   fig, ax = plt.subplots(figsize=(6, 4))
   minutes = max(runs_lib.last_point(r)[1] for r in runs) < 2.0
   scale = (60.0 if minutes else 1.0) if by_time else 1.0
-  _curves(ax, runs, runs_lib.return_key, 1 if by_time else 0, smoothing, colours, scale)
+  window = reference and not by_time       # smoothed as the reference is, so they compare
+  _curves(ax, runs, runs_lib.return_key, 1 if by_time else 0, smoothing, colours, scale, window)
   if not by_time and reference:
     _reference(ax, runs)
     # The axis spans our runs; the reference is clipped to them, never the other way round.

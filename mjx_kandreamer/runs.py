@@ -131,6 +131,14 @@ def smooth(values, weight: float = 0.8) -> np.ndarray:
   return out
 
 
+def centred_mean(x, values, half: float = 10_000) -> np.ndarray:
+  """At each x_i, the mean of the values logged within +-`half` of it: the official reference's
+  window, so a run and the reference are smoothed alike. Centred, so it does not lag."""
+  x, values = np.asarray(x, np.float64), np.asarray(values, np.float64)
+  inside = np.abs(x[:, None] - x[None, :]) <= half
+  return (inside * values[None, :]).sum(1) / inside.sum(1)
+
+
 def summary(run: Run, threshold: float = 900.0) -> dict:
   """The paper's Table 1 columns for one run: final score (the last return), env frames and
   training hours at which the return first reaches `threshold`, median FPS(Pol.) and FPS(Trn.),

@@ -33,6 +33,13 @@ def test_smooth_is_tensorboards_debiased_ema():
     runs_lib.smooth([1.0], 1.0)
 
 
+def test_centred_mean_averages_the_reference_window():
+  # Points 10k apart: each mean covers itself and its neighbours within +-10k, the ends one side.
+  x = [10_000, 20_000, 30_000, 45_000]
+  np.testing.assert_allclose(runs_lib.centred_mean(x, [1.0, 2.0, 6.0, 8.0]),
+                             [1.5, 3.0, 4.0, 8.0])
+
+
 def test_summary_columns(tmp_path):
   _write_run(tmp_path / 'a', 'baseline', 0, [100, 500, 905, 880], partial_tail=True)
   with pytest.warns(UserWarning, match='partial last line'):
