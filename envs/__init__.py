@@ -25,12 +25,14 @@ def _import_mjx_quietly():
 
 _import_mjx_quietly()
 
+from envs.metaworld_reach import MetaWorldReach  # noqa: E402
 from envs.walker import Walker  # noqa: E402
 
 _TASKS = {
     'walker_stand': (Walker, {'task': 'stand'}),
     'walker_walk': (Walker, {'task': 'walk'}),
     'walker_run': (Walker, {'task': 'run'}),
+    'metaworld_reach': (MetaWorldReach, {}),
 }
 
 
@@ -39,13 +41,14 @@ def names():
 
 
 def make(name: str, **options):
-  """Builds the environment `name` (walker_walk, walker_stand, walker_run).
+  """Builds the environment `name` (walker_walk, walker_stand, walker_run, metaworld_reach).
 
   Options (keyword only): action_repeat=2, image_size=64, camera='side', shadows=True,
   reflection=True, supersample=1, solver_iterations=10, ls_iterations=4 (None: the model's
   own, MuJoCo's 100 and 50), matmul_precision='highest' (None: JAX's default, TF32 on GPUs),
   render_backend='auto' (envs/render_pallas.py's kernel on a GPU, envs/render.py elsewhere;
-  'xla' or 'pallas' force one).
+  'xla' or 'pallas' force one). metaworld_reach takes the same options but supersample, with
+  camera='corner2', reflection=False and mesh_fit='ellipsoid' | 'capsule' | 'box' (envs/metaworld_reach.py).
   """
   if name not in _TASKS:
     raise ValueError(f'unknown environment {name!r}; known: {", ".join(names())}')

@@ -1,0 +1,352 @@
+"""Pure-JAX ray caster for scenes of boxes, cylinders, spheres and capsules under a fixed camera.
+
+It draws what MuJoCo's OpenGL renderer draws for a tabletop scene such as MetaWorld's Sawyer,
+from pose data only (MJX's geom and site poses), so it jit-compiles and vmaps on the CPU and
+the GPU alike:
+
+- one fixed camera (MuJoCo's pinhole: the image's row 0 is the camera's top);
+- a constant sky colour (MuJoCo draws a flat skybox texture unlit);
+- a plane floor and the drawn primitives, each with one colour: its material colour times the
+  mean of its texture (textures are not sampled: at 64 x 64 a texel pattern is below a pixel);
+- fixed-function lighting: the headlight (ambient + diffuse along the view) and every
+  directional light's Lambert diffuse and Blinn-Phong specular terms, with a shadow ray
+  towards each light that casts shadows;
+- mesh geoms drawn as a primitive fitted to the mesh's vertices (`fit_mesh`).
+
+The scene constants come from the `mujoco.MjModel` (`make_scene`); the task passes per-frame
+poses. `tests/test_metaworld_reach.py` compares the frames with MuJoCo's own renders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+FAR = 1e6
+BOX, CYLINDER, SPHERE, CAPSULE, ELLIPSOID = 0, 1, 2, 3, 4
+_TYPES = {int(mujoco.mjtGeom.mjGEOM_BOX): BOX, int(mujoco.mjtGeom.mjGEOM_CYLINDER): CYLINDER,
+          int(mujoco.mjtGeom.mjGEOM_SPHERE): SPHERE, int(mujoco.mjtGeom.mjGEOM_CAPSULE): CAPSULE,
+          int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): ELLIPSOID}
+MESH_FITS = ('ellipsoid', 'capsule', 'box')
+# A mesh filling less of its bounding box than this is a frame (a table's legs and rails): a
+# solid primitive would cover mostly empty space, so it is not drawn.
+MIN_FILL = 0.1
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scene:
+  """Constants of the drawn scene (a pytree). P primitives; poses come per frame from the
+  geom (`source` 0) or site (`source` 1) with index `index`, offset by `local_pos` /
+  `local_mat` (a fitted mesh's frame inside its geom)."""
+  kind: jax.Array          # [P] BOX | CYLINDER | SPHERE | CAPSULE
+  source: jax.Array        # [P] 0: a geom's pose, 1: a site's pose
+  index: jax.Array         # [P] geom or site id
+  local_pos: jax.Array     # [P, 3]
+  local_mat: jax.Array     # [P, 3, 3]
+  size: jax.Array          # [P, 3] MuJoCo's size convention of the kind
+  rgb: jax.Array           # [P, 3]
+  specular: jax.Array      # [P]
+  shininess: jax.Array     # [P] OpenGL exponent (MuJoCo's shininess x 128)
+  floor_centre: jax.Array  # [3] the floor rectangle's centre (a horizontal plane)
+  floor_half: jax.Array    # [2] its half-extents in x and y (MuJoCo's plane size)
+  floor_rgb: jax.Array     # [3]
+  floor_specular: jax.Array
+  floor_shininess: jax.Array
+  sky_rgb: jax.Array       # [3]
+  cam_pos: jax.Array       # [3]
+  cam_mat: jax.Array       # [3, 3] columns: camera x (right), y (up), z (backward)
+  tan_half_fovy: jax.Array
+  light_dir: jax.Array     # [L, 3] directions the directional lights shine along
+  light_diffuse: jax.Array  # [L, 3]
+  light_specular: jax.Array  # [L, 3]
+  light_shadow: jax.Array  # [L] 1 where the light casts shadows
+  ambient: jax.Array       # [3] the headlight's and lights' ambient, summed
+  head_diffuse: jax.Array  # [3]
+  head_specular: jax.Array  # [3]
+
+
+def mesh_fill(vertices: np.ndarray, faces: np.ndarray) -> float:
+  """The mesh's volume (signed tetrahedra from the origin) over its bounding box's."""
+  a, b, c = (vertices[faces[:, k]] for k in range(3))
+  volume = abs(np.einsum('ij,ij->i', a, np.cross(b, c)).sum()) / 6.0
+  return float(volume / np.prod(vertices.max(0) - vertices.min(0)))
+
+
+def fit_mesh(vertices: np.ndarray, how: str):
+  """(kind, local_pos, local_mat, size) of a primitive fitted to a mesh's vertices, given in
+  its geom's frame (MuJoCo's mesh frame, aligned with the mesh's principal axes).
+
+  'ellipsoid': semi-axes the bounding box's half-extents. 'box': the vertices' bounding box.
+  'capsule': along the box's longest axis, radius the 80th
+  percentile of the vertices' distance from that axis, the segment spanning the vertices'
+  extent along it less the radius at each end."""
+  lo, hi = vertices.min(0), vertices.max(0)
+  centre = (lo + hi) / 2
+  if how == 'box':
+    return BOX, centre, np.eye(3), (hi - lo) / 2
+  if how == 'ellipsoid':
+    return ELLIPSOID, centre, np.eye(3), (hi - lo) / 2
+  if how != 'capsule':
+    raise ValueError(f'mesh fit must be one of {MESH_FITS}, got {how!r}')
+  axis = int(np.argmax(hi - lo))
+  others = [a for a in range(3) if a != axis]
+  radial = np.linalg.norm(vertices[:, others] - centre[others], axis=1)
+  radius = float(np.percentile(radial, 80))
+  half = max(float(hi[axis] - lo[axis]) / 2 - radius, 0.0)
+  # The capsule's axis is its local z: a frame whose third column is the box's `axis`.
+  mat = np.eye(3)[:, [others[0], others[1], axis]]
+  if np.linalg.det(mat) < 0:
+    mat[:, 0] *= -1
+  return CAPSULE, centre, mat, np.array([radius, half, 0.0])
+
+
+def _texture_mean(model: mujoco.MjModel, texid: int) -> np.ndarray:
+  adr, w, h = model.tex_adr[texid], model.tex_width[texid], model.tex_height[texid]
+  nch = model.tex_nchannel[texid]
+  data = model.tex_data[adr:adr + w * h * nch].reshape(-1, nch)[:, :3]
+  return data.mean(0) / 255.0
+
+
+def _material(model, rgba, matid):
+  """(rgb, specular, shininess) of a geom or site: MuJoCo uses the material's colour (times
+  its texture) when the element has a material, else the element's rgba."""
+  if matid < 0:
+    return rgba[:3], 0.5, 0.5 * 128
+  rgb = model.mat_rgba[matid, :3].copy()
+  tex = model.mat_texid[matid, int(mujoco.mjtTextureRole.mjTEXROLE_RGB)]
+  if tex >= 0:
+    rgb = rgb * _texture_mean(model, tex)
+  return rgb, float(model.mat_specular[matid]), float(model.mat_shininess[matid]) * 128
+
+
+def _drawn(group, alpha) -> bool:
+  """MuJoCo's default visual options draw groups 0-2 and skip fully transparent elements."""
+  return group <= 2 and alpha > 0
+
+
+def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid',
+               rgb_overrides=None) -> Scene:
+  """Reads the scene from `model`: every drawn geom and site, the floor plane, the camera
+  `camera` (a fixed one), the lights and the sky. `rgb_overrides` maps a geom id to the rgb
+  drawn for it instead of its material's (a textured geom whose mean is not its look)."""
+  cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+  if cam < 0:
+    names = [model.camera(i).name for i in range(model.ncam)]
+    raise ValueError(f'camera {camera!r} not in the model; known: {names}')
+  if model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or model.cam_bodyid[cam] != 0:
+    raise ValueError(f'camera {camera!r} must be a fixed camera of the world body')
+  data = mujoco.MjData(model)
+  mujoco.mj_forward(model, data)
+  rows, floor = [], None
+  for g in range(model.ngeom):
+    if not _drawn(model.geom_group[g], model.geom_rgba[g, 3]):
+      continue
+    gtype = int(model.geom_type[g])
+    rgb, spec, shin = _material(model, model.geom_rgba[g], model.geom_matid[g])
+    if rgb_overrides and g in rgb_overrides:
+      rgb = np.asarray(rgb_overrides[g], np.float64)
+    if gtype == int(mujoco.mjtGeom.mjGEOM_PLANE):
+      if floor is not None:
+        raise ValueError('the scene may hold one floor plane')
+      floor = (data.geom_xpos[g], model.geom_size[g, :2], rgb, spec, shin)
+      continue
+    if gtype == int(mujoco.mjtGeom.mjGEOM_MESH):
+      mid = model.geom_dataid[g]
+      v0, f0 = model.mesh_vertadr[mid], model.mesh_faceadr[mid]
+      verts = np.asarray(model.mesh_vert[v0:v0 + model.mesh_vertnum[mid]], np.float64)
+      fill = mesh_fill(verts, model.mesh_face[f0:f0 + model.mesh_facenum[mid]])
+      if fill < MIN_FILL:
+        continue
+      kind, pos, mat, size = fit_mesh(verts, mesh_fit)
+    elif gtype in _TYPES:
+      kind, pos, mat, size = _TYPES[gtype], np.zeros(3), np.eye(3), model.geom_size[g]
+    else:
+      raise ValueError(f'geom {g} ({model.geom(g).name!r}) has a type the ray caster lacks')
+    rows.append((kind, 0, g, pos, mat, size, rgb, spec, shin))
+  for s in range(model.nsite):
+    if not _drawn(model.site_group[s], model.site_rgba[s, 3]):
+      continue
+    if int(model.site_type[s]) != int(mujoco.mjtGeom.mjGEOM_SPHERE):
+      raise ValueError(f'site {model.site(s).name!r}: only sphere sites are drawn')
+    rgb, spec, shin = _material(model, model.site_rgba[s], model.site_matid[s])
+    rows.append((SPHERE, 1, s, np.zeros(3), np.eye(3), model.site_size[s], rgb, spec, shin))
+  if floor is None:
+    raise ValueError('the scene needs a floor plane')
+  col = lambda i, dt=np.float32: jnp.asarray(np.array([r[i] for r in rows]), dt)
+  lights = [i for i in range(model.nlight) if model.light_type[i] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and model.light_active[i]]
+  if len(lights) != model.nlight:
+    raise ValueError('the ray caster draws directional lights only')
+  sky = [t for t in range(model.ntex) if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_SKYBOX]
+  sky_rgb = _texture_mean(model, sky[0]) if sky else np.zeros(3)
+  f32 = lambda x: jnp.asarray(x, jnp.float32)
+  return Scene(
+      kind=col(0, np.int32), source=col(1, np.int32), index=col(2, np.int32),
+      local_pos=col(3), local_mat=col(4), size=col(5), rgb=col(6), specular=col(7),
+      shininess=col(8), floor_centre=f32(floor[0]), floor_half=f32(floor[1]),
+      floor_rgb=f32(floor[2]), floor_specular=f32(floor[3]), floor_shininess=f32(floor[4]),
+      sky_rgb=f32(sky_rgb),
+      cam_pos=f32(data.cam_xpos[cam]), cam_mat=f32(data.cam_xmat[cam].reshape(3, 3)),
+      tan_half_fovy=f32(np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)),
+      light_dir=f32(data.light_xdir[lights]), light_diffuse=f32(model.light_diffuse[lights]),
+      light_specular=f32(model.light_specular[lights]),
+      light_shadow=f32(model.light_castshadow[lights]),
+      ambient=f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
+      head_diffuse=f32(model.vis.headlight.diffuse),
+      head_specular=f32(model.vis.headlight.specular))
+
+
+def camera_rays(scene: Scene, size: int):
+  """Unit ray directions [size, size, 3] through the pixel centres, row 0 at the top."""
+  c = (jnp.arange(size, dtype=jnp.float32) + 0.5) / size * 2 - 1
+  u = c[None, :] * scene.tan_half_fovy            # right; the image is square
+  v = -c[:, None] * scene.tan_half_fovy           # up
+  x, y, z = scene.cam_mat[:, 0], scene.cam_mat[:, 1], scene.cam_mat[:, 2]
+  d = u[..., None] * x + v[..., None] * y - z
+  return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def poses(scene: Scene, geom_xpos, geom_xmat, site_xpos, site_xmat):
+  """World (pos [P, 3], mat [P, 3, 3]) of every primitive."""
+  pos = jnp.where(scene.source[:, None] == 0, geom_xpos[scene.index], site_xpos[scene.index])
+  mat = jnp.where(scene.source[:, None, None] == 0, geom_xmat[scene.index],
+                  site_xmat[scene.index])
+  return pos + jnp.einsum('pij,pj->pi', mat, scene.local_pos), mat @ scene.local_mat
+
+
+def _quadratic(a, b, c):
+  """The smaller root of a t^2 + 2 b t + c = 0, FAR where none is real or a = 0."""
+  disc = b * b - a * c
+  ok = (disc >= 0) & (a > 1e-12)
+  return jnp.where(ok, (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(ok, a, 1.0), FAR)
+
+
+def _hit_local(kind, size, o, d):
+  """Entry distance and local normal of a ray (origin o, direction d, in the primitive's
+  frame) into one primitive; (FAR, any) on a miss or when the ray starts inside."""
+  eps = 1e-6
+  # Box: slabs.
+  inv = 1.0 / jnp.where(jnp.abs(d) < 1e-12, 1e-12, d)
+  t0, t1 = (-size - o) * inv, (size - o) * inv
+  tn, tf = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+  t_enter, t_exit = tn.max(), tf.min()
+  box_t = jnp.where((t_enter <= t_exit) & (t_enter > eps), t_enter, FAR)
+  axis = jnp.argmax(tn)
+  box_n = -jnp.sign(d) * (jnp.arange(3) == axis)
+  # Sphere of radius size[0].
+  r = size[0]
+  sph_t = _quadratic(d @ d, o @ d, o @ o - r * r)
+  sph_t = jnp.where(sph_t > eps, sph_t, FAR)
+  sph_n = (o + sph_t * d) / r
+  # Infinite cylinder side (radius r about z), clipped to |z| <= h.
+  h = size[1]
+  side_t = _quadratic(d[0] ** 2 + d[1] ** 2, o[0] * d[0] + o[1] * d[1],
+                      o[0] ** 2 + o[1] ** 2 - r * r)
+  z_side = o[2] + side_t * d[2]
+  side_ok = (side_t > eps) & (jnp.abs(z_side) <= h)
+  side_t = jnp.where(side_ok, side_t, FAR)
+  p_side = o + side_t * d
+  side_n = jnp.array([p_side[0], p_side[1], 0.0]) / r
+  # Cylinder caps (discs at z = +-h).
+  cap_z = jnp.where(o[2] > 0, h, -h)
+  cap_t = (cap_z - o[2]) / jnp.where(jnp.abs(d[2]) < 1e-12, 1e-12, d[2])
+  p_cap = o + cap_t * d
+  cap_ok = (cap_t > eps) & (p_cap[0] ** 2 + p_cap[1] ** 2 <= r * r)
+  cap_t = jnp.where(cap_ok, cap_t, FAR)
+  cap_n = jnp.array([0.0, 0.0, 1.0]) * jnp.sign(cap_z)
+  # Capsule: the side plus spheres at z = +-h.
+  ends = []
+  for sign in (1.0, -1.0):
+    c = jnp.array([0.0, 0.0, sign]) * h
+    oc = o - c
+    t = _quadratic(d @ d, oc @ d, oc @ oc - r * r)
+    t = jnp.where(t > eps, t, FAR)
+    ends.append((t, (oc + t * d) / r))
+  cyl_t = jnp.minimum(side_t, cap_t)
+  cyl_n = jnp.where(side_t <= cap_t, side_n, cap_n)
+  cap_end_t = jnp.minimum(ends[0][0], ends[1][0])
+  cap_end_n = jnp.where(ends[0][0] <= ends[1][0], ends[0][1], ends[1][1])
+  caps_t = jnp.minimum(side_t, cap_end_t)
+  caps_n = jnp.where(side_t <= cap_end_t, side_n, cap_end_n)
+  # Ellipsoid: a unit sphere after scaling by the semi-axes.
+  inv_s = 1.0 / jnp.maximum(size, 1e-9)
+  os_, ds = o * inv_s, d * inv_s
+  ell_t = _quadratic(ds @ ds, os_ @ ds, os_ @ os_ - 1.0)
+  ell_t = jnp.where(ell_t > eps, ell_t, FAR)
+  ell_n = (o + ell_t * d) * inv_s * inv_s
+  ts = jnp.stack([box_t, cyl_t, sph_t, caps_t, ell_t])
+  ns = jnp.stack([box_n, cyl_n, sph_n, caps_n, ell_n])
+  return ts[kind], ns[kind]
+
+
+def intersect(scene: Scene, pos, mat, origin, direction):
+  """(distance [], primitive index [], world normal [3]) of the nearest primitive along one
+  ray; distance FAR where it hits none."""
+  o = jnp.einsum('pji,pj->pi', mat, origin - pos)        # into each primitive's frame
+  d = jnp.einsum('pji,j->pi', mat, direction)
+  t, n_local = jax.vmap(_hit_local)(scene.kind, scene.size, o, d)
+  i = jnp.argmin(t)
+  n = mat[i] @ n_local[i]
+  return t[i], i, n / jnp.maximum(jnp.linalg.norm(n), 1e-12)
+
+
+def _shade(scene, rgb, specular, shininess, p, n, ray, shadowed):
+  """MuJoCo's fixed-function colour of a surface point: ambient, the headlight (diffuse along
+  the view) and each directional light's diffuse and Blinn-Phong specular terms. As OpenGL's
+  default (non-local) viewer, the lighting's view direction is the camera's axis, the same
+  for every pixel."""
+  n = jnp.where(n @ ray > 0, -n, n)                      # light the side facing the camera
+  view = -scene.cam_mat[:, 2]
+  head = jnp.abs(n @ view)
+  colour = rgb * (scene.ambient + scene.head_diffuse * head)
+  half_head = -view
+  colour += specular * scene.head_specular * jnp.maximum(n @ half_head, 0) ** shininess
+  to_light = -scene.light_dir                            # [L, 3]
+  lam = jnp.maximum(to_light @ n, 0.0) * (1.0 - shadowed)
+  colour += rgb * (lam[:, None] * scene.light_diffuse).sum(0)
+  half = to_light - view
+  half = half / jnp.linalg.norm(half, axis=-1, keepdims=True)
+  spec = jnp.maximum(half @ n, 0.0) ** shininess * (lam > 0) * (1.0 - shadowed)
+  colour += specular * (spec[:, None] * scene.light_specular).sum(0)
+  return colour
+
+
+def render_mask(scene: Scene, size: int, geom_xpos, geom_xmat, site_xpos, site_xmat):
+  """(uint8 rgb [size, size, 3], primitive index [size, size], -1 for floor and sky)."""
+  pos, mat = poses(scene, geom_xpos, geom_xmat, site_xpos, site_xmat)
+  rays = camera_rays(scene, size).reshape(-1, 3)
+  origin = scene.cam_pos
+
+  def pixel(rd):
+    t, i, n = intersect(scene, pos, mat, origin, rd)
+    floor_t = (scene.floor_centre[2] - origin[2]) / jnp.where(rd[2] < 0, rd[2], -1.0)
+    on_floor = jnp.abs(origin[:2] + floor_t * rd[:2] - scene.floor_centre[:2]) <= scene.floor_half
+    floor_t = jnp.where((rd[2] < 0) & on_floor.all(), floor_t, FAR)
+    hit_floor = floor_t < t
+    t_hit = jnp.minimum(t, floor_t)
+    p = origin + t_hit * rd
+    normal = jnp.where(hit_floor, jnp.array([0.0, 0.0, 1.0]), n)
+    rgb = jnp.where(hit_floor, scene.floor_rgb, scene.rgb[i])
+    spec = jnp.where(hit_floor, scene.floor_specular, scene.specular[i])
+    shin = jnp.where(hit_floor, scene.floor_shininess, scene.shininess[i])
+    start = p + normal * jnp.where(normal @ rd > 0, -1e-4, 1e-4)
+    blocked = jax.vmap(lambda ld: intersect(scene, pos, mat, start, -ld)[0] < FAR)(scene.light_dir)
+    shadowed = (blocked & (scene.light_shadow > 0)).astype(jnp.float32)
+    colour = _shade(scene, rgb, spec, shin, p, normal, rd, shadowed)
+    sky = t_hit >= FAR
+    colour = jnp.where(sky, scene.sky_rgb, colour)
+    index = jnp.where(sky | hit_floor, -1, i)
+    return colour, index
+
+  colour, index = jax.vmap(pixel)(rays)
+  image = jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
+  return image.reshape(size, size, 3), index.reshape(size, size)
+
+
+def render(scene: Scene, size: int, geom_xpos, geom_xmat, site_xpos, site_xmat):
+  """uint8 [size, size, 3] pixels of one frame."""
+  return render_mask(scene, size, geom_xpos, geom_xmat, site_xpos, site_xmat)[0]
