@@ -188,7 +188,7 @@ class Config:
 
 CHOICES = {
     'model.kan.spline_scale': ('fixed', 'per_edge'),
-    'env.camera': ('side', 'back'),
+    'env.camera': ('side', 'back', 'corner2', 'corner', 'corner3', 'corner4', 'topview'),
     'impl.compute_dtype': ('bfloat16', 'float32'),
     'impl.observe_impl': ('manual', 'autodiff'),
     'impl.render_backend': ('auto', 'xla', 'pallas'),
