@@ -12,9 +12,9 @@ import jax
 
 
 def add_matmul_precision_flag(parser, default=None):
-  """--matmul-precision: the env's float32 matmul precision (envs.walker.MATMUL_PRECISIONS), or
+  """--matmul-precision: the env's float32 matmul precision (envs.base.MATMUL_PRECISIONS), or
   'none' for JAX's default (TF32 on GPUs). Read it back with `matmul_precision_option`."""
-  from envs.walker import MATMUL_PRECISIONS
+  from envs.base import MATMUL_PRECISIONS
   parser.add_argument('--matmul-precision', default=default, choices=('none',) + MATMUL_PRECISIONS,
                       help="the env's float32 matmul precision (default: the env's, 'highest'); "
                            "'none' for JAX's default (TF32 on GPUs)")

@@ -15,16 +15,48 @@ DreamerV3's replay:
   `state.metrics['physics_resets']`; it never crashes nor emits a NaN observation.
 
 A task subclasses PixelEnv, sets `action_repeat` and `episode_control_steps` and defines
-`reset_data(key)`, `physics_step(data, action) -> (data, reward summed over action_repeat)`,
+`reset_data(key)`, `control_step(data, action) -> (data, reward)` (or `physics_step` whole),
 `render(data) -> uint8 [size, size, 3]`, `observation_size`, `action_size` and, if it has
-terminal states, `terminal(data)`.
+terminal states, `terminal(data)`. `with_precision` and `check_options` are the checks and the
+float32 matmul precision every task shares.
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
+
+# Float32 matmul precisions a task accepts (jax.default_matmul_precision's names).
+MATMUL_PRECISIONS = ('highest', 'float32', 'high', 'tensorfloat32', 'default', 'bfloat16')
+
+
+def check_options(matmul_precision, **positive_ints):
+  """ValueError naming the option unless each of `positive_ints` is a positive integer and
+  `matmul_precision` is None or one of MATMUL_PRECISIONS."""
+  for name, value in positive_ints.items():
+    if not isinstance(value, (int, np.integer)) or value < 1:
+      raise ValueError(f'{name} must be a positive integer, got {value!r}')
+  if matmul_precision is not None and matmul_precision not in MATMUL_PRECISIONS:
+    raise ValueError(f'matmul_precision must be None or one of {MATMUL_PRECISIONS}, '
+                     f'got {matmul_precision!r}')
+
+
+def with_precision(method):
+  """Traces `method` under the env's float32 matmul precision (`self.matmul_precision`; None
+  leaves JAX's). The setting is read while JAX traces, so it holds inside an outer jit too. On
+  Ampere and later GPUs JAX's default runs float32 products on TF32 tensor cores (10-bit
+  mantissa), which the tasks' CPU parity tests never see."""
+  @functools.wraps(method)
+  def wrapped(self, *args, **kwargs):
+    if self.matmul_precision is None:
+      return method(self, *args, **kwargs)
+    with jax.default_matmul_precision(self.matmul_precision):
+      return method(self, *args, **kwargs)
+  return wrapped
 
 
 class PixelEnv(Env):
@@ -32,6 +64,7 @@ class PixelEnv(Env):
 
   action_repeat: int                 # control steps per agent step
   episode_control_steps: int         # control steps per episode (the time limit)
+  matmul_precision = None            # float32 matmul precision of the hooks (with_precision)
 
   # -- the task's hooks --------------------------------------------------------------------
 
@@ -39,9 +72,15 @@ class PixelEnv(Env):
     """The physics state of a new episode."""
     raise NotImplementedError
 
-  def physics_step(self, data, action: jax.Array):
-    """`action_repeat` control steps: (new data, reward summed over them)."""
+  def control_step(self, data, action: jax.Array):
+    """One control step of physics: (new data, its reward)."""
     raise NotImplementedError
+
+  def physics_step(self, data, action: jax.Array):
+    """`action_repeat` control steps in one scan: (new data, reward summed over them)."""
+    one = lambda d, _: self.control_step(d, action)
+    data, rewards = jax.lax.scan(one, data, None, length=self.action_repeat)
+    return data, jnp.sum(rewards)
 
   def render(self, data) -> jax.Array:
     """uint8 [size, size, 3] pixels of `data`."""

@@ -48,8 +48,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import render_primitives
-from envs.base import PixelEnv
-from envs.walker import MATMUL_PRECISIONS
+from envs.base import PixelEnv, check_options, with_precision
 
 XML = os.path.join('assets', 'sawyer_xyz', 'sawyer_reach_v3.xml')
 INSTALL = "pip install --no-deps metaworld==3.1.1"
@@ -138,9 +137,7 @@ class MetaWorldReach(PixelEnv):
                shadows: bool = True, reflection: bool = False, mesh_fit: str = 'ellipsoid',
                solver_iterations: Optional[int] = 10, ls_iterations: Optional[int] = 4,
                matmul_precision: Optional[str] = 'highest', render_backend: str = 'auto'):
-    for name, value in (('action_repeat', action_repeat), ('image_size', image_size)):
-      if not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f'{name} must be a positive integer, got {value!r}')
+    check_options(matmul_precision, action_repeat=action_repeat, image_size=image_size)
     if camera not in CAMERAS:
       raise ValueError(f'metaworld_reach camera must be one of {CAMERAS}, got {camera!r}')
     if reflection:
@@ -148,9 +145,6 @@ class MetaWorldReach(PixelEnv):
                        'MetaWorld\'s frames); set env.reflection = false')
     if render_backend not in ('auto', 'xla'):
       raise ValueError(f'metaworld_reach renders with XLA only; render_backend {render_backend!r}')
-    if matmul_precision is not None and matmul_precision not in MATMUL_PRECISIONS:
-      raise ValueError(f'matmul_precision must be None or one of {MATMUL_PRECISIONS}, '
-                       f'got {matmul_precision!r}')
     if mesh_fit not in MESH_FITS:
       raise ValueError(f'mesh_fit must be one of {MESH_FITS}, got {mesh_fit!r}')
     self.action_repeat = int(action_repeat)
@@ -158,7 +152,7 @@ class MetaWorldReach(PixelEnv):
     self.image_size = int(image_size)
     self.matmul_precision = matmul_precision
     # The reset state is computed at MetaWorld's solver settings, the MJX model at ours.
-    self._reset = hand_reset_state(build_model())
+    reset = hand_reset_state(build_model())
     self.mj_model = build_model(solver_iterations, ls_iterations)
     self.model = mjx.put_model(self.mj_model, impl='jax')
     self.scene = render_primitives.make_scene(self.mj_model, camera, mesh_fit)
@@ -168,8 +162,15 @@ class MetaWorldReach(PixelEnv):
     m = self.mj_model
     self._tips = jnp.array([m.site('rightEndEffector').id, m.site('leftEndEffector').id])
     self._obj_qpos = int(m.jnt_qposadr[m.joint('objjoint').id])
-    self._obj_dof = int(m.jnt_dofadr[m.joint('objjoint').id])
     self._goal_mocap = int(m.body_mocapid[m.body('goal').id])
+    obj_dof = int(m.jnt_dofadr[m.joint('objjoint').id])
+    qvel = reset.qvel.copy()
+    qvel[obj_dof:obj_dof + 6] = 0.0
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    # Every episode starts from this state; reset_data places the object and the goal in it.
+    self._reset = mjx.make_data(self.model).replace(
+        qpos=f32(reset.qpos), qvel=f32(qvel), ctrl=f32(reset.ctrl), mocap_pos=f32(reset.mocap_pos),
+        mocap_quat=f32(reset.mocap_quat), qacc_warmstart=f32(reset.qacc_warmstart))
 
   @property
   def observation_size(self):
@@ -179,23 +180,14 @@ class MetaWorldReach(PixelEnv):
   def action_size(self) -> int:
     return 4
 
-  def _precision(self):
-    return jax.default_matmul_precision(self.matmul_precision or 'default')
-
+  @with_precision
   def reset_data(self, key: jax.Array) -> mjx.Data:
-    with self._precision():
-      obj, goal = self.sample_obj_goal(key)
-      r = self._reset
-      qpos = jnp.asarray(r.qpos, jnp.float32)
-      qpos = qpos.at[self._obj_qpos:self._obj_qpos + 7].set(
-          jnp.concatenate([obj, jnp.array([1.0, 0.0, 0.0, 0.0])]))
-      mocap_pos = jnp.asarray(r.mocap_pos, jnp.float32).at[self._goal_mocap].set(goal)
-      data = mjx.make_data(self.model).replace(
-          qpos=qpos, qvel=jnp.asarray(r.qvel, jnp.float32), ctrl=jnp.asarray(r.ctrl, jnp.float32),
-          mocap_pos=mocap_pos, mocap_quat=jnp.asarray(r.mocap_quat, jnp.float32),
-          qacc_warmstart=jnp.asarray(r.qacc_warmstart, jnp.float32))
-      data = data.replace(qvel=data.qvel.at[self._obj_dof:self._obj_dof + 6].set(0.0))
-      return mjx.kinematics(self.model, data)
+    obj, goal = self.sample_obj_goal(key)
+    r = self._reset
+    qpos = r.qpos.at[self._obj_qpos:self._obj_qpos + 7].set(
+        jnp.concatenate([obj, jnp.array([1.0, 0.0, 0.0, 0.0])]))
+    data = r.replace(qpos=qpos, mocap_pos=r.mocap_pos.at[self._goal_mocap].set(goal))
+    return mjx.kinematics(self.model, data)
 
   def sample_obj_goal(self, key):
     """Rejection sampling as reset_model does it: redraw while the xy distance is < 0.15."""
@@ -227,26 +219,18 @@ class MetaWorldReach(PixelEnv):
                         mocap_quat=data.mocap_quat.at[0].set(jnp.asarray(MOCAP_QUAT, jnp.float32)),
                         ctrl=jnp.stack([a[3], -a[3]]))
 
+  @with_precision
   def control_step(self, data, action):
-    """One control step: (data with post-step kinematics, reward, success)."""
+    """One control step: (data with post-step kinematics, reward)."""
     data = self.apply_action(data, action)
     data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(self.model, d), data)
     data = mjx.kinematics(self.model, data)
-    reward, success = reach_reward(self.tcp(data), self.goal(data))
-    return data, reward, success
-
-  def physics_step(self, data, action):
-    with self._precision():
-      def one(d, _):
-        d, reward, _ = self.control_step(d, action)
-        return d, reward
-      data, rewards = jax.lax.scan(one, data, None, length=self.action_repeat)
-      return data, jnp.sum(rewards)
+    return data, reach_reward(self.tcp(data), self.goal(data))[0]
 
   def success(self, data) -> jax.Array:
     return reach_reward(self.tcp(data), self.goal(data))[1]
 
+  @with_precision
   def render(self, data) -> jax.Array:
-    with self._precision():
-      return render_primitives.render(self.scene, self.image_size, data.geom_xpos,
-                                      data.geom_xmat, data.site_xpos, data.site_xmat)
+    return render_primitives.render(self.scene, self.image_size, data.geom_xpos,
+                                    data.geom_xmat, data.site_xpos, data.site_xmat)

@@ -23,7 +23,6 @@ physics, reward, reset distribution and pixels.
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Optional
 
@@ -35,7 +34,7 @@ from mujoco import mjx
 
 from envs import render as render_lib
 from envs import render_pallas
-from envs.base import PixelEnv
+from envs.base import PixelEnv, check_options, with_precision
 
 XML_PATH = os.path.join(os.path.dirname(__file__), 'assets', 'walker.xml')
 
@@ -50,9 +49,6 @@ TASK_SPEEDS = {'stand': 0.0, 'walk': _WALK_SPEED, 'run': _RUN_SPEED}
 # 'auto', the kernel where the program runs on a GPU and the array code elsewhere (the same
 # frames; BENCHMARKS.md compares them).
 RENDER_BACKENDS = ('auto', 'xla', 'pallas')
-
-# Float32 matmul precisions the env accepts (jax.default_matmul_precision's names).
-MATMUL_PRECISIONS = ('highest', 'float32', 'high', 'tensorfloat32', 'default', 'bfloat16')
 
 CONTROL_TIMESTEP = 0.025          # seconds per control step (dm_control's walker)
 TIME_LIMIT = 25.0                 # seconds per episode
@@ -93,20 +89,6 @@ def _subtree_linvel(data: mjx.Data) -> jax.Array:
   return data._impl.subtree_linvel  # pylint: disable=protected-access
 
 
-def _with_precision(method):
-  """Traces `method` under the env's float32 matmul precision (`matmul_precision`). The
-  setting is read while JAX traces, so it holds inside an outer jit too. On Ampere and later
-  GPUs JAX's default runs float32 products on TF32 tensor cores (10-bit mantissa), which the
-  CPU parity above never sees."""
-  @functools.wraps(method)
-  def wrapped(self, *args, **kwargs):
-    if self.matmul_precision is None:
-      return method(self, *args, **kwargs)
-    with jax.default_matmul_precision(self.matmul_precision):
-      return method(self, *args, **kwargs)
-  return wrapped
-
-
 class Walker(PixelEnv):
   """One walker world. Observation: uint8 image [size, size, 3]."""
 
@@ -117,13 +99,8 @@ class Walker(PixelEnv):
                render_backend: str = 'auto'):
     if task not in TASK_SPEEDS:
       raise ValueError(f'unknown walker task {task!r}; known: {sorted(TASK_SPEEDS)}')
-    for name, value in (('action_repeat', action_repeat), ('image_size', image_size),
-                        ('supersample', supersample)):
-      if not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f'{name} must be a positive integer, got {value!r}')
-    if matmul_precision is not None and matmul_precision not in MATMUL_PRECISIONS:
-      raise ValueError(f'matmul_precision must be None or one of {MATMUL_PRECISIONS}, '
-                       f'got {matmul_precision!r}')
+    check_options(matmul_precision, action_repeat=action_repeat, image_size=image_size,
+                  supersample=supersample)
     if render_backend not in RENDER_BACKENDS:
       raise ValueError(f'render_backend must be one of {RENDER_BACKENDS}, got {render_backend!r}')
     self.render_backend = render_backend
@@ -179,21 +156,15 @@ class Walker(PixelEnv):
 
   # -- pieces ------------------------------------------------------------------------------
 
-  @_with_precision
-  def physics_step(self, data: mjx.Data, action: jax.Array):
-    """`action_repeat` control steps of physics; returns the new data and the summed reward."""
-    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+  @with_precision
+  def control_step(self, data: mjx.Data, action: jax.Array):
+    """One control step of physics: the new data and its reward."""
+    data = data.replace(ctrl=jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0))
+    data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), data)
+    data = self._post_step(data)
+    return data, self.reward(data)
 
-    def control_step(data, _):
-      data = data.replace(ctrl=action)
-      data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), data)
-      data = self._post_step(data)
-      return data, self.reward(data)
-
-    data, rewards = jax.lax.scan(control_step, data, None, length=self.action_repeat)
-    return data, jnp.sum(rewards)
-
-  @_with_precision
+  @with_precision
   def reset_data(self, key: jax.Array) -> mjx.Data:
     k_lim, k_hinge = jax.random.split(key)
     qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
@@ -220,7 +191,7 @@ class Walker(PixelEnv):
     return walker_reward(data.xpos[torso, 2], data.xmat[torso, 2, 2],
                          _subtree_linvel(data)[torso, 0], self._move_speed)
 
-  @_with_precision
+  @with_precision
   def render(self, data: mjx.Data) -> jax.Array:
     args = (self.scene, self.render_options, data.geom_xpos, data.geom_xmat, data.subtree_com)
     if self.render_backend == 'auto':

@@ -65,7 +65,7 @@ def test_one_control_step_moves_the_hand_as_metaworld(env, ref):
   ref = {k: v[::6] for k, v in ref.items() if np.ndim(v) and len(v) == 384}
   def step(q, v, ctrl, warm, mocap, goal, action):
     d = _data(env, q, mocap, goal, v, ctrl, warm)
-    d, reward, _ = env.control_step(d, action)
+    d, reward = env.control_step(d, action)
     return d.xpos[env.mj_model.body('hand').id], d.mocap_pos[0], reward
   hand, target, reward = jax.jit(jax.vmap(step))(
       ref['qpos'], ref['qvel'], ref['ctrl'], ref['qacc_warmstart'], ref['mocap_pos'],
@@ -85,6 +85,7 @@ def test_reset_is_metaworlds_hand_reset(env, ref):
   hand = np.asarray(d.xpos[env.mj_model.body('hand').id])
   expect = _data(env, ref['reset_qpos'][0], ref['reset_mocap_pos'][0], ref['reset_goal'][0])
   assert np.linalg.norm(hand - np.asarray(expect.xpos[env.mj_model.body('hand').id])) < 2e-3
+  assert float(jnp.abs(d.qvel[9:]).max()) == 0.0            # the object rests
   np.testing.assert_allclose(np.asarray(d.mocap_pos[0]), mw.HAND_INIT, atol=1e-6)
 
 
