@@ -157,8 +157,7 @@ class MetaWorldReach(PixelEnv):
     self.model = mjx.put_model(self.mj_model, impl='jax')
     self.scene = render_primitives.make_scene(self.mj_model, camera, mesh_fit)
     if not shadows:
-      self.scene = dataclasses.replace(self.scene,
-                                       light_shadow=jnp.zeros_like(self.scene.light_shadow))
+      self.scene = dataclasses.replace(self.scene, shadow_light=jnp.zeros((0,), jnp.int32))
     m = self.mj_model
     self._tips = jnp.array([m.site('rightEndEffector').id, m.site('leftEndEffector').id])
     self._obj_qpos = int(m.jnt_qposadr[m.joint('objjoint').id])

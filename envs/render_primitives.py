@@ -64,7 +64,7 @@ class Scene:
   light_dir: jax.Array     # [L, 3] directions the directional lights shine along
   light_diffuse: jax.Array  # [L, 3]
   light_specular: jax.Array  # [L, 3]
-  light_shadow: jax.Array  # [L] 1 where the light casts shadows
+  shadow_light: jax.Array  # [S] indices of the lights that cast shadows (a shadow ray each)
   ambient: jax.Array       # [3] the headlight's and lights' ambient, summed
   head_diffuse: jax.Array  # [3]
   head_specular: jax.Array  # [3]
@@ -194,7 +194,7 @@ def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid',
       tan_half_fovy=f32(np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)),
       light_dir=f32(data.light_xdir[lights]), light_diffuse=f32(model.light_diffuse[lights]),
       light_specular=f32(model.light_specular[lights]),
-      light_shadow=f32(model.light_castshadow[lights]),
+      shadow_light=jnp.asarray(np.nonzero(model.light_castshadow[lights])[0], jnp.int32),
       ambient=f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
       head_diffuse=f32(model.vis.headlight.diffuse),
       head_specular=f32(model.vis.headlight.specular))
@@ -334,8 +334,10 @@ def render_mask(scene: Scene, size: int, geom_xpos, geom_xmat, site_xpos, site_x
     spec = jnp.where(hit_floor, scene.floor_specular, scene.specular[i])
     shin = jnp.where(hit_floor, scene.floor_shininess, scene.shininess[i])
     start = p + normal * jnp.where(normal @ rd > 0, -1e-4, 1e-4)
-    blocked = jax.vmap(lambda ld: intersect(scene, pos, mat, start, -ld)[0] < FAR)(scene.light_dir)
-    shadowed = (blocked & (scene.light_shadow > 0)).astype(jnp.float32)
+    dirs = scene.light_dir[scene.shadow_light]
+    blocked = jax.vmap(lambda ld: intersect(scene, pos, mat, start, -ld)[0] < FAR)(dirs)
+    shadowed = jnp.zeros(len(scene.light_dir)).at[scene.shadow_light].set(
+        blocked.astype(jnp.float32))
     colour = _shade(scene, rgb, spec, shin, p, normal, rd, shadowed)
     sky = t_hit >= FAR
     colour = jnp.where(sky, scene.sky_rgb, colour)
