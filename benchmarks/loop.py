@@ -26,10 +26,10 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def run_one(name, overrides, iterations, calls, seeds=1):
+def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None):
   import jax
   import jax.numpy as jnp
-  from benchmarks.common import device_name, peak_gib, timing_lock
+  from benchmarks.common import device_name, device_trace, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config, loop
   from train import make_env
@@ -66,6 +66,9 @@ def run_one(name, overrides, iterations, calls, seeds=1):
   compiled = step.lower(state).compile()
   compile_s = time.perf_counter() - t0
   step = compiled
+  if hlo_out:                      # the optimised program, for trace_summary.py --hlo
+    with open(hlo_out, 'w') as f:
+      f.write(compiled.as_text())
   with timing_lock():               # the device is shared with other benchmark processes
     for _ in range(warm_calls):
       state, sums = call(state)
@@ -77,6 +80,9 @@ def run_one(name, overrides, iterations, calls, seeds=1):
       updates.append(int(first(sums['updates'])))     # every seed follows one schedule
     if bool(state.nonfinite.any()):
       raise SystemExit('non-finite update during the benchmark')
+    if trace_dir:                  # one more call, traced
+      with device_trace(trace_dir):
+        state, sums = call(state)
 
     def env_only(s, key):
       def body(s, k):
@@ -120,16 +126,27 @@ def main(argv=None):
   p.add_argument('--calls', type=int, default=3, help='timed calls')
   p.add_argument('--seeds', type=int, default=1, help='agents vmapped in one program')
   p.add_argument('--out', default=None)
+  p.add_argument('--trace', default=None, metavar='DIR',
+                 help='also write a profiler trace of one more call to DIR/CONFIG')
+  p.add_argument('--hlo', default=None, metavar='DIR',
+                 help="also write the compiled call's optimised HLO to DIR/CONFIG.hlo.txt")
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.child:
-    print(json.dumps(run_one(args.configs[0], args.overrides, args.iterations, args.calls,
-                             args.seeds)))
+    name = args.configs[0]
+    for path in (args.trace, args.hlo):
+      if path:
+        os.makedirs(path, exist_ok=True)
+    print(json.dumps(run_one(name, args.overrides, args.iterations, args.calls, args.seeds,
+                             os.path.join(args.trace, name) if args.trace else None,
+                             os.path.join(args.hlo, f'{name}.hlo.txt') if args.hlo else None)))
     return
   from benchmarks.common import run_per_config
+  extra = [a for flag in ('trace', 'hlo') if getattr(args, flag)
+           for a in (f'--{flag}', getattr(args, flag))]
   run_per_config(__file__, args.configs,
                  ['--iterations', str(args.iterations), '--calls', str(args.calls),
-                  '--seeds', str(args.seeds)], args.out,
+                  '--seeds', str(args.seeds), *extra], args.out,
                  args.overrides)
 
 

@@ -13,7 +13,9 @@ memory-bound.
 With `--hlo` (the optimised HLO that `update.py --hlo` writes) each kernel is attributed to the
 loop of the program it runs in: the top level, or a while loop (nested loops named
 outer/inner) with its trip count. That splits one update's kernels and time between the
-posterior scan forward and backward, the imagination scan and the rest, in one trace.
+posterior scan forward and backward, the imagination scan and the rest, in one trace; and
+to the scope of the JAX program that made it (its op_name, 'grad ' for a backward pass): the
+time per part (encoder, decoder, posterior step, imagination, critic, optimizer, env).
 
 With `--kernels` (and `--hlo`, no trace) it counts from the HLO alone which instructions
 launch kernels, per loop (times its trip counts) and per scope of the JAX program that made
@@ -126,11 +128,28 @@ def kernel_launches(text: str, scope_depth: int = 2) -> list:
     runs = 1
     for trip in re.findall(r'\(x(\d+)\)', region):
       runs *= int(trip)
-    name = _OP_NAME.search(line)
-    parts = [p for p in (name.group(1) if name else '?').split('/')
-             if p and not p.startswith(_WRAPPERS)]
-    out.append((region, runs, '/'.join(parts[:scope_depth]) or '?'))
+    out.append((region, runs, _scope(line, scope_depth)))
   return out
+
+
+def _scope(line: str, depth: int, mark_grads: bool = False) -> str:
+  """The first `depth` parts of an HLO line's op_name with JAX's wrappers left out; with
+  `mark_grads`, prefixed 'grad ' where the op_name runs through a transpose (a backward pass)."""
+  name = _OP_NAME.search(line)
+  full = name.group(1) if name else '?'
+  parts = [p for p in full.split('/') if p and not p.startswith(_WRAPPERS)]
+  scope = '/'.join(parts[:depth]) or '?'
+  return f'grad {scope}' if mark_grads and 'transpose(' in full else scope
+
+
+def hlo_scopes(text: str, depth: int = 2) -> dict:
+  """{instruction name: scope} for every kernel-launching HLO instruction (see `_scope`), so
+  that `by_region` can sum a trace's kernel time per part of the program (encoder, decoder,
+  posterior step, imagination, optimizer) and per direction (forward, 'grad')."""
+  fused = set(_FUSED_CALLEE.findall(text))
+  return {m.group(1): _scope(line, depth, mark_grads=True)
+          for current, line in _instruction_lines(text)
+          if (m := _LAUNCH.match(line)) and current not in fused}
 
 
 def kernel_table(launches, top: int = 25) -> tuple:
@@ -214,7 +233,7 @@ def main(argv=None) -> int:
   p.add_argument('--hlo', default=None, help='optimised HLO text: kernels and time per loop')
   p.add_argument('--kernels', action='store_true',
                  help='with --hlo and no trace: kernel launches per loop and per scope, from the HLO alone')
-  p.add_argument('--scope-depth', type=int, default=2, help='op_name parts that name a scope (--kernels)')
+  p.add_argument('--scope-depth', type=int, default=2, help='op_name parts that name a scope')
   p.add_argument('--module', default='jit_update',
                  help="the traced program's hlo_module; kernels of others are counted apart")
   args = p.parse_args(argv)
@@ -239,9 +258,12 @@ def main(argv=None) -> int:
     s = summarise(events, args.updates, args.top)
     if args.hlo:
       with open(args.hlo) as f:
-        names = hlo_regions(f.read())
+        text = f.read()
+      names = hlo_regions(text)
       missed = []
       regions = by_region(events, names, args.updates, missed, args.module)
+      scopes = by_region(events, hlo_scopes(text, args.scope_depth), args.updates, None,
+                         args.module)
   except (FileNotFoundError, ValueError) as e:
     print(f'trace_summary.py: {e}', file=sys.stderr)
     return 2
@@ -255,6 +277,9 @@ def main(argv=None) -> int:
   if args.hlo:
     print(f'\n{"kernels":>8} {"busy ms":>8}  region (per update)')
     for name, count, ms in regions:
+      print(f'{count:>8.0f} {ms:>8.3f}  {name}')
+    print(f'\n{"kernels":>8} {"busy ms":>8}  scope (per update; grad: backward pass)')
+    for name, count, ms in scopes[:args.top]:
       print(f'{count:>8.0f} {ms:>8.3f}  {name}')
     if missed:   # what to match them by: the events' names and arguments beside HLO names
       print(f'\nunattributed, first of {len(missed)}:')

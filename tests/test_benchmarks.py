@@ -189,3 +189,19 @@ def test_gpu_hlo_bytes_written_per_region_count_trip_counts():
   assert gpu_hlo.written_per_region(HLO) == {
       'top': 16, 'while.2 (x4)': 4 * 16, 'while.2 (x4)/while.9 (x8)': 32 * 16}
   assert len(gpu_hlo.program_kernels(HLO)) == 3
+
+
+def test_trace_time_per_scope_marks_backward_passes():
+  hlo = HLO.replace('calls=%fused_add\n  ROOT %while.9',
+                    'calls=%fused_add, metadata={op_name="jit(update)/transpose(jvp(Agent.loss))/'
+                    'Decoder/conv"}\n  ROOT %while.9')
+  hlo = hlo.replace('calls=%fused_add\n  ROOT %while.2',
+                    'calls=%fused_add, metadata={op_name="jit(update)/jvp(Agent.loss)/Decoder/'
+                    'conv"}\n  ROOT %while.2')
+  scopes = trace_summary.hlo_scopes(hlo)
+  assert scopes['loop_add_fusion.3'] == 'grad Decoder/conv'
+  assert scopes['fusion.5'] == 'Decoder/conv'
+  events = [{'name': 'loop_add_fusion_3', 'dur': 3.0}, {'name': 'fusion_5', 'dur': 1.0}]
+  rows = trace_summary.by_region(events, scopes)
+  assert rows == [('grad Decoder/conv', 1, pytest.approx(0.003)),
+                  ('Decoder/conv', 1, pytest.approx(0.001))]
