@@ -242,15 +242,15 @@ def main(argv=None) -> int:
       p.error('--kernels reads the HLO: give --hlo FILE')
     try:
       with open(args.hlo) as f:
-        by_region, by_scope = kernel_table(kernel_launches(f.read(), args.scope_depth), args.top)
+        per_region, per_scope = kernel_table(kernel_launches(f.read(), args.scope_depth), args.top)
     except FileNotFoundError as e:
       print(f'trace_summary.py: {e}', file=sys.stderr)
       return 2
     print(f'{"launches":>9}  region (per program call)')
-    for region, n in by_region:
+    for region, n in per_region:
       print(f'{n:>9,}  {region}')
     print(f'\n{"launches":>9}  region: scope')
-    for (region, scope), n in by_scope:
+    for (region, scope), n in per_scope:
       print(f'{n:>9,}  {region}: {scope}')
     return 0
   try:

@@ -205,3 +205,12 @@ def test_trace_time_per_scope_marks_backward_passes():
   rows = trace_summary.by_region(events, scopes)
   assert rows == [('grad Decoder/conv', 1, pytest.approx(0.003)),
                   ('Decoder/conv', 1, pytest.approx(0.001))]
+
+
+def test_trace_summary_cli_with_hlo(tmp_path, capsys):
+  _trace(tmp_path)
+  hlo = tmp_path / 'u.hlo.txt'
+  hlo.write_text(HLO)
+  assert trace_summary.main([str(tmp_path), '--hlo', str(hlo), '--updates', '2']) == 0
+  out = capsys.readouterr().out
+  assert 'region (per update)' in out and 'scope (per update' in out
