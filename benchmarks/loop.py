@@ -32,7 +32,7 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
   from benchmarks.common import device_name, device_trace, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config, loop
-  from train import make_env
+  from mjx_kandreamer.trainer import make_env
   cfg = config.load(name, overrides)
   t = cfg.train
   env = make_env(cfg)

@@ -8,6 +8,9 @@ be split along B, so each device runs the world model and imagination on B / n s
 XLA inserts the gradient all-reduce. The program's meaning does not change: the same keys
 draw the same windows as on one device, so results agree within float tolerance
 (tests/test_parallel.py). With `--seeds K` the seed axis is split instead.
+
+`Seeds` runs K independent seeds in one program (vmapped over a leading seed axis) and
+`Placement` puts a run's state on one device or the mesh.
 """
 
 from __future__ import annotations
@@ -63,3 +66,56 @@ def batch_constraint(mesh: Mesh):
 
 def replicated(mesh: Mesh):
   return NamedSharding(mesh, P())
+
+
+class Seeds:
+  """How one program runs K independent seeds: with K > 1 the functions are vmapped over a
+  leading seed axis of the state, the keys and the results; with K = 1 they run as written
+  (the program the benchmarks measure)."""
+
+  def __init__(self, ids):
+    self.ids, self.n = list(ids), len(ids)
+    many = self.n > 1
+    self.batched = jax.vmap if many else (lambda f: f)
+    self.fold_in = jax.vmap(jax.random.fold_in, (0, None)) if many else jax.random.fold_in
+    keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s)))(jax.numpy.array(self.ids))
+    self.k_init, self.k_eval = (keys[:, 0], keys[:, 1]) if many else (keys[0, 0], keys[0, 1])
+
+  def split(self, x) -> list:
+    """A result with the seed axis (or a single seed's) as one numpy value per seed."""
+    return list(np.asarray(x)) if self.n > 1 else [np.asarray(x)]
+
+  def first(self, tree):
+    return jax.tree_util.tree_map(lambda x: x[0], tree) if self.n > 1 else tree
+
+  def sums(self, sums: dict) -> list:
+    return [{k: v[i] for k, v in sums.items()} for i in range(self.n)] if self.n > 1 else [sums]
+
+
+class Placement:
+  """Where the state lives: one device (every field None), or sharded over a mesh of all of
+  them: the state's shardings, the batch constraint and the jit placements. ValueError
+  (check_divisible) where the sizes do not split over the devices."""
+
+  def __init__(self, cfg, seeds: Seeds, init):
+    n_dev = jax.device_count()
+    check_divisible(cfg, n_dev, seeds.n)
+    self.mesh = make_mesh() if n_dev > 1 else None
+    self.shardings = self.constrain = None
+    self.train_jit, self.update_jit = {}, {}
+    if self.mesh is not None:
+      self.shardings = state_shardings(jax.eval_shape(init, seeds.k_init), self.mesh,
+                                       cfg.train.num_envs, seeds.n)
+      self.constrain = batch_constraint(self.mesh) if seeds.n == 1 else None
+      # The state keeps its sharding across calls; the metric sums come back whole.
+      out = (self.shardings, replicated(self.mesh))
+      self.train_jit = dict(in_shardings=(self.shardings,), out_shardings=out)
+      self.update_jit = dict(in_shardings=out, out_shardings=out)
+
+  def init(self, init, key):
+    if self.mesh is None:
+      return jax.jit(init)(key)
+    return jax.jit(init, out_shardings=self.shardings)(key)
+
+  def put(self, state):
+    return state if self.mesh is None else jax.device_put(state, self.shardings)

@@ -13,6 +13,7 @@ import time
 import pytest
 
 import train
+from mjx_kandreamer import preflight
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ['--config', 'smoke', '--set', 'run.log_every=80', '--set', 'run.eval_every=0',
@@ -72,7 +73,7 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, phase):
     assert not os.path.exists(os.path.join(logdir, 'run_state.json'))
   else:
     assert 'checkpoint saved at' in err
-    frames = train.checkpoint_steps(logdir)[-1]
+    frames = preflight.checkpoint_steps(logdir)[-1]
     assert frames == _metrics(logdir)[-1]['env_frames'] and frames % 8 == 0
 
 

@@ -11,9 +11,9 @@ from mjx_kandreamer import config, parallel
 def test_state_shardings_split_env_axis_and_replicate_the_rest():
   from mjx_kandreamer import loop
   from mjx_kandreamer.agent import Agent
-  import train
+  from mjx_kandreamer import trainer
   cfg = config.load('smoke')
-  env = train.make_env(cfg)
+  env = trainer.make_env(cfg)
   agent = Agent(cfg, env.action_size)
   shapes = jax.eval_shape(lambda k: loop.init_state(agent, env, cfg, 20, k), jax.random.PRNGKey(0))
   sh = parallel.state_shardings(shapes, parallel.make_mesh(), cfg.train.num_envs)

@@ -120,10 +120,10 @@ def test_config_knows_the_render_backends_the_env_has():
   from envs.walker import RENDER_BACKENDS
   from mjx_kandreamer import config
   assert config.CHOICES['impl.render_backend'] == RENDER_BACKENDS
-  import train
+  from mjx_kandreamer import trainer
   cfg = config.load('smoke', ['impl.render_backend="pallas"'])
-  assert train.make_env(cfg).render_backend == 'pallas'          # the key reaches the env
-  assert train.make_env(config.load('smoke')).render_backend == 'auto'
+  assert trainer.make_env(cfg).render_backend == 'pallas'          # the key reaches the env
+  assert trainer.make_env(config.load('smoke')).render_backend == 'auto'
   with pytest.raises(config.ConfigError, match='impl.render_backend'):
     config.load('smoke', ['impl.render_backend="opengl"'])
 

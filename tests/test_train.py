@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import train
+from mjx_kandreamer import preflight
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -188,7 +189,7 @@ def test_cpu_estimate_counts_the_runs_updates():
   from mjx_kandreamer import config
   from mjx_kandreamer.agent import Agent
   cfg = config.load('smoke')                    # 1200 frames / (4 envs x 2) x 2 updates each
-  seconds, text = train.cpu_estimate(cfg, Agent(cfg, 6), seeds=2)
+  seconds, text = preflight.cpu_estimate(cfg, Agent(cfg, 6), seeds=2)
   assert text.startswith('600 updates x ') and 'lower bound' in text and seconds > 0
   gflop = float(text.split(' x ')[1].split(' GFLOP')[0])
   assert gflop > 0.1

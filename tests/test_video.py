@@ -64,7 +64,7 @@ def test_openloop_observes_then_imagines_from_actions(walker_frames):
 
 
 def test_train_writes_both_videos_from_the_replay(walker_frames, tmp_path, capsys):
-  import train
+  from mjx_kandreamer import trainer
   from mjx_kandreamer import loop, replay as replay_lib
   cfg = config.load('smoke')
   agent = agent_lib.Agent(cfg, 6)
@@ -79,14 +79,14 @@ def test_train_writes_both_videos_from_the_replay(walker_frames, tmp_path, capsy
   true, model = jax.jit(loop.make_openloop(agent, cfg))(params, replay, jax.random.PRNGKey(2))
   assert true.shape == (4, cfg.train.batch_length, 64, 64, 3)
   eval_frames = np.asarray(walker_frames['image'][0])
-  train.write_videos(str(tmp_path), 1200, eval_frames, np.asarray(true), np.asarray(model))
+  trainer.write_videos(str(tmp_path), 1200, eval_frames, np.asarray(true), np.asarray(model))
   with Image.open(tmp_path / 'videos' / 'openloop_000001200.gif') as im:
     assert im.size == (4 * 64, 3 * 64) and im.n_frames == cfg.train.batch_length
   with Image.open(tmp_path / 'videos' / 'eval_000001200.gif') as im:
     assert im.size == (64, 64) and im.n_frames == 17
   # An unwritable video folder warns; training goes on.
   (tmp_path / 'blocked').write_text('')
-  train.write_videos(str(tmp_path / 'blocked'), 80, eval_frames, np.asarray(true), np.asarray(model))
+  trainer.write_videos(str(tmp_path / 'blocked'), 80, eval_frames, np.asarray(true), np.asarray(model))
   assert 'could not write the videos' in capsys.readouterr().err
 
 

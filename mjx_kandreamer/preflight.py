@@ -1,0 +1,214 @@
+"""Everything a run checks before it trains, so that bad input fails in one line and changes
+nothing: the config and overrides, the logdir, the replay against the memory there is, the
+time a CPU-only machine would take; and the dry run (parameter counts) and the compilation
+cache, which come before training too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+from mjx_kandreamer import config, loop
+from mjx_kandreamer import replay as replay_lib
+from mjx_kandreamer.agent import Agent
+
+
+class UsageError(Exception):
+  """A bad argument, config or logdir: the driver prints it in one line and exits 2."""
+
+
+def configure_compile_cache(choice):
+  """Points JAX's persistent compilation cache at `choice` ("none": off; None: the
+  environment's JAX_COMPILATION_CACHE_DIR, else ~/.cache/mjx-kandreamer/xla), so that a run
+  after the first on a machine loads its programs instead of compiling them."""
+  if choice == 'none':
+    jax.config.update('jax_enable_compilation_cache', False)
+    return
+  path = choice or os.environ.get('JAX_COMPILATION_CACHE_DIR') or os.path.join(
+      os.path.expanduser('~'), '.cache', 'mjx-kandreamer', 'xla')
+  jax.config.update('jax_enable_compilation_cache', True)
+  jax.config.update('jax_compilation_cache_dir', path)
+
+
+def load_config(name, overrides, steps=None, seed=None, resume_logdir=None):
+  """The run's config: `name` (default baseline) with the overrides; to resume, the
+  config.json the run in `resume_logdir` wrote, with the overrides (a `name` that gives
+  another config is an error naming the keys that differ)."""
+  overrides = list(overrides)
+  if steps is not None:
+    overrides.append(f'run.steps={steps}')
+  if seed is not None:
+    overrides.append(f'run.seed={seed}')
+  if resume_logdir is None:
+    return config.load(name or 'baseline', overrides)
+  path = os.path.join(resume_logdir, 'config.json')
+  if not os.path.isfile(path):
+    raise UsageError(f'--resume: no config.json in {resume_logdir}')
+  cfg = config.load_run(path, overrides)
+  if name is not None:
+    diff = config.differences(config.load(name, overrides), cfg)
+    if diff:
+      raise UsageError(f'--resume: --config {name} differs from the run\'s own config '
+                       f'({cfg.name}, {path}) in {", ".join(diff[:6])}'
+                       + (f' and {len(diff) - 6} more' if len(diff) > 6 else '')
+                       + '; leave out --config to continue the run as it was')
+  return cfg
+
+
+def checkpoint_steps(logdir: str) -> list[int]:
+  """The env frames of the checkpoints in logdir (folder names), without opening them."""
+  folder = os.path.join(logdir, 'checkpoints')
+  names = os.listdir(folder) if os.path.isdir(folder) else []
+  return sorted(int(n) for n in names if n.isdigit())
+
+
+def check_logdir(path: str, resume: bool):
+  """UsageError where `path` cannot hold this run; creates nothing."""
+  if os.path.exists(path) and not os.path.isdir(path):
+    raise UsageError(f'--logdir {path} exists and is not a directory')
+  has_run = bool(checkpoint_steps(path))
+  if has_run and not resume:
+    raise UsageError(f'{path} already holds a run; pass --resume to continue it or choose '
+                     'another --logdir')
+  if resume and not has_run:
+    raise UsageError(f'--resume: no checkpoint in {path}')
+
+
+def prepare_logdir(path: str):
+  """Creates the logdir and proves it writable, before anything is compiled."""
+  try:
+    os.makedirs(path, exist_ok=True)
+    probe = os.path.join(path, '.write-test')
+    with open(probe, 'w') as f:
+      f.write('ok')
+    os.remove(probe)
+  except OSError as e:
+    raise UsageError(f'--logdir {path} is not writable: {e}') from None
+
+
+def total_iterations(cfg) -> int:
+  """Loop iterations to reach run.steps env frames (the last one may pass it)."""
+  return -(-cfg.run.steps // (cfg.train.num_envs * cfg.env.action_repeat))
+
+
+def run_facts(cfg, logdir: str, resume: bool, seeds) -> dict:
+  """The run's fixed facts (replay capacity per env, seed count): fresh, or on a resume those
+  the run wrote to run_state.json, so a resumed run keeps the buffer and state shape its
+  checkpoints hold."""
+  path = os.path.join(logdir, 'run_state.json')
+  if resume and os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    saved.setdefault('seeds', 1)
+    if seeds is not None and seeds != saved['seeds']:
+      raise UsageError(f'--seeds {seeds}: the run in {logdir} was started with '
+                       f'--seeds {saved["seeds"]}')
+    return saved
+  total_agent_steps = total_iterations(cfg) * cfg.train.num_envs
+  return {'replay_capacity_per_env': loop.replay_capacity(cfg, total_agent_steps),
+          'seeds': seeds or 1}
+
+
+def dry_run(cfg, action_size: int) -> dict:
+  """Prints the config's parameter counts per module and one JSON line
+  {"config": NAME, "total": N, "modules": {...}}, which it returns."""
+  agent = Agent(cfg, action_size)
+  counts = agent.param_counts(jax.eval_shape(agent.init_params, jax.random.PRNGKey(0)))
+  total = sum(counts.values())
+  width = max(len(k) for k in counts)
+  print(f'{cfg.name}: {cfg.description}')
+  for name, n in counts.items():
+    print(f'  {name:<{width}}  {n:>12,}')
+  print(f'  {"total":<{width}}  {total:>12,}  (trainable; the slow critic copy is not counted)')
+  line = {'config': cfg.name, 'total': total, 'modules': counts}
+  print(json.dumps(line))
+  return line
+
+
+def cpu_estimate(cfg, agent, seeds: int = 1) -> tuple[float, str]:
+  """(seconds, text): a lower bound on the run's time here, the updates' FLOPs (XLA's cost
+  analysis of one update, no compilation) over this CPU's measured float32 matmul rate.
+  Environment stepping and the policy come on top; the progress bar's ETA is the measured
+  figure."""
+  t, e, m = cfg.train, cfg.env, cfg.model
+  length, _ = loop.window(cfg)
+  # The batch exactly as the loop feeds it: shapes of a replay window gathered from a replay.
+  replay = jax.eval_shape(lambda: replay_lib.create(t.num_envs, length, e.image_size,
+                                                    agent.action_size, m.deter, m.stoch))
+  batch = jax.eval_shape(lambda r, k: replay_lib.gather(
+      r, *replay_lib.sample_indices(r, k, t.batch_size, length), m.classes), replay,
+      jax.random.PRNGKey(0))
+  state = jax.eval_shape(agent.init_state, jax.random.PRNGKey(0))
+  cost = jax.jit(agent.update).lower(state, batch, jax.random.PRNGKey(0)).cost_analysis() or {}
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else {}
+  flops = float(cost.get('flops', 0.0))
+  x = jnp.ones((1024, 1024), jnp.float32)
+  mm = jax.jit(lambda a: a @ a)
+  mm(x).block_until_ready()
+  t0 = time.perf_counter()
+  for _ in range(5):
+    mm(x).block_until_ready()
+  rate = 5 * 2 * 1024 ** 3 / (time.perf_counter() - t0)
+  updates = total_iterations(cfg) * loop.updates_per_iteration(cfg) * seeds
+  seconds = updates * flops / rate
+  span = f'{seconds / 3600:,.1f} h' if seconds >= 3600 else f'{seconds / 60:.1f} min'
+  return seconds, (f'{updates:,.0f} updates x {flops / 1e9:,.1f} GFLOP (XLA cost analysis) at '
+                   f'this CPU\'s {rate / 1e9:,.0f} GFLOP/s matmul rate: at least {span} of '
+                   'updates alone (a lower bound; the progress bar gives the measured ETA)')
+
+
+def host_memory_available() -> int | None:
+  """Bytes of memory the machine has available (Linux MemAvailable), or None where unknown."""
+  try:
+    with open('/proc/meminfo') as f:
+      for line in f:
+        if line.startswith('MemAvailable:'):
+          return int(line.split()[1]) * 1024
+  except OSError:
+    pass
+  return None
+
+
+def check_device_memory(cfg, action_size: int, facts: dict, n_dev: int):
+  """Prints the device and the replay's size; UsageError before a replay is allocated that
+  would not fit the device's memory (on a CPU: the machine's available memory, with room for
+  the copy its first update makes)."""
+  device = jax.devices()[0]
+  seeds, capacity = facts['seeds'], facts['replay_capacity_per_env']
+  mem = seeds * replay_lib.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
+                                  action_size, cfg.model.deter, cfg.model.stoch, jnp.bfloat16)
+  print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
+        f'{capacity:,} steps x {cfg.train.num_envs} envs'
+        + (f' x {seeds} seeds' if seeds > 1 else '') + f' = {mem / 2**30:.2f} GiB', flush=True)
+  if n_dev > 1:
+    split = 'seeds' if seeds > 1 else 'environments and batch'
+    print(f'data-parallel over {n_dev} devices ({split} split); replay per device '
+          f'{mem / n_dev / 2**30:.2f} GiB', flush=True)
+    mem /= n_dev
+  if device.platform == 'cpu':
+    limit, need = host_memory_available(), 2 * mem
+  else:
+    limit, need = (device.memory_stats() or {}).get('bytes_limit'), mem / 0.8
+  if limit and need > limit:
+    raise UsageError(f'the replay needs {mem / 2**30:.1f} GiB but the '
+                     f'{"machine has" if device.platform == "cpu" else "device has"} '
+                     f'{limit / 2**30:.1f} GiB available: lower train.replay_capacity, '
+                     'train.num_envs, run.steps or --seeds')
+
+
+def check_cpu_time(cfg, agent, seeds: int, allow_cpu: bool):
+  """On a CPU-only machine: prints the estimate; UsageError where it runs to hours and
+  `allow_cpu` is not set."""
+  if jax.devices()[0].platform != 'cpu':
+    return
+  seconds, text = cpu_estimate(cfg, agent, seeds)
+  if seconds > 3600 and not allow_cpu:
+    raise UsageError(f'no GPU found, and on this CPU the run takes {text}. Pass --allow-cpu to '
+                     'train here anyway, or run it on a GPU')
+  print(f'train.py: no GPU found, training on the CPU. Estimate: {text}.', flush=True)

@@ -1,0 +1,397 @@
+"""The host driver of a run: build, check, compile, train, log, evaluate, checkpoint, resume.
+
+`main(...)` is train.py's whole job after parsing: it loads the config, runs the preflight
+checks (preflight.py), builds the environment and agent, and calls `train`, returning the
+exit status: 0 trained (or the run was already complete), 2 a bad argument, config or logdir
+(one line names it; nothing is changed), 3 a non-finite loss or gradient, 130 / 143 stopped
+by SIGINT / SIGTERM (stopping.py).
+
+`train` runs the fused loop (loop.py) as jitted calls of at most `impl.call_iterations`
+iterations. Each metric line (`run.log_every` env frames) is one or more calls; after it the
+driver writes the metrics, evaluates, writes videos and checkpoints as due. With K seeds
+(`--seeds K`) the state has a leading seed axis (parallel.Seeds) and each seed logs to seedN/.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import os
+import sys
+import time
+from typing import Any, Callable, NamedTuple
+
+import jax
+import numpy as np
+
+import envs
+from mjx_kandreamer import checkpoint, config, logger, loop, preflight, video
+from mjx_kandreamer.agent import Agent, check_config
+from mjx_kandreamer.parallel import Placement, Seeds
+from mjx_kandreamer.preflight import UsageError
+from mjx_kandreamer.stopping import Stop, quit_now
+
+
+def make_env(cfg):
+  """The run's environment: [env] with the env keys of [impl]."""
+  e, i = cfg.env, cfg.impl
+  return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size,
+                   camera=e.camera, shadows=e.shadows, reflection=e.reflection,
+                   solver_iterations=i.solver_iterations, ls_iterations=i.ls_iterations,
+                   matmul_precision=i.physics_precision, render_backend=i.render_backend)
+
+
+# ---------------------------------------------------------------------- programs
+
+class Programs(NamedTuple):
+  """The run's programs, ready to call: the training call (`chunk` loop iterations), the
+  host-driven update (None with fused updates), evaluation and the open-loop video (None
+  where the config turns them off)."""
+  train_step: Callable
+  update_step: Callable | None
+  evaluate: Callable | None
+  openloop: Callable | None
+  chunk: int
+  fused: bool
+
+
+def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: int, state,
+                   stop: Stop, on_stop) -> Programs:
+  """Jits the run's programs and compiles them in background threads, so that a signal stops
+  the run while it compiles: waits for the training call; on one device evaluation and the
+  open-loop video finish compiling while the first training calls run."""
+  b, fused = seeds.batched, cfg.impl.fuse_updates
+  train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, chunk, fused,
+                                              placement.constrain)),
+                       donate_argnums=0, **placement.train_jit)
+  compiling = _compile_in_background(train_step, state)
+  update_step = (None if fused else jax.jit(
+      b(loop.make_update_step(agent, cfg, placement.constrain)), donate_argnums=0,
+      **placement.update_jit))
+  evaluate = (jax.jit(b(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
+                                           record_video=True)))
+              if cfg.run.eval_every else None)
+  openloop = jax.jit(b(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
+  if placement.mesh is None:
+    key = seeds.fold_in(seeds.k_eval, 0)
+    if evaluate is not None:
+      evaluate = _run_compiled(evaluate, _compile_in_background(
+          evaluate, state.agent.params, key))
+    if openloop is not None:
+      openloop = _run_compiled(openloop, _compile_in_background(
+          openloop, state.agent.params, state.replay, key))
+  return Programs(stop.wait(compiling, 'compiling', on_stop), update_step, evaluate, openloop,
+                  chunk, fused)
+
+
+def _compile_in_background(jitted, *example_args):
+  """A future of `jitted` compiled ahead of time for arguments shaped like `example_args`, in
+  a background thread (XLA releases the GIL while it compiles)."""
+  specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(
+      x, 'sharding', None)), example_args)
+  pool = concurrent.futures.ThreadPoolExecutor(1)
+  future = pool.submit(lambda: jitted.lower(*specs).compile())
+  pool.shutdown(wait=False)
+  return future
+
+
+def _run_compiled(jitted, future):
+  """A callable that runs the compiled program of `future`, or `jitted` where that compile
+  failed (the plain jit path then reports the error)."""
+  def call(*args):
+    try:
+      compiled = future.result()
+    except Exception:                     # noqa: BLE001
+      return jitted(*args)
+    return compiled(*args)
+  return call
+
+
+def run_calls(programs: Programs, cfg, state, iterations: int, stop: Stop):
+  """`iterations` loop iterations as calls of `programs.chunk` (and with host-driven updates
+  the updates they made due); stops early at a signal. Returns (state, host metric sums,
+  iterations done). With fused updates the next call is dispatched before the previous one's
+  sums are read, so the device never waits for the host between calls."""
+  sums, done, queued = None, 0, []
+  while True:
+    state, chunk_sums = programs.train_step(state)
+    if not programs.fused:
+      for _ in range(loop.due_updates(state, cfg)):
+        state, chunk_sums = programs.update_step(state, chunk_sums)
+    queued.append(chunk_sums)
+    done += programs.chunk
+    if len(queued) > (1 if programs.fused else 0):
+      sums = merge_sums(sums, _fetch(queued.pop(0)))
+    if done >= iterations or stop.signum is not None:
+      break
+  for chunk_sums in queued:
+    sums = merge_sums(sums, _fetch(chunk_sums))
+  return state, sums, done
+
+
+def _fetch(tree):
+  """The host values of a call's results, polling for them so that a signal is noted
+  meanwhile (a blocking read would hold the handler until the call ends)."""
+  while not all(x.is_ready() for x in jax.tree_util.tree_leaves(tree)):
+    time.sleep(0.01)
+  return jax.device_get(tree)
+
+
+def merge_sums(a: dict | None, b: dict) -> dict:
+  """Metric sums of two calls (host numpy values, any leading seed axis): added, the return
+  maximum maxed."""
+  if a is None:
+    return b
+  return {k: (np.maximum(a[k], b[k]) if k == 'episode_return_max' else a[k] + b[k]) for k in b}
+
+
+def largest_divisor(n: int, at_most: int) -> int:
+  return max(d for d in range(1, min(n, at_most) + 1) if n % d == 0)
+
+
+# ---------------------------------------------------------------------- logs and videos
+
+def write_videos(logdir: str, frames: int, eval_frames, true, model):
+  """videos/eval_FRAMES.gif (env 0's eval episode) and videos/openloop_FRAMES.gif. A failed
+  write warns and training goes on: a video is never worth the run."""
+  path = os.path.join(logdir, 'videos')
+  try:
+    os.makedirs(path, exist_ok=True)
+    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), eval_frames)
+    video.write_gif(os.path.join(path, f'openloop_{frames:09d}.gif'),
+                    video.openloop_grid(true, model), fps=10)
+  except OSError as e:
+    print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
+
+
+def seed_metrics(cfg, sums: dict, dt: float, fps: float, wall_s: float, counts: dict,
+                 peak_bytes) -> dict:
+  """One seed's metric line from its sums over one metric interval (None where nothing was
+  measured)."""
+  n_up = int(sums['updates'])
+  metrics = {k: float(sums[k]) / n_up for k in loop.METRIC_KEYS} if n_up else {}
+  episodes = int(sums['episodes'])
+  metrics.update({
+      'train/episodes': episodes,
+      'train/return': float(sums['episode_return_sum']) / episodes if episodes else None,
+      'train/return_max': float(sums['episode_return_max']) if episodes else None,
+      'perf/fps_policy': fps,
+      'perf/fps_train': n_up * cfg.train.batch_size * cfg.train.batch_length / dt,
+      'perf/updates_per_s': n_up / dt, 'perf/updates': n_up, 'perf/wall_s': wall_s,
+      'params/total': sum(counts.values()), **{f'params/{k}': v for k, v in counts.items()},
+  })
+  if peak_bytes is not None:
+    metrics['perf/device_peak_gib'] = peak_bytes / 2**30
+  return metrics
+
+
+def _write_logs(logs, frames: int, rows: list, evaluated, fps: float):
+  """Each seed's metric line (with the eval return where one ran) and videos; the progress
+  bar with the seeds' mean training and eval returns."""
+  for i, (log, metrics) in enumerate(zip(logs, rows)):
+    if evaluated is not None:
+      metrics['eval/return'] = float(evaluated[0][i].mean())
+    log.write(frames, metrics)
+    if evaluated is not None and evaluated[1] is not None:
+      write_videos(log.logdir, frames, *evaluated[1][i])
+  mean = lambda key: _mean([m.get(key) for m in rows])
+  logs[0].progress(frames, mean('train/return'), mean('eval/return'), fps)
+
+
+def _mean(values):
+  known = [v for v in values if v is not None]
+  return sum(known) / len(known) if known else None
+
+
+def _evaluate(programs: Programs, state, seeds: Seeds, host: dict, cfg):
+  """(per-seed eval returns, per-seed video triples or None) of one evaluation."""
+  k = seeds.fold_in(seeds.k_eval, host['evals'])
+  returns, frames = programs.evaluate(state.agent.params, k)
+  host['evals'] += 1
+  videos = None
+  if programs.openloop is not None and host['evals'] % cfg.run.video_every == 0:
+    true, model = programs.openloop(state.agent.params, state.replay, seeds.fold_in(k, 1))
+    videos = list(zip(seeds.split(frames), seeds.split(true), seeds.split(model)))
+  return seeds.split(returns), videos
+
+
+# ---------------------------------------------------------------------- training
+
+class Run(NamedTuple):
+  """What stays fixed while a run trains."""
+  cfg: Any
+  seeds: Seeds
+  programs: Programs
+  logs: list
+  ckpt: checkpoint.Checkpointer
+  counts: dict
+  stop: Stop
+  iters_per_log: int
+
+
+def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
+  """(state, host counters) of the newest readable checkpoint. The metric lines past it are
+  dropped, so that the resumed run writes none twice."""
+  try:
+    restored = ckpt.restore(state)
+  except checkpoint.StateMismatch as e:
+    raise UsageError(f'--resume: {e}') from None
+  if restored is None:
+    raise UsageError(f'--resume: no readable checkpoint in {logdir}')
+  state, host, step = restored
+  dropped = sum(logger.drop_after(p, step) for p in log_paths)
+  print(f'resumed from checkpoint at {step:,} env frames'
+        + (f' ({dropped} metric lines past it dropped)' if dropped else ''), flush=True)
+  return placement.put(state), host
+
+
+def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -> int:
+  """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
+  program: with several, the state gets a leading seed axis (vmap) and each seed logs to
+  seedN/. Returns the exit status (the module docstring)."""
+  frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
+  iters_per_log = max(1, cfg.run.log_every // frames_per_iter)
+  seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
+  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg,
+                                                 facts['replay_capacity_per_env'], k))
+  try:
+    placement = Placement(cfg, seeds, init)
+  except ValueError as e:
+    raise UsageError(str(e)) from None
+  ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
+  if not resume:
+    with open(os.path.join(logdir, 'run_state.json'), 'w') as f:
+      json.dump(facts, f)
+
+  def on_stop(what):
+    kept = ckpt.steps()
+    if not kept and not resume:          # nothing was trained: the logdir holds no run
+      os.remove(os.path.join(logdir, 'run_state.json'))
+    quit_now(stop.status, f'signal {stop.signum} while {what}: nothing new saved; '
+             + (f'the last checkpoint ({kept[-1]:,} env frames) is kept' if kept
+                else 'no checkpoint yet'))
+
+  pool = concurrent.futures.ThreadPoolExecutor(1)    # initialised aside, so a signal is heard
+  state = stop.wait(pool.submit(placement.init, init, seeds.k_init), 'initialising', on_stop)
+  pool.shutdown(wait=False)
+  log_dirs = ([logdir] if seeds.n == 1 else
+              [os.path.join(logdir, f'seed{s}') for s in seeds.ids])
+  host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
+  if resume:
+    state, host = restore(ckpt, state, logdir, placement,
+                          [os.path.join(d, 'metrics.jsonl') for d in log_dirs])
+  # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
+  with open(os.path.join(logdir, 'config.json'), 'w') as f:
+    f.write(config.to_json(cfg))
+  counts = agent.param_counts(seeds.first(state.agent.params))
+  logs = [logger.Logger(d, cfg.run.steps, seed=s) for d, s in zip(log_dirs, seeds.ids)]
+  status = 0
+  try:
+    programs = build_programs(cfg, agent, env, seeds, placement,
+                              largest_divisor(iters_per_log, cfg.impl.call_iterations), state,
+                              stop, on_stop)
+    run = Run(cfg, seeds, programs, logs, ckpt, counts, stop, iters_per_log)
+    while host['iterations'] < preflight.total_iterations(cfg) and status == 0:
+      state, status = one_log_interval(run, state, host)
+  finally:
+    for log in logs:
+      log.close()
+    ckpt.close()
+  if status == 0:
+    _report_done(cfg, logdir, host, logs[0])
+  return status
+
+
+def one_log_interval(run: Run, state, host: dict):
+  """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due.
+  Returns (state, the exit status so far: 0 to go on)."""
+  cfg, stop = run.cfg, run.stop
+  frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
+  t0 = time.time()
+  state, sums, done = run_calls(run.programs, cfg, state, run.iters_per_log, stop)
+  dt = time.time() - t0
+  bad = [s for s, flag in zip(run.seeds.ids, run.seeds.split(state.nonfinite)) if flag]
+  if bad:
+    print(f'\ntrain.py: a non-finite loss or gradient (seed {", ".join(map(str, bad))}) at '
+          f'about {(host["iterations"] + done) * frames_per_iter:,} env frames; stopping. The '
+          f'last good checkpoint is kept ({run.ckpt.steps()[-1:] or "none yet"}).',
+          file=sys.stderr)
+    return state, 3
+  host['iterations'] += done
+  host['wall_s'] += dt
+  frames = host['iterations'] * frames_per_iter
+  last = host['iterations'] >= preflight.total_iterations(cfg)
+  due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
+  fps = done * frames_per_iter / dt
+  peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
+  evaluated = (_evaluate(run.programs, state, run.seeds, host, cfg)
+               if run.programs.evaluate is not None and stop.signum is None
+               and (due(cfg.run.eval_every) or last) else None)
+  rows = [seed_metrics(cfg, seed_sums, dt, fps, host['wall_s'], run.counts, peak)
+          for seed_sums in run.seeds.sums(sums)]
+  _write_logs(run.logs, frames, rows, evaluated, fps)
+  if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
+    run.ckpt.save(frames, state, host)
+  if stop.signum is not None:
+    print(f'\ntrain.py: signal {stop.signum}: checkpoint saved at {frames:,} env frames',
+          file=sys.stderr)
+    return state, stop.status
+  return state, 0
+
+
+def _report_done(cfg, logdir: str, host: dict, log):
+  frames = host['iterations'] * cfg.train.num_envs * cfg.env.action_repeat
+  ret = log.last_eval
+  print(f'\ntrain.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
+        + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}',
+        flush=True)
+
+
+# ---------------------------------------------------------------------- entry
+
+def main(config_name=None, overrides=(), logdir=None, steps=None, seed=None, resume=False,
+         seeds=None, compile_cache=None, allow_cpu=False, dry_run=False,
+         stop: Stop | None = None) -> int:
+  """train.py's options in, the exit status out (the module docstring). The signal handlers
+  (`stop`, or a new stopping.Stop) stay installed for the run's length."""
+  stop = stop or Stop()
+  try:
+    return _main(config_name, list(overrides), logdir, steps, seed, resume, seeds,
+                 compile_cache, allow_cpu, dry_run, stop)
+  except UsageError as e:
+    print(f'train.py: {e}', file=sys.stderr)
+    return 2
+  finally:
+    if stop.signum is None:      # after a stop, a late second signal still quits quietly
+      stop.restore()
+
+
+def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_cache,
+          allow_cpu, dry_run, stop: Stop) -> int:
+  if seeds is not None and seeds < 1:
+    raise UsageError(f'--seeds {seeds}: must be >= 1')
+  try:
+    cfg = preflight.load_config(config_name, overrides, steps, seed,
+                                logdir if resume and logdir else None)
+    check_config(cfg)
+  except config.ConfigError as e:
+    raise UsageError(f'config error: {e}') from None
+  if dry_run:
+    preflight.dry_run(cfg, make_env(cfg).action_size)
+    return 0
+  logdir = logdir or os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
+  preflight.check_logdir(logdir, resume)
+  newest = preflight.checkpoint_steps(logdir)[-1:]
+  if (resume and newest[0] >= cfg.run.steps
+      and checkpoint.intact(os.path.join(logdir, 'checkpoints', str(newest[0])))):
+    print(f'train.py: the run in {logdir} is complete ({newest[0]:,} env frames of run.steps = '
+          f'{cfg.run.steps:,}); nothing to do (--steps N continues it)')
+    return 0
+  preflight.configure_compile_cache(compile_cache)
+  env = make_env(cfg)
+  agent = Agent(cfg, env.action_size)
+  facts = preflight.run_facts(cfg, logdir, resume, seeds)
+  preflight.check_cpu_time(cfg, agent, facts['seeds'], allow_cpu)
+  preflight.check_device_memory(cfg, env.action_size, facts, jax.device_count())
+  preflight.prepare_logdir(logdir)
+  return train(cfg, env, agent, logdir, resume, facts, stop)
