@@ -1,7 +1,9 @@
 """Environments: `envs.make(name, **options)` builds a pixel-observed MJX task.
 
 Each task is an `envs.base.PixelEnv` subclass in its own file (the episode protocol the loop
-relies on is written once there) and a line in _TASKS.
+relies on is written once there) and a line in _TASKS. A config passes a task its own options
+from the table named after that file, [env.walker] or [env.metaworld_reach]
+(`options_table`).
 """
 
 import contextlib
@@ -38,6 +40,14 @@ _TASKS = {
 
 def names():
   return sorted(_TASKS)
+
+
+def options_table(name: str) -> str:
+  """The config table under [env] that holds task `name`'s options: the name of the file in
+  envs/ that defines its class (walker, metaworld_reach). ValueError for an unknown task."""
+  if name not in _TASKS:
+    raise ValueError(f'unknown environment {name!r}; known: {", ".join(names())}')
+  return _TASKS[name][0].__module__.rsplit('.', 1)[-1]
 
 
 def make(name: str, **options):

@@ -142,7 +142,7 @@ class MetaWorldReach(PixelEnv):
       raise ValueError(f'metaworld_reach camera must be one of {CAMERAS}, got {camera!r}')
     if reflection:
       raise ValueError('metaworld_reach draws no reflections (they change no pixel of '
-                       'MetaWorld\'s frames); set env.reflection = false')
+                       'MetaWorld\'s frames): reflection must be False')
     if render_backend not in ('auto', 'xla'):
       raise ValueError(f'metaworld_reach renders with XLA only; render_backend {render_backend!r}')
     if mesh_fit not in MESH_FITS:

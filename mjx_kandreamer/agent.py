@@ -33,7 +33,7 @@ from mjx_kandreamer import dists, heads, optim
 from mjx_kandreamer import rssm as rssm_lib
 from mjx_kandreamer import rssm_fused
 from mjx_kandreamer import nets
-from mjx_kandreamer.config import Config, ConfigError
+from mjx_kandreamer.config import Config
 from mjx_kandreamer.nets import make_backbone
 
 sg = jax.lax.stop_gradient
@@ -114,31 +114,10 @@ def _mean_tree(tree):
   return jax.tree_util.tree_map(jnp.mean, tree)
 
 
-def check_config(cfg: Config):
-  """ConfigError naming the key where a module's kind, width or depth does not fit the
-  backbone table (nets.BACKBONES)."""
-  for name in nets.VECTOR_MODULES + nets.IMAGE_MODULES:
-    mod = getattr(cfg.model, 'continue_' if name == 'continue' else name)
-    allowed = nets.allowed_kinds(name)
-    path = f'model.{name}'
-    if mod.kind not in allowed:
-      raise ConfigError(f'{path}.kind: {mod.kind!r} is not allowed for {name}; '
-                        f'allowed: {", ".join(allowed)}')
-    if mod.kind in nets.UNSIZED:
-      if mod.width or mod.depth:
-        raise ConfigError(f'{path}: width and depth must be 0 for kind {mod.kind} '
-                          f'([model.{mod.kind}] sizes it)')
-    else:
-      for k in ('width', 'depth'):
-        if getattr(mod, k) < 1:
-          raise ConfigError(f'{path}.{k}: must be >= 1 for kind {mod.kind}, got {getattr(mod, k)}')
-
-
 class Agent:
   """Builds every module from the config; holds no state (AgentState does)."""
 
   def __init__(self, cfg: Config, action_size: int):
-    check_config(cfg)
     self.cfg = cfg
     m = cfg.model
     self.action_size = action_size
@@ -148,42 +127,21 @@ class Agent:
     self.bins = dists.twohot_bins(m.twohot_bins, -m.twohot_range, m.twohot_range)
     self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
                               m.obs_layers, m.unimix, dtype=self.dtype)
-    self.encoder = make_backbone('encoder', **self._backbone_kwargs('encoder'))
-    self.decoder = make_backbone('decoder', **self._backbone_kwargs('decoder'))
+    spec = lambda name: nets.Spec(name, dtype=self.dtype, image_shape=self.image_shape,
+                                  deter=m.deter, decoder_subpixel=cfg.impl.decoder_subpixel)
+    backbone = lambda name: (m[name].kind, m[name].width, m[name].depth)
+    self.encoder = make_backbone(spec('encoder'), *backbone('encoder'),
+                                 nets.options(cfg, m.encoder.kind))
+    self.decoder = make_backbone(spec('decoder'), *backbone('decoder'),
+                                 nets.options(cfg, m.decoder.kind))
     outs = {'reward': (m.twohot_bins, 0.0), 'continue': (1, 1.0),
             'actor': (2 * action_size, m.actor_out_scale), 'critic': (m.twohot_bins, 0.0)}
-    self.heads = {}
-    for name, (n_out, scale) in outs.items():
-      kw = self._backbone_kwargs(name)
-      self.heads[name] = heads.Head(name, kw.pop('kind'), kw.pop('width'), kw.pop('depth'),
-                                    n_out, scale, kw, self.dtype)
+    self.heads = {name: heads.Head(name, *backbone(name), n_out, scale,
+                                   nets.options(cfg, m[name].kind), self.dtype)
+                  for name, (n_out, scale) in outs.items()}
     o = cfg.optim
     self.optimizer = optim.make_optimizer(o.lr, o.warmup, o.agc, o.eps, o.beta1, o.beta2,
                                           pmin=o.agc_pmin)
-
-  def _module_cfg(self, name):
-    return getattr(self.cfg.model, 'continue_' if name == 'continue' else name)
-
-  def _backbone_kwargs(self, name) -> dict:
-    m, mod = self.cfg.model, self._module_cfg(name)
-    kw = dict(kind=mod.kind, width=mod.width or None, depth=mod.depth or None)
-    if mod.kind == 'kan':
-      kw.update(grid_size=m.kan.grid_size, order=m.kan.order, grid_range=m.kan.grid_range,
-                spline_scale=m.kan.spline_scale)
-    elif mod.kind == 'fastkan':
-      kw.update(grid_size=m.fastkan.grid_size, grid_range=m.fastkan.grid_range,
-                input_norm=m.fastkan.input_norm)
-    if name in ('encoder', 'decoder'):
-      if mod.kind == 'cnn':
-        kw.update(cnn_depth=m.cnn.depth, cnn_mults=m.cnn.mults, cnn_kernel=m.cnn.kernel,
-                  cnn_decoder_subpixel=self.cfg.impl.decoder_subpixel)
-      if name == 'decoder':
-        kw['image_shape'] = self.image_shape
-        if mod.kind == 'cnn':
-          kw.update(deter=m.deter, decoder_stoch_units=m.cnn.decoder_stoch_units,
-                    decoder_blocks=m.cnn.decoder_blocks)
-      kw['dtype'] = self.dtype
-    return kw
 
   # ---------------------------------------------------------------- parameters and state
 

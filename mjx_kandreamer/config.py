@@ -1,203 +1,133 @@
-"""Typed configuration: TOML files in configs/, inheritance, dotted overrides, validation.
+"""Configuration: TOML files in configs/, inheritance, dotted overrides, validation.
 
-Every hyperparameter lives in a `configs/*.toml` file; the dataclasses below only say which keys
-exist and their types, and hold no values. A file may name `base = "other"` to start from another
-config and change a few keys. Loading fails before anything is built, with a `ConfigError` that
-names the offending key: unknown keys (with the closest known one), missing keys, wrong types,
-and values outside their allowed set.
+`configs/baseline.toml` is the schema: every key a config may have is declared there once,
+with its type (its value's: integer, float, bool, string or a list of one of them) and one
+comment saying what it means and, where the values are a fixed set, which: a comment that
+starts `a | b | c:` makes those the key's allowed values. Every other config names
+`base = "baseline"` (or another config) and changes a few keys. Loading fails before anything
+is built, with a `ConfigError` that names the offending key: unknown keys (with the closest
+known one), missing keys, wrong types, values outside their allowed set, and ranges and
+relations between keys (`_check_values`).
+
+A loaded config is a tree of read-only `Config` tables: `cfg.train.batch_size`, and
+`cfg.model.continue_` for the key `continue` (a Python keyword). A task's env options live in
+its own table, `[env.<task module>]` (envs.options_table), and a backbone kind's options in
+`[model.<kind>]` (nets.BACKBONES).
 
 TOML is read with the standard library's `tomllib` (Python >= 3.11), so no YAML dependency.
-A dataclass field `continue_` is the TOML key `continue` (a Python keyword).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
+import functools
 import json
+import keyword
 import os
+import re
 import tomllib
 import typing
+from collections.abc import Mapping
 from typing import Any
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'configs')
+SCHEMA = 'baseline'           # the config whose file declares every key
 
 
 class ConfigError(ValueError):
   """A config file, name or override is wrong; the message names the key."""
 
 
-@dataclasses.dataclass(frozen=True)
-class EnvConfig:
-  task: str                    # envs.make name
-  action_repeat: int
-  image_size: int
-  camera: str
-  shadows: bool
-  reflection: bool
+class Config(Mapping):
+  """One table of a loaded config, read-only; keys read as attributes too (a key that is a
+  Python keyword with a trailing underscore: `continue_`)."""
+
+  def __init__(self, items: dict):
+    object.__setattr__(self, '_items', dict(items))
+
+  def __getattr__(self, name: str):
+    items = object.__getattribute__(self, '_items')
+    key = name[:-1] if name.endswith('_') and keyword.iskeyword(name[:-1]) else name
+    if key not in items:
+      raise AttributeError(f'config has no key {name!r}')
+    return items[key]
+
+  def __setattr__(self, name, value):
+    raise AttributeError('a config is read-only; load it with overrides instead')
+
+  def __getitem__(self, key):
+    return self._items[key]
+
+  def __iter__(self):
+    return iter(self._items)
+
+  def __len__(self):
+    return len(self._items)
+
+  def __eq__(self, other):
+    return isinstance(other, Config) and self._items == other._items
+
+  def __hash__(self):
+    return hash(to_json(self))
+
+  def __repr__(self):
+    return f'Config({self._items!r})'
 
 
-@dataclasses.dataclass(frozen=True)
-class ModuleConfig:
-  kind: str                    # mlp | kan | fastkan (vector modules); cnn | kan | fastkan (image)
-  width: int                   # 0 for cnn (the CNN is sized by [model.cnn])
-  depth: int
+class Key(typing.NamedTuple):
+  """A key of the schema: its type, its comment and its allowed values (empty: any)."""
+  type: Any
+  comment: str
+  choices: tuple
 
 
-@dataclasses.dataclass(frozen=True)
-class CNNConfig:
-  depth: int                   # channels = depth x mults
-  mults: tuple[int, ...]
-  kernel: int
-  decoder_stoch_units: int     # the decoder's Linear on the stoch part (official: 2 x units)
-  decoder_blocks: int          # groups of the decoder's block-linear map of deter
+_CHOICES = re.compile(r'^([\w.\-]+(?: \| [\w.\-]+)+)(?::|$)')
+_KEY_LINE = re.compile(r'^([A-Za-z_][\w\-]*)\s*=')
+_TABLE_LINE = re.compile(r'^\[([\w.\-]+)\]')
 
 
-@dataclasses.dataclass(frozen=True)
-class KANConfig:
-  grid_size: int
-  order: int
-  grid_range: tuple[float, ...]
-  spline_scale: str            # fixed | per_edge
+@functools.lru_cache(maxsize=None)
+def schema() -> dict[str, Key]:
+  """{dotted key: Key} of every key, read from configs/baseline.toml: the type from the value,
+  the comment from the key's line or, where that has none, the comment lines right above it."""
+  path = os.path.join(CONFIG_DIR, f'{SCHEMA}.toml')
+  with open(path, 'rb') as f:
+    values = _flatten(tomllib.load(f))
+  comments, table, above = {}, '', []
+  with open(path) as f:
+    for line in f:
+      line = line.strip()
+      if line.startswith('#'):
+        above.append(line.lstrip('#').strip())
+        continue
+      if (m := _TABLE_LINE.match(line)):
+        table = m.group(1) + '.'
+      elif (m := _KEY_LINE.match(line)):
+        trailing = line.split('#', 1)[1].strip() if '#' in line.split('=', 1)[1] else ''
+        comments[table + m.group(1)] = trailing or ' '.join(above)
+      above = []
+  out = {}
+  for key, value in values.items():
+    comment = comments.get(key, '')
+    m = _CHOICES.match(comment)
+    out[key] = Key(_type_of(key, value), comment, tuple(m.group(1).split(' | ')) if m else ())
+  return out
 
 
-@dataclasses.dataclass(frozen=True)
-class FastKANConfig:
-  grid_size: int
-  grid_range: tuple[float, ...]
-  input_norm: bool
+def _flatten(raw: dict, prefix: str = '') -> dict:
+  out = {}
+  for k, v in raw.items():
+    out.update(_flatten(v, f'{prefix}{k}.') if isinstance(v, dict) else {prefix + k: v})
+  return out
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-  deter: int
-  hidden: int
-  stoch: int
-  classes: int
-  blocks: int
-  img_layers: int
-  obs_layers: int
-  unimix: float
-  twohot_bins: int
-  twohot_range: float          # bins at symexp(linspace(-range, range, bins))
-  actor_min_std: float
-  actor_max_std: float
-  actor_out_scale: float       # init scale of the actor's output layers
-  cnn: CNNConfig
-  kan: KANConfig
-  fastkan: FastKANConfig
-  encoder: ModuleConfig
-  decoder: ModuleConfig
-  reward: ModuleConfig
-  continue_: ModuleConfig
-  actor: ModuleConfig
-  critic: ModuleConfig
-
-
-@dataclasses.dataclass(frozen=True)
-class LossConfig:
-  image: float
-  reward: float
-  continue_: float
-  dyn: float
-  rep: float
-  policy: float
-  value: float
-  repval: float
-  free_nats: float
-
-
-@dataclasses.dataclass(frozen=True)
-class ActorCriticConfig:
-  imag_horizon: int
-  discount_horizon: float      # 1 / (1 - gamma)
-  return_lambda: float
-  actor_entropy: float
-  slow_critic_rate: float      # slow <- rate * online + (1 - rate) * slow
-  slow_critic_every: int
-  slow_reg: float
-  retnorm_decay: float
-  retnorm_limit: float
-  retnorm_low: float           # percentiles
-  retnorm_high: float
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-  lr: float
-  warmup: int
-  agc: float
-  agc_pmin: float
-  eps: float
-  beta1: float
-  beta2: float
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-  batch_size: int
-  batch_length: int
-  replay_context: int
-  replay_capacity: int         # agent steps over all environments
-  train_ratio: float           # replayed steps per agent step
-  num_envs: int
-
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-  steps: int                   # env frames (agent steps x action repeat) to train for
-  seed: int
-  log_every: int               # env frames between metric lines (one jitted call each)
-  eval_every: int              # env frames between evaluations (0: never)
-  eval_episodes: int
-  video_every: int             # evaluations between eval + open-loop videos (0: never)
-  openloop_context: int        # posterior steps before the open-loop prediction
-  checkpoint_every: int        # env frames between checkpoints
-  keep_checkpoints: int
-
-
-@dataclasses.dataclass(frozen=True)
-class ImplConfig:
-  """How the code computes the method (configs/baseline.toml's [impl] says what each does)."""
-  compute_dtype: str
-  observe_impl: str
-  observe_unroll: int
-  imagine_unroll: int
-  fuse_updates: bool
-  call_iterations: int
-  decoder_subpixel: bool
-  render_backend: str
-  physics_precision: str
-  solver_iterations: int
-  ls_iterations: int
-
-
-@dataclasses.dataclass(frozen=True)
-class Config:
-  name: str
-  description: str
-  env: EnvConfig
-  model: ModelConfig
-  loss: LossConfig
-  ac: ActorCriticConfig
-  optim: OptimConfig
-  train: TrainConfig
-  run: RunConfig
-  impl: ImplConfig
-
-
-CHOICES = {
-    'model.kan.spline_scale': ('fixed', 'per_edge'),
-    'env.camera': ('side', 'back', 'corner2', 'corner', 'corner3', 'corner4', 'topview'),
-    'impl.compute_dtype': ('bfloat16', 'float32'),
-    'impl.observe_impl': ('manual', 'autodiff'),
-    'impl.render_backend': ('auto', 'xla', 'pallas'),
-    'impl.physics_precision': ('highest', 'default'),
-}
-
-
-def _key(field: dataclasses.Field) -> str:
-  return field.name.rstrip('_')
+def _type_of(key: str, value: Any):
+  if isinstance(value, list):
+    kinds = {type(v) for v in value}
+    if len(kinds) != 1:
+      raise ConfigError(f'{SCHEMA}.toml: {key} must be a non-empty list of one type')
+    return tuple[kinds.pop(), ...]
+  return type(value)
 
 
 def available() -> list[str]:
@@ -275,33 +205,53 @@ def _check_type(path: str, tp: Any, value: Any) -> Any:
   return value
 
 
-def _build(cls, raw: Any, path: str):
-  if not isinstance(raw, dict):
-    raise ConfigError(f'{path or "config"}: expected a section, got {raw!r}')
-  hints = typing.get_type_hints(cls)
-  fields = {_key(f): f for f in dataclasses.fields(cls)}
-  for k in raw:
-    if k not in fields:
-      close = difflib.get_close_matches(k, fields, n=1)
-      hint = f'; did you mean {path + close[0]!r}?' if close else ''
-      raise ConfigError(f'unknown config key {path + k!r}{hint}')
-  kwargs = {}
-  for k, f in fields.items():
-    if k not in raw:
-      raise ConfigError(f'missing config key {path}{k}')
-    tp = hints[f.name]
-    if dataclasses.is_dataclass(tp):
-      kwargs[f.name] = _build(tp, raw[k], f'{path}{k}.')
-    else:
-      kwargs[f.name] = _check_type(f'{path}{k}', tp, raw[k])
-      allowed = CHOICES.get(f'{path}{k}')
-      if allowed and kwargs[f.name] not in allowed:
-        raise ConfigError(f'{path}{k}: {kwargs[f.name]!r} is not one of {", ".join(allowed)}')
-  return cls(**kwargs)
+def _build(raw: dict, name: str) -> Config:
+  """The checked Config tree of a raw nested dict against the schema."""
+  keys = schema()
+  tables = {k.rsplit('.', i)[0] for k in keys for i in range(1, k.count('.') + 1)}
+  flat = {}
+  for key, value in _flatten(raw).items():
+    if key in tables:
+      raise ConfigError(f'{key}: expected a table, got {value!r}')
+    if key not in keys:
+      parts = key.split('.')
+      value_above = next(('.'.join(parts[:i]) for i in range(1, len(parts))
+                          if '.'.join(parts[:i]) in keys), None)
+      if value_above:
+        raise ConfigError(f'{value_above}: expected a value, got a table')
+      raise ConfigError(f'unknown config key {key!r}{_did_you_mean(key, keys)}')
+    flat[key] = _check_type(key, keys[key].type, value)
+    if keys[key].choices and flat[key] not in keys[key].choices:
+      raise ConfigError(f'{key}: {flat[key]!r} is not one of {", ".join(keys[key].choices)}')
+  missing = [k for k in keys if k not in flat]
+  if missing:
+    raise ConfigError(f'missing config key {missing[0]}'
+                      + (f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''))
+  tree = {'name': name}
+  for key, value in flat.items():
+    *path, last = key.split('.')
+    node = tree
+    for part in path:
+      node = node.setdefault(part, {})
+    node[last] = value
+  return _freeze(tree)
+
+
+def _did_you_mean(key: str, keys) -> str:
+  """'; did you mean X?' with the closest known key in the same table, else anywhere."""
+  table = key.rsplit('.', 1)[0] + '.' if '.' in key else ''
+  near = [k for k in keys if k.startswith(table) and '.' not in k[len(table):]] or list(keys)
+  short = {k[len(table):] if k.startswith(table) else k: k for k in near}
+  close = difflib.get_close_matches(key[len(table):], short, n=1)
+  return f'; did you mean {short[close[0]]!r}?' if close else ''
+
+
+def _freeze(tree: dict) -> Config:
+  return Config({k: _freeze(v) if isinstance(v, dict) else v for k, v in tree.items()})
 
 
 def _check_values(cfg: Config):
-  """Ranges and relations between keys (the module kinds are checked by agent.check_config,
+  """Ranges and relations between keys (the module kinds are checked by nets.check_config,
   which knows the backbone table)."""
   for k in ('deter', 'hidden', 'stoch', 'classes', 'blocks'):
     if getattr(cfg.model, k) < 1:
@@ -370,7 +320,7 @@ def _resolve(raw: dict, name: str, overrides) -> Config:
   """The checked Config of a raw nested dict (without its name) and dotted overrides."""
   for o in overrides:
     raw = apply_override(raw, o)
-  cfg = _build(Config, dict(raw, name=name), '')
+  cfg = _build(raw, name)
   _check_values(cfg)
   return cfg
 
@@ -388,11 +338,8 @@ def differences(a: Config, b: Config) -> list[str]:
 
 def to_dict(cfg: Config) -> dict:
   """Nested plain dict with TOML key names (for config.json in the logdir)."""
-  out = {}
-  for f in dataclasses.fields(cfg):
-    v = getattr(cfg, f.name)
-    out[_key(f)] = to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
-  return out
+  return {k: to_dict(v) if isinstance(v, Config) else (list(v) if isinstance(v, tuple) else v)
+          for k, v in cfg.items()}
 
 
 def to_json(cfg: Config) -> str:

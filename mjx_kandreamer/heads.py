@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from mjx_kandreamer import dists
 from mjx_kandreamer.layers import Linear
-from mjx_kandreamer.nets import make_backbone
+from mjx_kandreamer.nets import Spec, make_backbone
 
 
 class Head(nn.Module):
@@ -32,13 +32,13 @@ class Head(nn.Module):
   depth: int
   outputs: int
   out_scale: float = 1.0         # 0: zero-initialised output layer
-  layer_kwargs: Any = None       # grid / order / range / spline_scale / input_norm
+  options: Any = None            # the kind's options (its [model.KIND] table)
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, feat):
-    x = make_backbone(self.module, self.kind, self.width, self.depth, dtype=self.dtype,
-                      **(self.layer_kwargs or {}))(feat)
+    x = make_backbone(Spec(self.module, dtype=self.dtype), self.kind, self.width, self.depth,
+                      self.options)(feat)
     return Linear(self.outputs, jnp.float32, self.out_scale, name='out')(x.astype(jnp.float32))
 
 

@@ -16,21 +16,26 @@ for a conv and G * I for the block kernel; biases zero; RMSNorm scale one). Deli
 difference: the decoder's sigmoid runs in float32 (the official code applies it in the compute
 dtype before the float32 loss).
 
-`make_backbone(module, kind, ...)` is the one factory. BACKBONES is the table of kinds: each
-kind maps the roles it can fill ('vector', 'encoder', 'decoder') to a builder, so a new kind
-is its module class and one line there. A wrong combination fails at build time with a
-ValueError naming the module and the kinds it allows.
+`make_backbone(spec, kind, width, depth, options)` is the one factory. BACKBONES is the
+table of kinds: each kind maps the roles it can fill ('vector', 'encoder', 'decoder') to a
+builder, which takes a `Spec` and the kind's options, its own config table [model.KIND]
+passed through as keywords. A new kind is its module class, one line there and, if it has
+options, its table in configs/baseline.toml. A wrong combination fails at build time with a
+ValueError naming the module and the kinds it allows; `check_config` names the config key.
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import functools
+from collections.abc import Mapping
+from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_kandreamer.config import ConfigError
 from mjx_kandreamer.kan import KAN, FastKAN
 from mjx_kandreamer.layers import BlockLinear, Linear, RMSNorm, dreamer_init
 
@@ -53,20 +58,20 @@ class MLP(nn.Module):
 
 
 class KANStack(nn.Module):
-  """`depth` KAN or FastKAN layers of `width` units; `layer_kwargs` are the layer's options
-  (grid_size, grid_range, and order / spline_scale for KAN or input_norm for FastKAN)."""
+  """`depth` layers of `width` units of `layer` (kan.KAN or kan.FastKAN) with `options`, the
+  layer's keyword options (its kind's config table)."""
   width: int
   depth: int
-  kind: str = 'kan'
-  layer_kwargs: Any = None
+  layer: Any = KAN
+  options: Any = None
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    layer = KAN if self.kind == 'kan' else FastKAN
+    prefix = 'kan' if self.layer is KAN else 'fastkan'
     for i in range(self.depth):
-      x = layer(self.width, **(self.layer_kwargs or {}), dtype=self.dtype,
-                name=f'{self.kind}{i}')(x)
+      x = self.layer(self.width, **(self.options or {}), dtype=self.dtype,
+                     name=f'{prefix}{i}')(x)
     return x
 
 
@@ -241,57 +246,66 @@ class KANDecoder(nn.Module):
     return x.reshape(*feat.shape[:-1], *self.image_shape)
 
 
-def _kan_options(kind, grid_size, order, grid_range, spline_scale, input_norm) -> dict:
-  """The KAN / FastKAN layer options that are set (None keeps the layer's default)."""
-  names = ('grid_size', 'grid_range') + (('order', 'spline_scale') if kind == 'kan' else ('input_norm',))
-  given = dict(grid_size=grid_size, order=order, grid_range=grid_range,
-               spline_scale=spline_scale, input_norm=input_norm)
-  kw = {k: given[k] for k in names if given[k] is not None}
-  if 'grid_range' in kw:
-    kw['grid_range'] = tuple(kw['grid_range'])
-  return kw
+class Spec(NamedTuple):
+  """What every builder gets: the module ('reward', ..., 'decoder') and its size (width and
+  depth; None for a kind that its options size), and the agent's context: the compute dtype,
+  the image shape, the RSSM's deter size (the CNN decoder splits its input there) and
+  whether the CNN decoder computes upsample + conv as one sub-pixel conv ([impl])."""
+  module: str
+  width: int | None = None
+  depth: int | None = None
+  dtype: Any = jnp.float32
+  image_shape: tuple = (64, 64, 3)
+  deter: int | None = None
+  decoder_subpixel: bool = True
 
 
-def _mlp(a):
-  return MLP(a['width'], a['depth'], dtype=a['dtype'], name=a['module'])
+def _mlp(s: Spec):
+  return MLP(s.width, s.depth, dtype=s.dtype, name=s.module)
 
 
-def _kan_stack(a):
-  return KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype'], name=a['module'])
+def _kan_stack(layer, s: Spec, **options):
+  return KANStack(s.width, s.depth, layer, options, s.dtype, name=s.module)
 
 
-def _conv_encoder(a):
-  return ConvEncoder(a['cnn_depth'], tuple(a['cnn_mults']), a['cnn_kernel'], dtype=a['dtype'],
-                     name=a['module'])
+def _kan_encoder(layer, s: Spec, **options):
+  return KANEncoder(KANStack(s.width, s.depth, layer, options, s.dtype), name=s.module)
 
 
-def _conv_decoder(a):
-  if a['deter'] is None:
+def _kan_decoder(layer, s: Spec, **options):
+  return KANDecoder(KANStack(s.width, s.depth, layer, options, s.dtype), tuple(s.image_shape),
+                    s.dtype, name=s.module)
+
+
+def _conv_encoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5, **_):
+  """[model.cnn]'s decoder keys do not concern the encoder."""
+  return ConvEncoder(depth, tuple(mults), kernel, dtype=s.dtype, name=s.module)
+
+
+def _conv_decoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5,
+                  decoder_stoch_units: int = 512, decoder_blocks: int = 8):
+  if s.deter is None:
     raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
-  return ConvDecoder(a['deter'], tuple(a['image_shape']), a['cnn_depth'], tuple(a['cnn_mults']),
-                     a['cnn_kernel'], a['decoder_stoch_units'], a['decoder_blocks'],
-                     a['cnn_decoder_subpixel'], dtype=a['dtype'], name=a['module'])
+  return ConvDecoder(s.deter, tuple(s.image_shape), depth, tuple(mults), kernel,
+                     decoder_stoch_units, decoder_blocks, s.decoder_subpixel, dtype=s.dtype,
+                     name=s.module)
 
 
-def _kan_encoder(a):
-  return KANEncoder(KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype']),
-                    name=a['module'])
-
-
-def _kan_decoder(a):
-  return KANDecoder(KANStack(a['width'], a['depth'], a['kind'], a['layer'], a['dtype']),
-                    tuple(a['image_shape']), a['dtype'], name=a['module'])
+def _layers(layer):
+  return {'vector': functools.partial(_kan_stack, layer),
+          'encoder': functools.partial(_kan_encoder, layer),
+          'decoder': functools.partial(_kan_decoder, layer)}
 
 
 # kind -> {role: builder}; the role of a vector module is 'vector', of an image module its name.
-# A builder takes make_backbone's arguments as a dict.
+# A builder takes a Spec and the kind's options (its [model.KIND] table) as keywords.
 BACKBONES = {
     'mlp': {'vector': _mlp},
     'cnn': {'encoder': _conv_encoder, 'decoder': _conv_decoder},
-    'kan': {'vector': _kan_stack, 'encoder': _kan_encoder, 'decoder': _kan_decoder},
-    'fastkan': {'vector': _kan_stack, 'encoder': _kan_encoder, 'decoder': _kan_decoder},
+    'kan': _layers(KAN),
+    'fastkan': _layers(FastKAN),
 }
-UNSIZED = ('cnn',)          # kinds that [model.cnn] sizes: width and depth are 0
+UNSIZED = ('cnn',)          # kinds that their options size: width and depth are 0
 
 
 def allowed_kinds(module: str) -> tuple[str, ...]:
@@ -310,38 +324,52 @@ def _role(module: str) -> str:
   raise ValueError(f'unknown module {module!r}; known: {", ".join(VECTOR_MODULES + IMAGE_MODULES)}')
 
 
-def _check_size(module: str, name: str, v):
-  if v is None or isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-    raise ValueError(f'{module}: {name} must be a positive integer, got {v!r}')
+def _size_error(module: str, kind: str, width, depth) -> str | None:
+  """Why `width` / `depth` do not fit `kind` (None where they do)."""
+  if kind in UNSIZED:
+    if width or depth:
+      return f'{module}: width and depth must be 0 for kind {kind} ([model.{kind}] sizes it)'
+    return None
+  for name, v in (('width', width), ('depth', depth)):
+    if v is None or isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+      return f'{module}: {name} must be a positive integer for kind {kind}, got {v!r}'
+  return None
 
 
-def make_backbone(module: str, kind: str, width: int | None = None, depth: int | None = None,
-                  *, cnn_depth: int = 16, cnn_mults: Sequence[int] = (2, 3, 4, 4),
-                  cnn_kernel: int = 5, cnn_decoder_subpixel: bool = True,
-                  image_shape: Sequence[int] = (64, 64, 3),
-                  deter: int | None = None, decoder_stoch_units: int = 512,
-                  decoder_blocks: int = 8, grid_size: int | None = None,
-                  order: int | None = None, grid_range: Sequence[float] | None = None,
-                  spline_scale: str | None = None, input_norm: bool | None = None,
-                  dtype: Any = jnp.float32) -> nn.Module:
-  """The backbone of DreamerV3 module `module` ('reward', ..., 'decoder') of kind `kind`.
-
-  `width` / `depth` size MLP and KAN stacks; `cnn_*` size the CNNs; the CNN decoder also needs
-  `deter` (the size of the deter part of its input) and its stoch projection width.
-  `grid_size`, `order`, `grid_range`, `spline_scale` and `input_norm` override the KAN /
-  FastKAN defaults (kan.py: 8, 3, [-5, 5], 'fixed' / 8, [-2, 2], True).
-  """
-  allowed = allowed_kinds(module)
+def make_backbone(spec: Spec | str, kind: str, width: int | None = None,
+                  depth: int | None = None, options: Mapping | None = None) -> nn.Module:
+  """The backbone of module `spec.module` ('reward', ..., 'decoder'; a bare name for a Spec
+  with the defaults) of kind `kind`, sized `width` x `depth`, with the kind's `options` dict
+  passed to its builder as keywords (the builder's defaults where left out: kan.py's KAN 8,
+  3, [-5, 5], 'fixed' and FastKAN 8, [-2, 2], True; the CNN's size12m). ValueError naming the
+  module for a kind it cannot take or a size that does not fit."""
+  spec = Spec(spec) if isinstance(spec, str) else spec
+  allowed = allowed_kinds(spec.module)
   if kind not in allowed:
-    raise ValueError(f'{module}: backbone kind {kind!r} is not allowed for this module; '
+    raise ValueError(f'{spec.module}: backbone kind {kind!r} is not allowed for this module; '
                      f'allowed: {", ".join(allowed)}')
-  if kind not in UNSIZED:
-    _check_size(module, 'width', width)
-    _check_size(module, 'depth', depth)
-  args = dict(module=module, kind=kind, width=width, depth=depth, cnn_depth=cnn_depth,
-              cnn_mults=cnn_mults, cnn_kernel=cnn_kernel,
-              cnn_decoder_subpixel=cnn_decoder_subpixel, image_shape=image_shape, deter=deter,
-              decoder_stoch_units=decoder_stoch_units, decoder_blocks=decoder_blocks,
-              dtype=dtype,
-              layer=_kan_options(kind, grid_size, order, grid_range, spline_scale, input_norm))
-  return BACKBONES[kind][_role(module)](args)
+  error = _size_error(spec.module, kind, width, depth)
+  if error:
+    raise ValueError(error)
+  spec = spec._replace(width=width or None, depth=depth or None)
+  return BACKBONES[kind][_role(spec.module)](spec, **(options or {}))
+
+
+def check_config(cfg):
+  """ConfigError naming the key where a module's kind, width or depth does not fit the
+  backbone table; the driver calls it once, right after loading the config."""
+  for name in VECTOR_MODULES + IMAGE_MODULES:
+    mod = cfg.model[name]
+    allowed = allowed_kinds(name)
+    if mod.kind not in allowed:
+      raise ConfigError(f'model.{name}.kind: {mod.kind!r} is not allowed for {name}; '
+                        f'allowed: {", ".join(allowed)}')
+    error = _size_error(name, mod.kind, mod.width, mod.depth)
+    if error:
+      raise ConfigError(f'model.{error}')
+
+
+def options(cfg, kind: str) -> dict:
+  """The options of backbone `kind`: its [model.KIND] table, none where it has no table."""
+  table = cfg.model.get(kind)
+  return dict(table) if isinstance(table, Mapping) else {}

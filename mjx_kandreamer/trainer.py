@@ -25,18 +25,22 @@ import jax
 import numpy as np
 
 import envs
-from mjx_kandreamer import checkpoint, config, logger, loop, preflight, video
-from mjx_kandreamer.agent import Agent, check_config
+from mjx_kandreamer import checkpoint, config, logger, loop, nets, preflight, video
+from mjx_kandreamer.agent import Agent
 from mjx_kandreamer.parallel import Placement, Seeds
 from mjx_kandreamer.preflight import UsageError
 from mjx_kandreamer.stopping import Stop, quit_now
 
 
 def make_env(cfg):
-  """The run's environment: [env] with the env keys of [impl]."""
+  """The run's environment: [env], the task's own table ([env.walker], ...) and the env keys
+  of [impl]. ConfigError naming env.task for an unknown task."""
   e, i = cfg.env, cfg.impl
-  return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size,
-                   camera=e.camera, shadows=e.shadows, reflection=e.reflection,
+  try:
+    table = envs.options_table(e.task)
+  except ValueError as err:
+    raise config.ConfigError(f'env.task: {err}') from None
+  return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size, **e[table],
                    solver_iterations=i.solver_iterations, ls_iterations=i.ls_iterations,
                    matmul_precision=i.physics_precision, render_backend=i.render_backend)
 
@@ -373,9 +377,12 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   try:
     cfg = preflight.load_config(config_name, overrides, steps, seed,
                                 logdir if resume and logdir else None)
-    check_config(cfg)
+    nets.check_config(cfg)
+    envs.options_table(cfg.env.task)
   except config.ConfigError as e:
     raise UsageError(f'config error: {e}') from None
+  except ValueError as e:
+    raise UsageError(f'config error: env.task: {e}') from None
   if dry_run:
     preflight.dry_run(cfg, make_env(cfg).action_size)
     return 0

@@ -29,7 +29,7 @@ def test_vector_backbones(module, kind):
 
 
 def test_cnn_encoder_and_decoder_shapes_and_counts():
-  enc = nets.make_backbone('encoder', 'cnn', cnn_depth=4)
+  enc = nets.make_backbone('encoder', 'cnn', options=dict(depth=4))
   img = jnp.zeros((3, 64, 64, 3), jnp.uint8)
   p = enc.init(jax.random.PRNGKey(0), img)
   feat = enc.apply(p, img)
@@ -38,8 +38,8 @@ def test_cnn_encoder_and_decoder_shapes_and_counts():
   convs = 25 * 3 * c[0] + c[0] + sum(25 * a * b + b for a, b in zip(c[:-1], c[1:]))
   assert count(p) == convs + sum(c)     # + RMSNorm scales
   deter, stoch, units, g = 16, 14, 6, 4
-  dec = nets.make_backbone('decoder', 'cnn', cnn_depth=4, deter=deter, decoder_stoch_units=units,
-                           decoder_blocks=g)
+  dec = nets.make_backbone(nets.Spec('decoder', deter=deter), 'cnn',
+                           options=dict(depth=4, decoder_stoch_units=units, decoder_blocks=g))
   q = dec.init(jax.random.PRNGKey(0), jnp.ones((3, deter + stoch)))
   out = dec.apply(q, jnp.ones((2, 3, deter + stoch)))
   assert out.shape == (2, 3, 64, 64, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
@@ -128,13 +128,13 @@ def test_kan_image_modules_flatten_and_reshape(kind):
 
 
 def test_grid_overrides_reach_the_layers():
-  net = nets.make_backbone('reward', 'kan', width=3, depth=1, grid_size=5, order=2)
+  net = nets.make_backbone('reward', 'kan', 3, 1, dict(grid_size=5, order=2))
   p = net.init(jax.random.PRNGKey(0), jnp.ones((1, 4)))
   assert count(p) == kan.kan_param_count(4, 3, 5, 2)
 
 
 def test_per_edge_spline_scale_is_trainable_and_counted():
-  net = nets.make_backbone('actor', 'kan', width=3, depth=1, spline_scale='per_edge')
+  net = nets.make_backbone('actor', 'kan', 3, 1, dict(spline_scale='per_edge'))
   x = jnp.linspace(-3, 3, 8).reshape(2, 4)
   p = net.init(jax.random.PRNGKey(0), x)
   assert count(p) == kan.kan_param_count(4, 3, spline_scale='per_edge') == 4 * 3 * 13
@@ -159,15 +159,30 @@ def test_bad_combinations_fail_at_build_time(args, match):
 
 
 def test_a_new_kind_is_a_class_and_one_line_in_the_table(monkeypatch):
+  # A kind with options: its builder (one line in the table) and its table in the config;
+  # the options reach the builder as keywords, and the size check runs once, in check_config.
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
-  monkeypatch.setitem(nets.BACKBONES, 'linear',
-                      {'vector': lambda a: layers.Linear(a['width'], a['dtype'], name=a['module'])})
+  seen = {}
+
+  def linear(spec, bias=True):
+    seen['bias'] = bias
+    return layers.Linear(spec.width, spec.dtype, name=spec.module)
+
+  monkeypatch.setitem(nets.BACKBONES, 'linear', {'vector': linear})
   assert nets.allowed_kinds('reward') == ('mlp', 'kan', 'fastkan', 'linear')
   assert 'linear' not in nets.allowed_kinds('encoder')
-  cfg = config.load('smoke', ['model.reward.kind=linear', 'model.reward.width=5'])
-  agent = agent_lib.Agent(cfg, 6)                   # check_config reads the table
+  schema = dict(config.schema(), **{'model.linear.bias': config.Key(bool, 'a bias term', ())})
+  monkeypatch.setattr(config, 'schema', lambda: schema)
+  table = 'model.linear={bias = false}'
+  cfg = config.load('smoke', ['model.reward.kind=linear', 'model.reward.width=5', table])
+  nets.check_config(cfg)
+  agent = agent_lib.Agent(cfg, 6)
   counts = agent.param_counts(jax.eval_shape(agent.init_params, jax.random.PRNGKey(0)))
+  assert seen == {'bias': False}
   assert counts['reward'] == agent.feat_size * 5 + 5 + 5 * 255 + 255
   with pytest.raises(config.ConfigError, match="model.encoder.kind: 'linear' is not allowed"):
-    agent_lib.check_config(config.load('smoke', ['model.encoder.kind=linear']))
+    nets.check_config(config.load('smoke', ['model.encoder.kind=linear', table]))
+  with pytest.raises(config.ConfigError, match="model.reward: width must be a positive"):
+    nets.check_config(config.load('smoke', ['model.reward.kind=linear', 'model.reward.width=0',
+                                            table]))

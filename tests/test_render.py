@@ -119,7 +119,7 @@ def test_pallas_backend_rejects_what_it_cannot_draw():
 def test_config_knows_the_render_backends_the_env_has():
   from envs.walker import RENDER_BACKENDS
   from mjx_kandreamer import config
-  assert config.CHOICES['impl.render_backend'] == RENDER_BACKENDS
+  assert config.schema()['impl.render_backend'].choices == RENDER_BACKENDS
   from mjx_kandreamer import trainer
   cfg = config.load('smoke', ['impl.render_backend="pallas"'])
   assert trainer.make_env(cfg).render_backend == 'pallas'          # the key reaches the env

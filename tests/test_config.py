@@ -1,0 +1,110 @@
+"""Configs: configs/baseline.toml declares every key once (type, comment, allowed values); every
+config loads; bad keys, types, values and files fail naming the key."""
+
+import json
+import os
+
+import pytest
+
+import envs
+from mjx_kandreamer import config, nets
+
+
+def test_every_key_is_declared_once_with_a_comment():
+  keys = config.schema()
+  assert len(keys) > 100
+  silent = [k for k, v in keys.items() if not v.comment]
+  assert not silent, silent
+  assert keys['train.batch_size'].type is int and keys['optim.lr'].type is float
+  assert keys['model.cnn.mults'].type == tuple[int, ...]
+  assert keys['impl.compute_dtype'].choices == ('bfloat16', 'float32')
+  assert keys['env.walker.camera'].choices == ('side', 'back')
+  assert keys['env.metaworld_reach.camera'].choices[0] == 'corner2'
+  assert keys['model.reward.kind'].choices == ()         # the backbone table checks kinds
+
+
+@pytest.mark.parametrize('name', config.available())
+def test_every_config_loads_and_fits_its_backbones_and_task(name):
+  cfg = config.load(name)
+  nets.check_config(cfg)
+  assert envs.options_table(cfg.env.task) in cfg.env
+  assert cfg.name == name and cfg.description
+
+
+def test_a_loaded_config_reads_as_attributes_and_is_read_only():
+  cfg = config.load('fkan_pred')
+  assert cfg.model.reward.kind == 'fastkan' and cfg.model['continue'].width == 30
+  assert cfg.loss.continue_ == cfg.loss['continue'] == 1.0
+  assert cfg.model.kan.grid_range == (-5.0, 5.0)
+  with pytest.raises(AttributeError, match='read-only'):
+    cfg.train.batch_size = 3
+  with pytest.raises(AttributeError, match='no key'):
+    cfg.train.batch_sise
+
+
+@pytest.mark.parametrize('override,match', [
+    ('train.batch_sise=3', "unknown config key 'train.batch_sise'; did you mean 'train.batch_size'"),
+    ('env.walker.cam=back', "did you mean 'env.walker.camera'"),
+    ('env.metaworld_reach.reflection=false', "unknown config key 'env.metaworld_reach.reflection'"),
+    ('train.batch_size=1.5', 'train.batch_size: expected an integer'),
+    ('train.batch_size=true', 'train.batch_size: expected an integer'),
+    ('env.walker.shadows=1', 'env.walker.shadows: expected bool'),
+    ('model.cnn.mults=[2, "a"]', r'model.cnn.mults\[1\]: expected an integer'),
+    ('impl.compute_dtype=float16', "impl.compute_dtype: 'float16' is not one of bfloat16, float32"),
+    ('env.walker.camera=corner2', "env.walker.camera: 'corner2' is not one of side, back"),
+    ('env.metaworld_reach.camera=side', 'env.metaworld_reach.camera'),
+    ('train=3', 'train: expected a table'),
+    ('train.batch_size.x=1', 'train.batch_size is not a section'),
+    ('batch_size', 'expected key=value'),
+    ('model.deter=100', r'model.deter \(100\) must be divisible by model.blocks'),
+])
+def test_bad_overrides_name_the_key(override, match):
+  with pytest.raises(config.ConfigError, match=match):
+    config.load('baseline', [override])
+
+
+def test_overrides_take_toml_values_and_bare_words():
+  cfg = config.load('baseline', ['optim.lr=1', 'impl.observe_impl=autodiff',
+                                 'model.cnn.mults=[2, 2, 2, 2]'])
+  assert cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)
+  assert cfg.impl.observe_impl == 'autodiff' and cfg.model.cnn.mults == (2, 2, 2, 2)
+
+
+def test_bad_files_name_the_file_and_key(tmp_path):
+  with pytest.raises(config.ConfigError, match="unknown config 'nope'"):
+    config.load('nope')
+  lone = tmp_path / 'lone.toml'
+  lone.write_text('description = "no base"\n')
+  with pytest.raises(config.ConfigError, match=r'missing config key env.task \(and \d+ more\)'):
+    config.load(str(lone))
+  a, b = tmp_path / 'a.toml', tmp_path / 'b.toml'
+  a.write_text(f'base = "{b}"\n')
+  b.write_text(f'base = "{a}"\n')
+  with pytest.raises(config.ConfigError, match='circular base chain'):
+    config.load(str(a))
+  broken = tmp_path / 'broken.toml'
+  broken.write_text('base = "baseline"\n[train\n')
+  with pytest.raises(config.ConfigError, match='not valid TOML'):
+    config.load(str(broken))
+  nested = tmp_path / 'nested.toml'
+  nested.write_text('base = "baseline"\n[train.batch_size]\nx = 1\n')
+  with pytest.raises(config.ConfigError, match='train.batch_size: expected a value, got a table'):
+    config.load(str(nested))
+  named = tmp_path / 'named.toml'
+  named.write_text('base = "baseline"\nname = "x"\n')
+  with pytest.raises(config.ConfigError, match='"name" is not a key'):
+    config.load(str(named))
+
+
+def test_a_runs_config_json_loads_back_the_same(tmp_path):
+  cfg = config.load('mw_reach_fkan_pred', ['run.seed=3'])
+  path = tmp_path / 'config.json'
+  path.write_text(config.to_json(cfg))
+  back = config.load_run(str(path))
+  assert back == cfg and back.name == 'mw_reach_fkan_pred'
+  assert config.differences(cfg, config.load_run(str(path), ['run.seed=4'])) == ['run.seed']
+  raw = json.loads(path.read_text())
+  raw['train']['batch_sise'] = 1
+  path.write_text(json.dumps(raw))
+  with pytest.raises(config.ConfigError, match=f"{os.path.basename(path)}.*batch_sise"):
+    config.load_run(str(path))
