@@ -1,7 +1,11 @@
-"""Reading finished or running training logdirs: metrics.jsonl series, smoothing, summaries.
+"""Reading training logdirs: metrics.jsonl series, centred window means, the numbers of the
+paper's Table 1 per run, runs grouped into entries (a config's seeds) and the official
+DreamerV3 reference.
 
-A run is a folder holding metrics.jsonl (train.py writes one per seed). Its config name comes
-from the config.json beside it or in a parent folder (`--seeds` puts the seeds in subfolders).
+A run is a folder holding metrics.jsonl (train.py writes one per seed). Its config comes from the
+config.json beside it or in a parent folder (`--seeds` puts the seeds in subfolders). A run is
+named by its logdir as found (the argument given, joined with the folders below it), never by
+its seed number: two folders that both hold a seed 0 are two runs.
 """
 
 from __future__ import annotations
@@ -19,8 +23,11 @@ import numpy as np
 # The official DreamerV3's walker_walk-from-pixels training-episode returns, ten seeds, as 20k-frame
 # window means every 10k env frames (written by docs/dreamerv3_reference.py from its score file).
 OFFICIAL_FILE = os.path.join(os.path.dirname(__file__), 'dreamerv3_walker_walk.json')
-# The env frames at which the tables compare runs with the official seeds.
-OFFICIAL_MARKS = (50_000, 100_000, 150_000, 200_000, 250_000, 300_000, 500_000)
+# The official file's window: the mean at f averages what was logged in [f - 10k, f + 10k].
+HALF_WINDOW = 10_000
+# The official file's window centres are 10k env frames apart; "frames to a level" is read on
+# the same centres for our runs.
+GRID = 10_000
 
 
 class Official(NamedTuple):
@@ -40,6 +47,10 @@ class Official(NamedTuple):
       raise ValueError(f'{OFFICIAL_FILE}: no point at {frames} env frames')
     return i
 
+  def frames_to(self, level: float) -> list:
+    """Per seed, the first window centre whose mean reaches `level` (None where none does)."""
+    return [first_reaching(self.frames, r, level) for r in self.returns]
+
 
 def official() -> Official:
   with open(OFFICIAL_FILE) as f:
@@ -50,14 +61,24 @@ def official() -> Official:
 
 @dataclasses.dataclass
 class Run:
-  path: str
+  path: str                   # the logdir as found: the argument joined with the folders below
+  root: str                   # the argument it was found under
   config: str                 # config name, e.g. baseline
   seed: int | None
   rows: list[dict]
+  settings: dict = dataclasses.field(default_factory=dict)   # its config.json
 
   @property
   def label(self) -> str:
-    return self.config if self.seed is None else f'{self.config} (seed {self.seed})'
+    return self.path
+
+
+class Entry(NamedTuple):
+  """One line of the tables and one curve of the figures: a config's distinct seeds under one
+  root, or a single run."""
+  label: str
+  config: str
+  runs: list
 
 
 def _read_metrics(path: str) -> list[dict]:
@@ -68,13 +89,27 @@ def _read_metrics(path: str) -> list[dict]:
     if not line.strip():
       continue
     try:
-      rows.append(json.loads(line))
+      row = json.loads(line)
     except json.JSONDecodeError:
       if i >= len(lines) - 2:   # a run cut off mid-write leaves a partial last line
         warnings.warn(f'{path}:{i + 1}: partial last line skipped')
         continue
       raise ValueError(f'{path}:{i + 1}: not a JSON line') from None
+    if not isinstance(row, dict) or not isinstance(row.get('env_frames'), (int, float)):
+      raise ValueError(f'{path}:{i + 1}: no numeric env_frames')
+    rows.append(row)
   return rows
+
+
+def _read_json(path: str) -> dict:
+  with open(path) as f:
+    try:
+      data = json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f'{path}: not JSON ({e})') from None
+  if not isinstance(data, dict):
+    raise ValueError(f'{path}: not a JSON object')
+  return data
 
 
 def _find_config(folder: str, stop: str) -> dict:
@@ -82,16 +117,16 @@ def _find_config(folder: str, stop: str) -> dict:
   while True:
     path = os.path.join(folder, 'config.json')
     if os.path.isfile(path):
-      with open(path) as f:
-        return json.load(f)
+      return _read_json(path)
     if folder == stop or os.path.dirname(folder) == folder:
       return {}
     folder = os.path.dirname(folder)
 
 
 def find_runs(paths) -> list[Run]:
-  """Every run under each of `paths` (a run folder or a folder of runs), sorted by path."""
-  runs = []
+  """Every run under each of `paths` (a run folder or a folder of runs), sorted by path within
+  each; a folder reached from two arguments is read once, under the first."""
+  runs, seen = [], set()
   for top in paths:
     if not os.path.isdir(top):
       raise FileNotFoundError(f'{top}: no such logdir')
@@ -99,134 +134,139 @@ def find_runs(paths) -> list[Run]:
     if not found:
       raise FileNotFoundError(f'{top}: no metrics.jsonl in it or below it')
     for folder in found:
+      if os.path.abspath(folder) in seen:
+        continue
+      seen.add(os.path.abspath(folder))
       cfg = _find_config(folder, os.path.dirname(os.path.abspath(top)))
       name = cfg.get('name') or os.path.basename(os.path.abspath(top))
       rows = _read_metrics(os.path.join(folder, 'metrics.jsonl'))
       seed = rows[0].get('seed') if rows and 'seed' in rows[0] else cfg.get('run', {}).get('seed')
-      runs.append(Run(folder, name, seed, rows))
+      runs.append(Run(os.path.normpath(folder), os.path.normpath(top), name, seed, rows, cfg))
   return runs
 
 
+def entries(runs) -> list[Entry]:
+  """Runs of one config under one root are one entry when their seeds are known and distinct
+  (labelled 'CONFIG: N seeds in ROOT'); otherwise, and for a lone run, each run is its own
+  entry, labelled by its logdir."""
+  groups: dict[tuple, list[Run]] = {}
+  for run in runs:
+    groups.setdefault((run.root, run.config), []).append(run)
+  out = []
+  for (root, config), members in groups.items():
+    seeds = [r.seed for r in members]
+    if len(members) > 1 and None not in seeds and len(set(seeds)) == len(seeds):
+      out.append(Entry(f'{config}: {len(members)} seeds in {root}', config, members))
+    else:
+      out.extend(Entry(r.label, config, [r]) for r in members)
+  return out
+
+
 def series(run: Run, key: str):
-  """(env frames, hours of training, values) of the rows where `key` has a number."""
+  """(env frames, hours of training, values) of the rows where `key` has a finite number."""
   rows = [r for r in run.rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
   frames = np.array([r['env_frames'] for r in rows], np.float64)
   hours = np.array([r.get('perf/wall_s', np.nan) for r in rows], np.float64) / 3600.0
   return frames, hours, np.array([r[key] for r in rows], np.float64)
 
 
-def return_key(run: Run) -> str:
-  """eval/return where the run evaluated, else the training episodes' return."""
-  return 'eval/return' if any(r.get('eval/return') is not None for r in run.rows) else 'train/return'
-
-
-def smooth(values, weight: float = 0.8) -> np.ndarray:
-  """TensorBoard's debiased exponential moving average."""
-  if not 0.0 <= weight < 1.0:
-    raise ValueError(f'smoothing weight {weight} must be in [0, 1)')
-  out, last = np.empty(len(values)), 0.0
-  for i, v in enumerate(values):
-    last = weight * last + (1.0 - weight) * v
-    out[i] = last / (1.0 - weight ** (i + 1))
-  return out
-
-
-def centred_mean(x, values, half: float = 10_000) -> np.ndarray:
-  """At each x_i, the mean of the values logged within +-`half` of it: the official reference's
-  window, so a run and the reference are smoothed alike. Centred, so it does not lag."""
+def centred_mean(x, values, at=None, half: float = HALF_WINDOW) -> np.ndarray:
+  """At each point a of `at` (default: x itself), mean{values_i : |x_i - a| <= half}: the
+  official reference's window, so a run and the reference are smoothed alike. Centred, so it
+  does not lag. NaN where no value lies within the window."""
   x, values = np.asarray(x, np.float64), np.asarray(values, np.float64)
-  inside = np.abs(x[:, None] - x[None, :]) <= half
-  return (inside * values[None, :]).sum(1) / inside.sum(1)
+  at = x if at is None else np.asarray(at, np.float64)
+  inside = np.abs(at[:, None] - x[None, :]) <= half
+  count = inside.sum(1)
+  with np.errstate(invalid='ignore', divide='ignore'):
+    return np.where(count > 0, (inside * values[None, :]).sum(1) / count, np.nan)
 
 
-def summary(run: Run, threshold: float = 900.0) -> dict:
-  """The paper's Table 1 columns for one run: final score (the last return), env frames and
-  training hours at which the return first reaches `threshold`, median FPS(Pol.) and FPS(Trn.),
-  trainable parameters."""
-  key = return_key(run)
-  frames, hours, values = series(run, key)
-  hit = np.nonzero(values >= threshold)[0]
-  def median(k):
-    values = series(run, k)[2]
-    return float(np.median(values)) if len(values) else None
-  params = series(run, 'params/total')[2]
-  return {
-      'run': run.label, 'return_key': key,
-      'final_score': float(values[-1]) if len(values) else None,
-      'final_frames': int(frames[-1]) if len(frames) else None,
-      'frames_to_threshold': int(frames[hit[0]]) if len(hit) else None,
-      'hours_to_threshold': float(hours[hit[0]]) if len(hit) else None,
-      'fps_policy': median('perf/fps_policy'), 'fps_train': median('perf/fps_train'),
-      'params': int(params[-1]) if len(params) else None,
-  }
+def last_frames(run: Run) -> int:
+  """The env frames of the run's last metrics line (0 for an empty file)."""
+  return int(max((r['env_frames'] for r in run.rows), default=0))
 
 
-def last_point(run: Run) -> tuple[int, float]:
-  """(env frames, training hours) of the run's last logged return; (0, 0.0) when it logged
-  none. Hours are NaN where the run logged no wall time."""
-  x, hours, _ = series(run, return_key(run))
-  return (int(x[-1]), float(hours[-1])) if len(x) else (0, 0.0)
-
-
-def window_mean(run: Run, key: str, frames: float, half: float = 10_000):
-  """The mean of `key` over the lines logged within +-`half` env frames of `frames` (the
-  official reference's window); None where the run logged none there."""
+def at_marks(run: Run, key: str, marks) -> list:
+  """The centred window mean of `key` at each of `marks` the run reached (its last line at or
+  past the mark); None at a mark it did not reach or where it logged no `key` within +-10k."""
   x, _, values = series(run, key)
-  inside = np.abs(x - frames) <= half
-  return float(values[inside].mean()) if inside.any() else None
+  last = last_frames(run)
+  means = centred_mean(x, values, marks)
+  return [float(m) if mark <= last and np.isfinite(m) else None for mark, m in zip(marks, means)]
 
 
-def reference_table(runs) -> str:
-  """Each run's eval and training-episode returns (means over +-10k env frames, the official
-  reference's window) at OFFICIAL_MARKS, beside the official ten seeds' mean +- sd and their
-  lowest seed (the official figures are training episodes)."""
-  ref = official()
-  rows = {}
-  for r in runs:
-    for key, what in (('eval/return', 'eval'), ('train/return', 'train episodes')):
-      cells = [window_mean(r, key, f) for f in OFFICIAL_MARKS]
-      if any(c is not None for c in cells):
-        rows[f'{r.label}, {what}'] = cells
-  keep = [i for i in range(len(OFFICIAL_MARKS)) if any(c[i] is not None for c in rows.values())]
-  if not keep:
-    return ''
-  idx = [ref.at(OFFICIAL_MARKS[i]) for i in keep]
-  lines = ['| return, mean over +-10k env frames | ' +
-           ' | '.join(f'{OFFICIAL_MARKS[i] // 1000}k' for i in keep) + ' |',
-           '| --- ' * (len(keep) + 1) + '|',
-           '| DreamerV3 official, 10 seeds: mean +- sd | ' +
-           ' | '.join(f'{ref.mean[j]:.0f} +- {ref.sd[j]:.0f}' for j in idx) + ' |',
-           '| DreamerV3 official, lowest seed | ' +
-           ' | '.join(f'{ref.low[j]:.0f}' for j in idx) + ' |']
-  for label, cells in rows.items():
-    lines.append(f'| {label} | ' + ' | '.join(
-        '-' if cells[i] is None else f'{cells[i]:.1f}' for i in keep) + ' |')
-  return '\n'.join(lines)
+def first_reaching(centres, means, level: float):
+  """The first of `centres` whose mean is at least `level`; None where none is."""
+  hit = np.nonzero(np.asarray(means) >= level)[0]
+  return int(centres[hit[0]]) if len(hit) else None
 
 
-def by_config(summaries_and_runs) -> list[dict]:
-  """Per config over its seeds: mean and std of the final score, how many seeds reached the
-  threshold and their mean frames / hours to it, median FPS, parameters."""
-  groups: dict[str, list[dict]] = {}
-  for run, s in summaries_and_runs:
-    groups.setdefault(run.config, []).append(s)
-  out = []
-  for config, rows in groups.items():
-    finals = [r['final_score'] for r in rows if r['final_score'] is not None]
-    reached = [r for r in rows if r['frames_to_threshold'] is not None]
-    mean = lambda xs: float(np.mean(xs)) if xs else None
-    out.append({
-        'config': config, 'seeds': len(rows),
-        'final_mean': mean(finals), 'final_std': float(np.std(finals)) if finals else None,
-        'finals': len(finals),
-        'reached': len(reached),
-        'frames_to_threshold': mean([r['frames_to_threshold'] for r in reached]),
-        'hours_to_threshold': mean([r['hours_to_threshold'] for r in reached]),
-        'fps_policy': mean([r['fps_policy'] for r in rows if r['fps_policy'] is not None]),
-        'fps_train': mean([r['fps_train'] for r in rows if r['fps_train'] is not None]),
-        'params': rows[0]['params'],
-    })
-  return out
+def frames_to(run: Run, key: str, level: float):
+  """The first window centre (every GRID env frames, up to the run's last line) where the
+  centred window mean of `key` reaches `level`, as the official seeds' are read; None if none."""
+  x, _, values = series(run, key)
+  centres = np.arange(GRID, last_frames(run) + 1, GRID, dtype=np.float64)
+  return first_reaching(centres, centred_mean(x, values, centres), level)
+
+
+def hours_to(run: Run, key: str, level: float):
+  """Training hours at frames_to(run, key, level); None where it is None or the run logged no
+  wall time."""
+  frames = frames_to(run, key, level)
+  hours = None if frames is None else hours_at(run, frames)
+  return None if hours is None else float(hours)
+
+
+def median(run: Run, key: str):
+  """The median of `key` over the run's lines; None where it logged none."""
+  values = series(run, key)[2]
+  return float(np.median(values)) if len(values) else None
+
+
+def minutes_per_100k(run: Run):
+  """Training minutes per 100k env frames at the last line with a wall time:
+  100k * perf/wall_s / env_frames / 60 (wall time counts training calls, evaluation excluded)."""
+  frames, hours, _ = series(run, 'perf/wall_s')
+  if not len(frames) or frames[-1] <= 0:
+    return None
+  return float(100_000 * hours[-1] * 60.0 / frames[-1])
+
+
+def params(run: Run):
+  """params/total of the run's last line that logged it; None where none did."""
+  values = series(run, 'params/total')[2]
+  return int(values[-1]) if len(values) else None
+
+
+def card(run: Run):
+  """The accelerator the run trained on, where a metrics line or its config.json records one
+  under the key `card`; None where neither does."""
+  for row in reversed(run.rows):
+    if isinstance(row.get('card'), str):
+      return row['card']
+  value = run.settings.get('card')
+  return value if isinstance(value, str) else None
+
+
+def hours_at(run: Run, frames):
+  """Training hours at `frames`, interpolated between the lines' perf/wall_s; None where the run
+  logged no wall time."""
+  x, hours, _ = series(run, 'perf/wall_s')
+  return np.interp(frames, x, hours) if len(x) else None
+
+
+def seed_mean(runs, key: str):
+  """(frames, mean, sd) over the seeds' centred window means m_s of `key`: at every frame f any
+  seed logged `key` at where each seed has a value within +-10k, mean_f = (1/S) sum_s m_s(f)
+  and sd_f their population sd. Empty arrays where the seeds share no such frame."""
+  data = [series(r, key) for r in runs]
+  if any(not len(d[0]) for d in data):
+    return np.zeros(0), np.zeros(0), np.zeros(0)
+  at = np.unique(np.concatenate([d[0] for d in data]))
+  means = np.stack([centred_mean(d[0], d[2], at) for d in data])
+  keep = np.isfinite(means).all(0)
+  return at[keep], means[:, keep].mean(0), means[:, keep].std(0)
 
 
 def sweep_outcomes(paths) -> dict[str, str]:
@@ -236,6 +276,20 @@ def sweep_outcomes(paths) -> dict[str, str]:
   for top in paths:
     for root, _, files in os.walk(top):
       if 'sweep.jsonl' in files:
-        for row in _read_metrics(os.path.join(root, 'sweep.jsonl')):
-          outcomes[os.path.abspath(row['logdir'])] = row['outcome']
+        path = os.path.join(root, 'sweep.jsonl')
+        with open(path) as f:
+          for i, line in enumerate(f):
+            if line.strip():
+              row = _sweep_row(path, i, line)
+              outcomes[os.path.abspath(row['logdir'])] = row['outcome']
   return outcomes
+
+
+def _sweep_row(path: str, i: int, line: str) -> dict:
+  try:
+    row = json.loads(line)
+  except json.JSONDecodeError:
+    raise ValueError(f'{path}:{i + 1}: not a JSON line') from None
+  if not isinstance(row, dict) or 'logdir' not in row or 'outcome' not in row:
+    raise ValueError(f'{path}:{i + 1}: no logdir or outcome')
+  return row

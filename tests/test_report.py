@@ -3,34 +3,68 @@
 import json
 import os
 
+import matplotlib
 import numpy as np
 import pytest
+from matplotlib.lines import Line2D
+from matplotlib.text import Text
 
 import report
 from mjx_kandreamer import runs as runs_lib
 
+matplotlib.use('Agg')
 
-def _write_run(folder, name, seed, returns, wall_step_s=360.0, partial_tail=False):
+
+def _write_run(folder, name, seed, rows, cfg=None, partial_tail=False):
+  """A logdir: config.json naming `name` and `seed` (and `cfg`'s keys), and metrics.jsonl of
+  `rows`, each with the perf and params keys every line of train.py has."""
   os.makedirs(folder, exist_ok=True)
   with open(os.path.join(folder, 'config.json'), 'w') as f:
-    json.dump({'name': name, 'run': {'seed': seed}}, f)
+    json.dump({'name': name, 'run': {'seed': seed}, **(cfg or {})}, f)
   with open(os.path.join(folder, 'metrics.jsonl'), 'w') as f:
-    for i, ret in enumerate(returns):
-      f.write(json.dumps({'env_frames': 1000 * (i + 1), 'perf/wall_s': wall_step_s * (i + 1),
-                          'eval/return': ret, 'train/return': ret / 2, 'loss/image': 10.0 - i,
-                          'loss/reward': 1.0, 'loss/continue': 0.1, 'loss/policy': -0.5,
-                          'loss/value': 2.0, 'perf/fps_policy': 100.0 + i,
-                          'perf/fps_train': 25600.0, 'params/total': 10_494_158}) + '\n')
+    for row in rows:
+      f.write(json.dumps({'perf/wall_s': 6.0 * row['env_frames'] / 1000, 'perf/fps_policy': 170.0,
+                          'perf/fps_train': 45_000.0, 'params/total': 10_494_158, **row}) + '\n')
     if partial_tail:
       f.write('{"env_frames": 99')
 
 
-def test_smooth_is_tensorboards_debiased_ema():
-  np.testing.assert_allclose(runs_lib.smooth([2.0, 2.0, 2.0]), [2.0, 2.0, 2.0])
-  # By hand: s1 = 0.2*1 / 0.2 = 1; s2 = (0.8*0.2 + 0.2*3) / (1 - 0.64) = 0.76 / 0.36.
-  np.testing.assert_allclose(runs_lib.smooth([1.0, 3.0], 0.8), [1.0, 0.76 / 0.36])
-  with pytest.raises(ValueError, match='smoothing'):
-    runs_lib.smooth([1.0], 1.0)
+def _lines(last, step=5_000, **keys):
+  """Metric lines every `step` env frames up to `last`, key k holding keys[k](frames)."""
+  return [{'env_frames': f, **{k.replace('__', '/'): fn(f) for k, fn in keys.items()}}
+          for f in range(step, last + 1, step)]
+
+
+def _losses(f):
+  return {'loss/image': 300.0 - f / 1000, 'loss/reward': 1.0, 'loss/continue': 0.1,
+          'loss/policy': -0.5, 'loss/value': 2.0}
+
+
+def _texts(fig) -> str:
+  return ' '.join(t.get_text() for t in fig.findobj(Text))
+
+
+def _draws(artist, lo, hi) -> bool:
+  """Whether the artist puts ink inside the x range [lo, hi]: a marker there, or a line or a
+  band of non-zero width crossing it."""
+  if isinstance(artist, Line2D):
+    x = np.asarray(artist.get_xdata(), np.float64)
+    if artist.get_marker() not in (None, 'None', '', ' ') and ((x >= lo) & (x <= hi)).any():
+      return True
+  else:
+    x = np.concatenate([p.vertices[:, 0] for p in artist.get_paths()] or [np.zeros(0)])
+  return len(x) > 1 and x.max() > max(lo, x.min()) and x.min() < hi
+
+
+def _legend_matches_drawing(ax):
+  """The legend's entries, asserting each is an artist that draws inside the axes."""
+  lo, hi = ax.get_xlim()
+  drawn = {a.get_label() for a in ax.lines + ax.collections
+           if not a.get_label().startswith('_') and _draws(a, lo, hi)}
+  legend = ax.get_legend()
+  listed = {t.get_text() for t in legend.get_texts()} if legend else set()
+  assert listed == drawn
+  return listed
 
 
 def test_centred_mean_averages_the_reference_window():
@@ -38,49 +72,182 @@ def test_centred_mean_averages_the_reference_window():
   x = [10_000, 20_000, 30_000, 45_000]
   np.testing.assert_allclose(runs_lib.centred_mean(x, [1.0, 2.0, 6.0, 8.0]),
                              [1.5, 3.0, 4.0, 8.0])
+  # At other points: 25k sees 20k and 30k; 70k sees nothing.
+  np.testing.assert_allclose(runs_lib.centred_mean(x, [1.0, 2.0, 6.0, 8.0], [25_000, 70_000]),
+                             [4.0, np.nan])
 
 
-def test_summary_columns(tmp_path):
-  _write_run(tmp_path / 'a', 'baseline', 0, [100, 500, 905, 880], partial_tail=True)
+def test_window_numbers_of_one_run(tmp_path):
+  # train/return = frames / 250 every 5k frames to 220k: a symmetric window's mean is the
+  # centre's value; 250k is past the run's end, and the one-sided window at 220k averages
+  # 210k-220k (860), so 900 is never reached.
+  _write_run(tmp_path / 'r', 'baseline', 0, _lines(220_000, train__return=lambda f: f / 250),
+             partial_tail=True)
   with pytest.warns(UserWarning, match='partial last line'):
-    (run,) = runs_lib.find_runs([str(tmp_path / 'a')])
-  s = runs_lib.summary(run, 900)
-  assert s['run'] == 'baseline (seed 0)' and s['return_key'] == 'eval/return'
-  assert s['final_score'] == 880 and s['final_frames'] == 4000
-  assert s['frames_to_threshold'] == 3000 and s['hours_to_threshold'] == pytest.approx(0.3)
-  assert s['fps_policy'] == pytest.approx(101.5) and s['params'] == 10_494_158
-  assert runs_lib.summary(run, 1000)['frames_to_threshold'] is None
+    (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
+  assert runs_lib.at_marks(run, 'train/return', report.MARKS) == [400.0, 600.0, 800.0, None]
+  assert [runs_lib.frames_to(run, 'train/return', v) for v in (600, 800, 900)] == [
+      150_000, 200_000, None]
+  assert runs_lib.last_frames(run) == 220_000 and runs_lib.params(run) == 10_494_158
+  assert runs_lib.minutes_per_100k(run) == pytest.approx(10.0)   # 6 s per 1k frames
+  assert runs_lib.hours_to(run, 'train/return', 800) == pytest.approx(1200 / 3600)
+  assert runs_lib.card(run) is None
 
 
-def test_report_writes_figures_and_table(tmp_path, capsys):
-  _write_run(tmp_path / 'runs' / 'b0', 'baseline', 0, [100, 400, 700])
-  _write_run(tmp_path / 'runs' / 'b1', 'baseline', 1, [150, 450, 650])
-  _write_run(tmp_path / 'runs' / 'f0', 'fkan_pred', 0, [120, 300, 920])
-  out = tmp_path / 'figs'
-  assert report.main([str(tmp_path / 'runs'), '--out', str(out)]) == 0
-  for name in ('return_vs_frames.png', 'return_vs_hours.png', 'losses.png'):
-    with open(out / name, 'rb') as f:
-      assert f.read(8) == b'\x89PNG\r\n\x1a\n'
-  table = (out / 'table.md').read_text()
-  assert '| fkan_pred (seed 0) | 920.0 | 3,000 | 3,000 | 0.30 |' in table
-  assert '| baseline (seed 1) | 650.0 | 3,000 | - | - |' in table
-  assert 'fkan_pred (seed 0)' in capsys.readouterr().out
-  # Table 1's form: per config over seeds (baseline: finals 700 and 650).
-  assert '| baseline | 2 | 675.0 +- 25.0 | 0/2 | - | - |' in table
-  assert '| fkan_pred | 1 | 920.0 | 1/1 | 3,000 | 0.30 |' in table       # one seed: no +- 0
+def test_seed_mean_is_the_mean_of_the_seeds_window_means(tmp_path):
+  for seed, last, slope in ((0, 40_000, 100), (1, 30_000, 50)):
+    _write_run(tmp_path / 'runs' / f's{seed}', 'baseline', seed,
+               _lines(last, 10_000, eval__return=lambda f, s=slope: f / s))
+  (entry,) = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'runs')]))
+  frames, mean, sd = runs_lib.seed_mean(entry.runs, 'eval/return')
+  # s0's window means at 10k-40k: 150, 200, 300, 350; s1's: 300, 400, 500 and at 40k, whose
+  # window holds only its 30k line, 600.
+  np.testing.assert_allclose(frames, [10_000, 20_000, 30_000, 40_000])
+  np.testing.assert_allclose(mean, [225.0, 300.0, 400.0, 475.0])
+  np.testing.assert_allclose(sd, [75.0, 100.0, 100.0, 125.0])
 
 
-def test_report_marks_runs_the_sweep_saw_diverge(tmp_path):
-  _write_run(tmp_path / 'runs' / 'baseline-seed0', 'baseline', 0, [100, 400])
-  _write_run(tmp_path / 'runs' / 'baseline-seed1', 'baseline', 1, [150])
-  with open(tmp_path / 'runs' / 'sweep.jsonl', 'w') as f:
+def test_two_runs_of_one_seed_in_two_folders_are_two_entries(tmp_path, monkeypatch):
+  # Both are smoke seed 0: labelled by their logdirs, never merged; two distinct seeds of one
+  # config in one root are one entry, and the same config in another root is another.
+  monkeypatch.chdir(tmp_path)
+  for folder in ('runs/a/smoke-seed0', 'runs/b/smoke-seed0'):
+    _write_run(folder, 'smoke', 0, _lines(20_000, eval__return=lambda f: f / 100, **{
+        'loss__image': lambda f: 10.0}))
+  runs = runs_lib.find_runs(['runs'])
+  entries = runs_lib.entries(runs)
+  assert [e.label for e in entries] == ['runs/a/smoke-seed0', 'runs/b/smoke-seed0']
+  fig, axes = report.measure_figure(entries, report.WALKER_KEYS, report._colours(entries), False,
+                                    True, 'smoke')
+  assert {'runs/a/smoke-seed0', 'runs/b/smoke-seed0'} <= _legend_matches_drawing(axes[0, 1])
+  assert report.main(['runs', '--out', 'figs']) == 0
+  table = open('figs/table.md').read()
+  assert '| smoke | runs/a/smoke-seed0 (seed 0) | eval return (greedy) | - |' in table
+  assert '| smoke | runs/b/smoke-seed0 (seed 0) | eval return (greedy) | - |' in table
+  assert 'seeds in' not in table
+  _write_run('more/smoke-seed0', 'smoke', 0, _lines(20_000, eval__return=lambda f: 1.0))
+  _write_run('more/smoke-seed1', 'smoke', 1, _lines(20_000, eval__return=lambda f: 1.0))
+  labels = [e.label for e in runs_lib.entries(runs_lib.find_runs(['runs/a', 'more']))]
+  assert labels == ['runs/a/smoke-seed0', 'smoke: 2 seeds in more']
+
+
+def test_the_legend_lists_only_what_is_drawn(tmp_path):
+  # The README's smoke run: one eval at 1,200 frames, before the official file's first point
+  # (10k): the reference is not drawn and not listed; the run's point is a marker.
+  _write_run(tmp_path / 'smoke', 'smoke', 0, [{'env_frames': 1200, 'eval/return': 26.8}])
+  _write_run(tmp_path / 'short', 'baseline', 0, _lines(15_000, train__return=lambda f: f / 100))
+  smoke, short = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'smoke'),
+                                                      str(tmp_path / 'short')]))
+  colours = report._colours([smoke, short])
+  fig, axes = report.measure_figure([smoke], report.WALKER_KEYS, colours, False, True, 'smoke')
+  assert _legend_matches_drawing(axes[0, 0]) == set()
+  assert _legend_matches_drawing(axes[0, 1]) == {smoke.label}
+  assert axes[0, 1].get_xlim()[1] <= 1.05 * 1200 + 1e-6
+  # A 15k run: the official points at 10k and 20k span its axis, so they are drawn and listed.
+  fig, axes = report.measure_figure([short], report.WALKER_KEYS, colours, False, True, 'short')
+  assert _legend_matches_drawing(axes[0, 0]) == {
+      short.label, 'DreamerV3 official, training episodes: 10-seed mean +- 1 sd',
+      'DreamerV3 official: lowest / highest seed'}
+  fig, axes = report.measure_figure([smoke], report.WALKER_KEYS, colours, True, True, 'smoke')
+  assert axes[0, 1].get_xlabel() == 'training minutes (evaluation excluded)'
+  np.testing.assert_allclose(axes[0, 1].lines[0].get_xdata(), [1200 * 6.0 / 1000 / 60])
+  _legend_matches_drawing(axes[0, 1])
+
+
+def test_every_smoothed_line_is_the_named_centred_window_mean(tmp_path):
+  # Noisy returns: the bold line is the centred +-10k window mean on both the frames and the
+  # minutes axis, and every panel says so; no exponential average is drawn.
+  noise = np.random.default_rng(0).normal(0, 50, 40)
+  rows = _lines(200_000, train__return=lambda f: f / 250 + noise[f // 5000 - 1],
+                eval__return=lambda f: f / 200 + noise[-(f // 5000)])
+  _write_run(tmp_path / 'r', 'baseline', 0, [{**r, **_losses(r['env_frames'])} for r in rows])
+  (entry,) = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'r')]))
+  colours = report._colours([entry])
+  frames, _, y = runs_lib.series(entry.runs[0], 'train/return')
+  for by_time in (False, True):
+    fig, axes = report.measure_figure([entry], report.WALKER_KEYS, colours, by_time, True, 't')
+    bold = [l for l in axes[0, 0].lines if l.get_label() == entry.label]
+    np.testing.assert_allclose(bold[0].get_ydata(), runs_lib.centred_mean(frames, y))
+    assert all(report.WINDOW in ax.get_ylabel() for ax in axes.flat)
+    assert 'centred' in _texts(fig) and 'EMA' not in _texts(fig)
+  fig, axes = report.loss_figure([entry], colours, 't')
+  assert all(report.WINDOW in ax.get_ylabel() for ax in axes)
+  assert 'centred' in fig.get_suptitle() and 'exponential' not in _texts(fig)
+
+
+def _baseline_seeds(root):
+  """Seed 0: train/return frames / 250, eval frames / 200, to 220k. Seed 1: train frames / 200,
+  its config.json naming its card."""
+  _write_run(f'{root}/baseline-seed0', 'baseline', 0, _lines(
+      220_000, train__return=lambda f: f / 250, eval__return=lambda f: f / 200))
+  _write_run(f'{root}/baseline-seed1', 'baseline', 1, _lines(
+      220_000, train__return=lambda f: f / 200), cfg={'card': 'NVIDIA H100 80GB HBM3'})
+
+
+def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  _baseline_seeds('runs')
+  assert report.main(['runs', '--out', 'docs/figures', '--results', 'docs/RESULTS.md']) == 0
+  text = open('docs/RESULTS.md').read()
+  official = ('| DreamerV3 official | 10 seeds: mean +- sd | training episodes (sampled) | '
+              '638.9 +- 110.7 | 831.1 +- 100.2 | 874.8 +- 63.8 | 897.5 +- 49.4 | 99k +- 21k | '
+              '145k +- 53k | 205k +- 62k | 980,000 |')
+  assert official in text
+  train = ('| baseline | baseline: 2 seeds in runs: mean +- sd | '
+           'training-episode return (sampled actions) |')
+  assert (f'{train} 450.0 +- 50.0 | 675.0 +- 75.0 | 900.0 +- 100.0 | - | 135k +- 15k | '
+          '180k +- 20k | 180k (reached by 1 of 2 seeds) | 220,000 (short of 250k) |') in text
+  assert ('| baseline | runs/baseline-seed0 (seed 0) | eval return (greedy) | 500.0 | 750.0 | '
+          '1000.0 | - | 120k | 160k | 180k | 220,000 (short of 250k) |') in text
+  assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | 170.0 | 45,000 | '
+          'NVIDIA H100 80GB HBM3, card not recorded | 10.00 | 10,494,158 |') in text
+  assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | 170.0 | '
+          '15.9k | 45,000 | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
+          '0.30 h (reached by 1 of 2 seeds) | 10.49M | 10,494,158 |') in text
+  assert '| KAN-Vis. (kan_vis) | 940 | not run |' in text and 'ours stop at 250k' in text
+  # Baseline alone draws every run: its group links the figures of every run.
+  assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
+  assert sorted(os.listdir('docs/figures')) == ['losses.png', 'return_vs_frames.png',
+                                                'return_vs_hours.png']
+
+
+def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
+  monkeypatch.chdir(tmp_path)
+  _baseline_seeds('runs')
+  args = ['runs', '--out', 'figs', '--results', 'RESULTS.md', '--no-reference']
+  assert report.main(args) == 0
+  start, end = report.READING
+  text = open('RESULTS.md').read()
+  assert f'{start}\n{end}' in text and '| DreamerV3 official |' not in text
+  reading = f'{start}\nSeed 0 leads the official mean at 100k.\n\n| hand | table |\n{end}'
+  with open('RESULTS.md', 'w') as f:
+    f.write(text.replace(f'{start}\n{end}', reading).replace('| 977 |', '| edited |'))
+  _write_run('runs/fkan_pred-seed0', 'fkan_pred', 0, _lines(50_000, train__return=lambda f: 1.0))
+  assert report.main(args) == 0
+  text = open('RESULTS.md').read()
+  assert reading in text and '| 977 |' in text and 'FKAN-Pred (runs/fkan_pred-seed0)' in text
+  # Baseline and fkan_pred: the prediction group is every run, the baseline group its own.
+  assert '![prediction: return_vs_frames.png](figs/return_vs_frames.png)' in text
+  assert '![baseline: baseline_losses.png](figs/baseline_losses.png)' in text
+  with open('RESULTS.md', 'w') as f:
+    f.write('# hand-written, no markers\n')
+  assert report.main(args) == 2
+  assert 'RESULTS.md: needs one <!-- reading -->' in capsys.readouterr().err
+  assert open('RESULTS.md').read() == '# hand-written, no markers\n'
+
+
+def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  _write_run('runs/baseline-seed0', 'baseline', 0, _lines(10_000, eval__return=lambda f: 1.0))
+  _write_run('runs/baseline-seed1', 'baseline', 1, _lines(5_000, eval__return=lambda f: 1.0))
+  with open('runs/sweep.jsonl', 'w') as f:
     for seed, outcome in ((0, 'finished'), (1, 'diverged (non-finite loss)')):
-      f.write(json.dumps({'logdir': str(tmp_path / 'runs' / f'baseline-seed{seed}'),
-                          'outcome': outcome}) + '\n')
-  out = tmp_path / 'figs'
-  assert report.main([str(tmp_path / 'runs'), '--out', str(out)]) == 0
-  table = (out / 'table.md').read_text()
-  assert '| baseline (seed 1) | 150.0 | 1,000 | - | - | 100.0 | 25,600 | 10,494,158 | diverged (non-finite loss) |' in table
+      f.write(json.dumps({'logdir': f'runs/baseline-seed{seed}', 'outcome': outcome}) + '\n')
+  assert report.main(['runs', '--out', 'figs']) == 0
+  table = open('figs/table.md').read()
+  assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | card not recorded | '
+          '10.00 | 10,494,158 | diverged (non-finite loss) |') in table
+  assert '| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 |' in table
   assert 'finished |' in table
 
 
@@ -90,39 +257,21 @@ def test_report_names_a_bad_logdir(tmp_path, capsys):
   (tmp_path / 'empty').mkdir()
   assert report.main([str(tmp_path / 'empty')]) == 2
   assert 'no metrics.jsonl' in capsys.readouterr().err
-  _write_run(tmp_path / 'bad', 'baseline', 0, [1, 2])
+  _write_run(tmp_path / 'bad', 'baseline', 0, _lines(10_000))
   with open(tmp_path / 'bad' / 'metrics.jsonl', 'a') as f:
     f.write('garbage\n{"env_frames": 5}\n')
   assert report.main([str(tmp_path / 'bad')]) == 2
   assert 'metrics.jsonl:3: not a JSON line' in capsys.readouterr().err
-
-
-def test_reference_table_gives_window_means_at_the_official_marks(tmp_path):
-  # Evals every 20k frames from 25k, training returns every 10k: the +-10k window around 50k
-  # holds the eval at 45k and the training lines at 45k and 55k; the run ends at 125k, so
-  # 150k gets no cell and no column.
-  os.makedirs(tmp_path / 'r')
-  with open(tmp_path / 'r' / 'config.json', 'w') as f:
-    json.dump({'name': 'baseline'}, f)
-  with open(tmp_path / 'r' / 'metrics.jsonl', 'w') as f:
-    for frames in range(25_000, 130_000, 10_000):
-      row = {'env_frames': frames, 'train/return': frames / 100}
-      if frames % 20_000 == 5_000:
-        row['eval/return'] = {25_000: 270.0, 45_000: 425.0, 65_000: 570.0, 85_000: 500.0,
-                              105_000: 567.0, 125_000: 593.0}[frames]
-      f.write(json.dumps(row) + '\n')
-  (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
-  table = runs_lib.reference_table([run])
-  assert '| DreamerV3 official, 10 seeds: mean +- sd | 418 +- 88 | 639 +- 111 |' in table
-  assert '| DreamerV3 official, lowest seed | 196 | 454 |' in table
-  assert '| baseline, eval | 425.0 | 567.0 |' in table
-  assert '| baseline, train episodes | 500.0 | 1000.0 |' in table
-  assert '150k' not in table
-  out = tmp_path / 'figs'
-  assert report.main([str(tmp_path / 'r'), '--out', str(out)]) == 0
-  assert '| baseline, eval | 425.0 | 567.0 |' in (out / 'table.md').read_text()
-  assert report.main([str(tmp_path / 'r'), '--out', str(out), '--no-reference']) == 0
-  assert '639 +- 111' not in (out / 'table.md').read_text()
+  _write_run(tmp_path / 'frameless', 'baseline', 0, [{'env_frames': 5}])
+  with open(tmp_path / 'frameless' / 'metrics.jsonl', 'a') as f:
+    f.write('{"env_frames": null}\n{"env_frames": 15}\n')
+  assert report.main([str(tmp_path / 'frameless')]) == 2
+  assert 'metrics.jsonl:2: no numeric env_frames' in capsys.readouterr().err
+  _write_run(tmp_path / 'cfg', 'baseline', 0, _lines(10_000))
+  with open(tmp_path / 'cfg' / 'config.json', 'w') as f:
+    f.write('{"name": ')
+  assert report.main([str(tmp_path / 'cfg')]) == 2
+  assert 'config.json: not JSON' in capsys.readouterr().err
 
 
 def test_official_reference_holds_the_score_files_ten_seeds():
@@ -132,29 +281,7 @@ def test_official_reference_holds_the_score_files_ten_seeds():
   assert ref.returns.shape == (10, 98) and np.all(np.isfinite(ref.returns))
   i = ref.at(250_000)
   np.testing.assert_allclose([ref.mean[i], ref.sd[i], ref.low[i]], [897.5, 49.4, 757.5], atol=0.1)
-  first = sorted(ref.frames[np.argmax(s >= 900)] for s in ref.returns)
+  first = sorted(ref.frames_to(900))
   assert (first[0], np.median(first), first[-1]) == (130_000, 190_000, 330_000)
   with pytest.raises(ValueError, match='no point at 255000'):
     ref.at(255_000)
-
-
-def test_a_one_point_run_is_drawn_with_markers_on_its_own_axis(tmp_path):
-  # The README's smoke run: one eval point at 1,200 frames. Its point is a marker, the axis
-  # spans the run (the reference clipped to it), the time axis is in minutes.
-  import matplotlib
-  matplotlib.use('Agg')
-  os.makedirs(tmp_path / 'r')
-  with open(tmp_path / 'r' / 'config.json', 'w') as f:
-    json.dump({'name': 'smoke'}, f)
-  with open(tmp_path / 'r' / 'metrics.jsonl', 'w') as f:
-    f.write(json.dumps({'env_frames': 1200, 'eval/return': 26.8, 'perf/wall_s': 146.0}) + '\n')
-  (run,) = runs_lib.find_runs([str(tmp_path / 'r')])
-  colours = report._colours([run])
-  fig, ax = report.return_figure([run], False, 0.8, colours, True)
-  assert ax.lines[0].get_marker() == 'o' and ax.get_xlim()[1] <= 1.05 * 1200 + 1e-6
-  assert ax.get_ylabel()
-  fig, ax = report.return_figure([run], True, 0.8, colours, True)
-  assert ax.get_xlabel() == 'minutes (training)' and ax.lines[0].get_marker() == 'o'
-  np.testing.assert_allclose(ax.lines[0].get_xdata(), [146.0 / 60])
-  assert report.main([str(tmp_path / 'r'), '--out', str(tmp_path / 'figs')]) == 0
-  assert '| smoke | 1 | 26.8 | 0/1 |' in (tmp_path / 'figs' / 'table.md').read_text()
