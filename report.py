@@ -7,7 +7,7 @@ Each argument is a run folder (with metrics.jsonl) or a folder of runs. A run is
 logdir as found; the distinct seeds of one config under one argument are averaged into one entry
 (mean +- sd over seeds, each seed listed), and two runs of one config and seed are two entries.
 
-Every return is the mean over the lines logged within +-10k env frames of the
+Every return and success rate is the mean over the lines logged within +-10k env frames of the
 point it is drawn or tabled at (runs.centred_mean), the window of the official DreamerV3 file,
 whose returns are training episodes: so our training episodes (train/return) are compared with
 it, and eval (eval/return, greedy) is shown beside them, labelled.
@@ -19,6 +19,7 @@ Writes into --out:
 - GROUP_return_vs_frames.png, GROUP_return_vs_hours.png, GROUP_losses.png for each of the paper's
   groups that has runs (baseline; prediction; actor-critic; vision), each with the baseline and
   the official band; a group that would draw exactly every walker_walk run uses the files above;
+- metaworld_vs_frames.png: success rate and return of the MetaWorld Reach runs;
 - table.md: the tables (also printed), unless --results FILE is given: then FILE gets them, with
   the paper's Table 1 beside them, the figures, and a reading section: the text between
   READING's two markers in an existing FILE is kept verbatim.
@@ -48,9 +49,15 @@ CAPTION = ('Bold: the mean of the values logged within +-10k env frames of each 
 
 WALKER_KEYS = (('train/return', 'training-episode return (sampled actions)'),
                ('eval/return', 'eval return (greedy)'))
+MW_SUCCESS = (('train/success', 'training-episode success rate'),
+              ('eval/success', 'eval success rate (greedy)'))
+MW_KEYS = MW_SUCCESS + (('train/return', 'training-episode return'),
+                        ('eval/return', 'eval return (greedy)'))
 # Env frames at which the tables give window means, and the levels they time.
 MARKS = (100_000, 150_000, 200_000, 250_000)
 LEVELS = (600, 800, 900)
+MW_MARKS = (100_000, 250_000, 500_000)
+MW_LEVEL = 0.9
 # The paper's budget (Sec. 4.1: the final score after 1.1M env steps) and ours.
 PAPER_FRAMES, OUR_FRAMES = 1_100_000, MARKS[-1]
 
@@ -259,17 +266,29 @@ def _walker_figures(entries, prefix, title, colours, reference, out, written):
   return names
 
 
+def _by_task(entries):
+  """(walker_walk entries, MetaWorld Reach entries)."""
+  mw = [runs_lib.is_metaworld(e.runs[0]) for e in entries]
+  return [e for e, m in zip(entries, mw) if not m], [e for e, m in zip(entries, mw) if m]
+
+
 def write_figures(entries, out, reference):
   """Every figure into `out`: ({section: [file names]}, [every file written])."""
   colours = _colours(entries)
+  walker, mw = _by_task(entries)
   sections, written = {}, []
-  every = _walker_figures(entries, '', 'walker_walk: every run', colours, reference, out, written)
-  for group, configs in GROUPS:
-    if not any(e.config in configs for e in entries):
-      continue
-    drawn = [e for e in entries if e.config == 'baseline' or e.config in configs]
-    sections[group] = every if drawn == entries else _walker_figures(
-        drawn, f'{group}_', f'walker_walk: {group}', colours, reference, out, written)
+  if walker:
+    every = _walker_figures(walker, '', 'walker_walk: every run', colours, reference, out, written)
+    for group, configs in GROUPS:
+      if not any(e.config in configs for e in walker):
+        continue
+      drawn = [e for e in walker if e.config == 'baseline' or e.config in configs]
+      sections[group] = every if drawn == walker else _walker_figures(
+          drawn, f'{group}_', f'walker_walk: {group}', colours, reference, out, written)
+  if mw:
+    fig, _ = measure_figure(mw, MW_KEYS, colours, False, False, 'MetaWorld Reach')
+    _save(fig, out, 'metaworld_vs_frames.png', 90, written)
+    sections['MetaWorld Reach'] = ['metaworld_vs_frames.png']
   return sections, written
 
 
@@ -441,14 +460,31 @@ FPS(Pol.) is env frames per second of training and FPS(Trn.) replayed steps per 
 (README)."""
 
 
+def _walker_tables(walker, reference, outcomes) -> list:
+  if not walker:
+    return ['## walker_walk', 'No walker_walk run here.']
+  return ['## walker_walk: return at env frames', WALKER_TEXT,
+          measure_table(walker, WALKER_KEYS, MARKS, LEVELS, '{:.1f}'.format, '{:g}'.format,
+                        official=reference),
+          '## walker_walk: speed and size', speed_table(walker, outcomes),
+          "## The paper's Table 1 beside ours", PAPER_TEXT, paper_table(walker)]
+
+
+def _metaworld_tables(mw, outcomes) -> list:
+  if not mw:
+    return ['## MetaWorld Reach', 'No MetaWorld Reach run here.']
+  return ['## MetaWorld Reach: success rate at env frames',
+          'Success: the fraction of episodes that succeeded, as a +-10k-frame window mean '
+          '(there is no official reference).',
+          measure_table(mw, MW_SUCCESS, MW_MARKS, (MW_LEVEL,), '{:.0%}'.format, '{:.0%}'.format),
+          '## MetaWorld Reach: speed and size', speed_table(mw, outcomes)]
+
+
 def tables(entries, reference, outcomes) -> str:
-  """The markdown sections of the tables: returns, speed, the paper's Table 1."""
-  return '\n\n'.join([
-      '## walker_walk: return at env frames', WALKER_TEXT,
-      measure_table(entries, WALKER_KEYS, MARKS, LEVELS, '{:.1f}'.format, '{:g}'.format,
-                    official=reference),
-      '## walker_walk: speed and size', speed_table(entries, outcomes),
-      "## The paper's Table 1 beside ours", PAPER_TEXT, paper_table(entries)])
+  """The markdown sections of the tables: walker_walk (returns, speed, the paper's Table 1)
+  and MetaWorld Reach, or a line saying there is no run of one."""
+  walker, mw = _by_task(entries)
+  return '\n\n'.join(_walker_tables(walker, reference, outcomes) + _metaworld_tables(mw, outcomes))
 
 
 # --- RESULTS.md ------------------------------------------------------------------------------

@@ -162,6 +162,12 @@ def entries(runs) -> list[Entry]:
   return out
 
 
+def is_metaworld(run: Run) -> bool:
+  """MetaWorld Reach: config.json's env.task is metaworld_reach, or its name starts mw_reach."""
+  task = run.settings.get('env', {}).get('task')
+  return task == 'metaworld_reach' or (task is None and run.config.startswith('mw_reach'))
+
+
 def series(run: Run, key: str):
   """(env frames, hours of training, values) of the rows where `key` has a finite number."""
   rows = [r for r in run.rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]

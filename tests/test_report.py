@@ -209,6 +209,7 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
   assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
   assert sorted(os.listdir('docs/figures')) == ['losses.png', 'return_vs_frames.png',
                                                 'return_vs_hours.png']
+  assert 'No MetaWorld Reach run here.' in text
 
 
 def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
@@ -234,6 +235,32 @@ def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
   assert report.main(args) == 2
   assert 'RESULTS.md: needs one <!-- reading -->' in capsys.readouterr().err
   assert open('RESULTS.md').read() == '# hand-written, no markers\n'
+
+
+def test_metaworld_runs_get_their_own_section(tmp_path, monkeypatch):
+  # Success 0 up to 50k (seed 1: 80k), then 1: the window mean at 70k (100k) is the first >= 90%.
+  monkeypatch.chdir(tmp_path)
+  for seed, switch in ((0, 50_000), (1, 80_000)):
+    success = lambda f, s=switch: float(f > s)
+    _write_run(f'mw/seed{seed}', 'mw_reach_baseline', seed, _lines(
+        150_000, train__success=success, eval__success=success,
+        train__return=lambda f: f / 300, eval__return=lambda f: f / 200),
+        cfg={'env': {'task': 'metaworld_reach'}})
+  (entry,) = runs_lib.entries(runs_lib.find_runs(['mw']))
+  assert runs_lib.is_metaworld(entry.runs[0])
+  fig, axes = report.measure_figure([entry], report.MW_KEYS, report._colours([entry]), False,
+                                    False, 'MetaWorld Reach')
+  assert axes.shape == (2, 2) and 'DreamerV3' not in _texts(fig)
+  for ax in axes.flat:
+    assert _legend_matches_drawing(ax) == {f'{entry.label}: mean, band +-1 sd'}
+  assert report.main(['mw', '--out', 'figs', '--results', 'RESULTS.md']) == 0
+  text = open('RESULTS.md').read()
+  assert ('| mw_reach_baseline | mw_reach_baseline: 2 seeds in mw: mean +- sd | '
+          'training-episode success rate | 100% | - | - | 85k +- 15k | 150,000 (short of 500k) |'
+          ) in text
+  assert '| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (greedy) | 100% |' in text
+  assert 'No walker_walk run here.' in text and 'DreamerV3 official' not in text
+  assert sorted(os.listdir('figs')) == ['metaworld_vs_frames.png']
 
 
 def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
