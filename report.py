@@ -20,6 +20,7 @@ Writes into --out:
   groups that has runs (baseline; prediction; actor-critic; vision), each with the baseline and
   the official band; a group that would draw exactly every walker_walk run uses the files above;
 - metaworld_vs_frames.png: success rate and return of the MetaWorld Reach runs;
+- kan_functions_LABEL.png for each run with a kan_functions.jsonl: its KAN edges' phi(x);
 - table.md: the tables (also printed), unless --results FILE is given: then FILE gets them, with
   the paper's Table 1 beside them, the figures, and a reading section: the text between
   READING's two markers in an existing FILE is kept verbatim.
@@ -31,6 +32,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 from typing import NamedTuple
 
@@ -90,6 +92,7 @@ PAPER = {
 }
 READING = ('<!-- reading -->', '<!-- /reading -->')
 REACHED = 'reached by {k} of {n} seeds'      # a frames-to cell where only some seeds got there
+MAX_EDGE_PANELS = 48
 
 
 # --- figures ---------------------------------------------------------------------------------
@@ -249,6 +252,56 @@ def loss_figure(entries, colours, title):
   return fig, axes
 
 
+def _kan_curves(evals) -> dict:
+  """{(layer, (in, out)): [(env frames, x, phi, output_var) per evaluation that logged it]}, in
+  the order of first appearance, layers by name."""
+  curves = {}
+  for ev in evals:
+    for name, layer in sorted(ev['layers'].items()):
+      for edge, phi, var in zip(layer['edges'], layer['phi'], layer['output_var']):
+        curves.setdefault((name, tuple(edge)), []).append((ev['env_frames'], layer['x'], phi, var))
+  return curves
+
+
+def kan_figure(run, evals):
+  """(figure, axes): one panel per (layer, edge) of the run's kan_functions.jsonl, phi(x) of
+  each evaluation coloured light (early) to dark (late); at most MAX_EDGE_PANELS panels, the
+  edges of largest output variance at the last evaluation that logged them."""
+  import matplotlib
+  import matplotlib.pyplot as plt
+  curves = _kan_curves(evals)
+  keys = sorted(curves, key=lambda k: -curves[k][-1][3])[:MAX_EDGE_PANELS]
+  keys.sort(key=list(curves).index)
+  cols = min(6, len(keys))
+  rows = math.ceil(len(keys) / cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(2.3 * cols + 1.2, 1.9 * rows + 0.7), squeeze=False)
+  first, last = evals[0]['env_frames'], evals[-1]['env_frames']
+  norm = matplotlib.colors.Normalize(first, last if last > first else first + 1)
+  blues = matplotlib.colormaps['Blues']
+  cmap = matplotlib.colors.ListedColormap(blues(np.linspace(0.3, 1.0, 256)))
+  for ax, key in zip(axes.flat, keys):
+    for frames, x, phi, _ in curves[key]:
+      ax.plot(x, phi, color=cmap(norm(frames)), linewidth=1.0)
+    ax.set_title(f'{key[0]} edge {key[1][0]}->{key[1][1]}', fontsize=7)
+    ax.tick_params(labelsize=6)
+  for ax in axes.flat[len(keys):]:
+    ax.axis('off')
+  shown = '' if len(keys) == len(curves) else (
+      f'; {len(keys)} of {len(curves)} edges, those of largest output variance')
+  fig.suptitle(f'{run.label}: KAN edge functions phi(x), one curve per evaluation{shown}',
+               fontsize=9)
+  fig.tight_layout(rect=(0, 0, 0.92, 0.96))
+  bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), ax=axes.ravel().tolist(),
+                     fraction=0.03)
+  bar.set_label('env frames at the evaluation', fontsize=8)
+  bar.ax.yaxis.set_major_formatter(_k_ticks)
+  return fig, axes
+
+
+def _slug(label: str) -> str:
+  return re.sub(r'[^A-Za-z0-9._-]+', '_', label).strip('_')
+
+
 def _save(fig, out, name, dpi, written):
   import matplotlib.pyplot as plt
   fig.savefig(os.path.join(out, name), dpi=dpi)
@@ -272,7 +325,7 @@ def _by_task(entries):
   return [e for e, m in zip(entries, mw) if not m], [e for e, m in zip(entries, mw) if m]
 
 
-def write_figures(entries, out, reference):
+def write_figures(entries, kan, out, reference):
   """Every figure into `out`: ({section: [file names]}, [every file written])."""
   colours = _colours(entries)
   walker, mw = _by_task(entries)
@@ -289,6 +342,10 @@ def write_figures(entries, out, reference):
     fig, _ = measure_figure(mw, MW_KEYS, colours, False, False, 'MetaWorld Reach')
     _save(fig, out, 'metaworld_vs_frames.png', 90, written)
     sections['MetaWorld Reach'] = ['metaworld_vs_frames.png']
+  for run, evals in kan:
+    name = f'kan_functions_{_slug(run.label)}.png'
+    _save(kan_figure(run, evals)[0], out, name, 80, written)
+    sections.setdefault('KAN edge functions', []).append(name)
   return sections, written
 
 
@@ -512,6 +569,8 @@ def results(command, entries, body, sections, figure_dir, reading) -> str:
   for section, names in sections.items():
     figures.append(f'### {section}')
     figures += [f'![{section}: {n}]({figure_dir}/{n})' for n in names]
+  if 'KAN edge functions' not in sections:
+    figures += ['### KAN edge functions', 'No run here has a kan_functions.jsonl.']
   return '\n\n'.join([
       '# Results', f'Written by `{command}` from the runs under {", ".join(roots)}; '
       'everything but the reading section is rewritten each time.', body, '## Figures',
@@ -539,6 +598,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   try:
     runs = runs_lib.find_runs(args.logdirs)
+    kan = [(r, k) for r in runs if (k := runs_lib.read_kan_functions(r)) is not None]
     reading = kept_reading(args.results) if args.results else None
     outcomes = runs_lib.sweep_outcomes(args.logdirs)
   except (FileNotFoundError, ValueError) as e:
@@ -552,7 +612,7 @@ def main(argv=None) -> int:
   matplotlib.use('Agg')
   entries = sorted(runs_lib.entries(runs), key=_rank)
   os.makedirs(args.out, exist_ok=True)
-  sections, written = write_figures(entries, args.out, args.reference)
+  sections, written = write_figures(entries, kan, args.out, args.reference)
   body = tables(entries, args.reference, outcomes)
   print(body)
   if args.results:             # the tables go into FILE, not a second copy beside the figures

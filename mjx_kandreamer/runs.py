@@ -1,6 +1,6 @@
 """Reading training logdirs: metrics.jsonl series, centred window means, the numbers of the
-paper's Table 1 per run, runs grouped into entries (a config's seeds) and the official
-DreamerV3 reference.
+paper's Table 1 per run, runs grouped into entries (a config's seeds), the official DreamerV3
+reference and the KAN edge functions a run logs.
 
 A run is a folder holding metrics.jsonl (train.py writes one per seed). Its config comes from the
 config.json beside it or in a parent folder (`--seeds` puts the seeds in subfolders). A run is
@@ -273,6 +273,37 @@ def seed_mean(runs, key: str):
   means = np.stack([centred_mean(d[0], d[2], at) for d in data])
   keep = np.isfinite(means).all(0)
   return at[keep], means[:, keep].mean(0), means[:, keep].std(0)
+
+
+def read_kan_functions(run: Run):
+  """The run's kan_functions.jsonl, one line per evaluation, sorted by env frames:
+  [{'env_frames': int, 'layers': {name: {'x': [G], 'edges': [[in, out]] (E), 'phi': [E][G],
+  'output_var': [E]}}}]; None where the run has no such file."""
+  path = os.path.join(run.path, 'kan_functions.jsonl')
+  if not os.path.isfile(path):
+    return None
+  evals = _read_metrics(path)
+  for i, line in enumerate(evals):
+    layers = line.get('layers')
+    if not isinstance(layers, dict) or not layers:
+      raise ValueError(f'{path}: evaluation {i + 1}: no layers')
+    for name, layer in layers.items():
+      _check_kan_layer(f'{path}: evaluation {i + 1}: layer {name}', layer)
+  return sorted(evals, key=lambda e: e['env_frames'])
+
+
+def _check_kan_layer(where: str, layer) -> None:
+  for key in ('x', 'edges', 'phi', 'output_var'):
+    if not isinstance(layer, dict) or not isinstance(layer.get(key), list):
+      raise ValueError(f'{where}: no list {key}')
+  grid, edges = len(layer['x']), len(layer['edges'])
+  if len(layer['phi']) != edges or len(layer['output_var']) != edges:
+    raise ValueError(f'{where}: {edges} edges but {len(layer["phi"])} phi and '
+                     f'{len(layer["output_var"])} output_var')
+  if any(not isinstance(e, list) or len(e) != 2 for e in layer['edges']):
+    raise ValueError(f'{where}: an edge that is not [in_index, out_index]')
+  if any(not isinstance(p, list) or len(p) != grid for p in layer['phi']):
+    raise ValueError(f'{where}: a phi whose length is not that of x ({grid})')
 
 
 def sweep_outcomes(paths) -> dict[str, str]:

@@ -209,6 +209,7 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
   assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
   assert sorted(os.listdir('docs/figures')) == ['losses.png', 'return_vs_frames.png',
                                                 'return_vs_hours.png']
+  assert 'No run here has a kan_functions.jsonl.' in text
   assert 'No MetaWorld Reach run here.' in text
 
 
@@ -261,6 +262,45 @@ def test_metaworld_runs_get_their_own_section(tmp_path, monkeypatch):
   assert '| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (greedy) | 100% |' in text
   assert 'No walker_walk run here.' in text and 'DreamerV3 official' not in text
   assert sorted(os.listdir('figs')) == ['metaworld_vs_frames.png']
+
+
+def _kan_line(frames, scale, phi_len=5):
+  x = [-2.0, -1.0, 0.0, 1.0, 2.0]
+  return {'env_frames': frames, 'layers': {
+      'reward/0': {'x': x, 'edges': [[0, 0], [1, 0]],
+                   'phi': [[scale * v for v in x][:phi_len], [scale * v * v for v in x]],
+                   'output_var': [0.5, 0.25]},
+      'continue/0': {'x': x, 'edges': [[3, 1]], 'phi': [[scale] * 5], 'output_var': [1.0]}}}
+
+
+def test_kan_functions_draw_one_panel_per_edge_light_to_dark(tmp_path, monkeypatch, capsys):
+  monkeypatch.chdir(tmp_path)
+  _write_run('runs/fkan_pred-seed0', 'fkan_pred', 0, _lines(30_000, train__return=lambda f: 1.0))
+  with open('runs/fkan_pred-seed0/kan_functions.jsonl', 'w') as f:
+    for frames, scale in ((30_000, 3.0), (10_000, 1.0), (20_000, 2.0)):   # any order
+      f.write(json.dumps(_kan_line(frames, scale)) + '\n')
+  (run,) = runs_lib.find_runs(['runs'])
+  evals = runs_lib.read_kan_functions(run)
+  assert [e['env_frames'] for e in evals] == [10_000, 20_000, 30_000]
+  fig, axes = report.kan_figure(run, evals)
+  panels = [ax for ax in axes.flat if ax.lines]
+  assert [ax.get_title() for ax in panels] == [
+      'continue/0 edge 3->1', 'reward/0 edge 0->0', 'reward/0 edge 1->0']
+  for ax in panels:
+    assert len(ax.lines) == 3
+    darkness = [1 - np.mean(matplotlib.colors.to_rgb(l.get_color())) for l in ax.lines]
+    assert darkness == sorted(darkness) and darkness[0] < darkness[-1]
+  # The last evaluation's curve is phi at 30k frames: reward/0's second edge 3 x^2.
+  np.testing.assert_allclose(panels[2].lines[-1].get_ydata(), [12.0, 3.0, 0.0, 3.0, 12.0])
+  assert 'env frames at the evaluation' in _texts(fig)
+  assert report.main(['runs', '--out', 'figs', '--results', 'RESULTS.md']) == 0
+  assert os.path.isfile('figs/kan_functions_runs_fkan_pred-seed0.png')
+  assert '](figs/kan_functions_runs_fkan_pred-seed0.png)' in open('RESULTS.md').read()
+  with open('runs/fkan_pred-seed0/kan_functions.jsonl', 'a') as f:
+    f.write(json.dumps(_kan_line(40_000, 4.0, phi_len=4)) + '\n')
+  assert report.main(['runs', '--out', 'figs']) == 2
+  assert ('kan_functions.jsonl: evaluation 4: layer reward/0: a phi whose length is not that of '
+          'x (5)') in capsys.readouterr().err
 
 
 def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
