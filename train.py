@@ -47,6 +47,7 @@ def main(argv=None) -> int:
   args = parse_args(argv)
   from mjx_kandreamer import stopping
   stop = stopping.Stop()                  # before the imports: a signal in them is heard too
+  import envs  # noqa: F401  (first: it sets XLA's CPU flag before JAX starts a backend)
   from mjx_kandreamer import trainer     # after parsing: --help needs no JAX
   return trainer.main(args.config, args.overrides, args.logdir, args.steps, args.seed,
                       args.resume, args.seeds, args.compile_cache, args.allow_cpu, args.dry_run,

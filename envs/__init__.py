@@ -9,8 +9,30 @@ from the table named after that file, [env.walker] or [env.metaworld_reach]
 import contextlib
 import inspect
 import io
+import os
 import re
 import sys
+
+CPU_FLAG = '--xla_cpu_use_fusion_emitters=false'
+
+
+def _set_cpu_flag() -> bool:
+  """Adds CPU_FLAG to XLA_FLAGS unless the user's XLA_FLAGS names that flag already; returns
+  whether XLA will see it (no JAX backend started before this import). XLA:CPU's fusion
+  emitters compile MJX kinematics of a many-body tree into slow code (the Sawyer's 34 bodies:
+  316 ms a call with them, 0.88 ms without); the flag changes only the CPU backend."""
+  flags = os.environ.get('XLA_FLAGS', '')
+  if '--xla_cpu_use_fusion_emitters' in flags:
+    return CPU_FLAG in flags
+  os.environ['XLA_FLAGS'] = f'{flags} {CPU_FLAG}'.strip()
+  try:
+    from jax._src import xla_bridge     # no public API says whether a backend has started
+    return not xla_bridge.backends_are_initialized()
+  except (ImportError, AttributeError):
+    return True
+
+
+CPU_FLAG_SET = _set_cpu_flag()          # train.py imports envs before JAX starts a backend
 
 
 def _import_mjx_quietly():

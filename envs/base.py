@@ -6,8 +6,10 @@ implements reset and step around four task hooks and keeps the episode protocol 
 DreamerV3's replay:
 
 - `state.info` holds `is_first` (the first step of an episode, reward 0), `is_last` (its last
-  step), `is_terminal` (an end with no future, which a time limit is not) and
-  `episode_return` (the sum of rewards so far), all scalars.
+  step), `is_terminal` (an end with no future, which a time limit is not),
+  `episode_return` (the sum of rewards so far) and `episode_success` (whether the task's
+  `success` held at any step of the episode so far; always False for a task without one,
+  `has_success = False`), all scalars.
 - The step after an `is_last` step ignores its action and returns the first state of a new
   episode: the loop never resets an environment itself.
 - Episodes last `agent_steps_per_episode` agent steps unless the task ends them (`terminal`).
@@ -16,8 +18,9 @@ DreamerV3's replay:
 
 A task subclasses PixelEnv, sets `action_repeat` and `episode_control_steps` and defines
 `reset_data(key)`, `control_step(data, action) -> (data, reward)` (or `physics_step` whole),
-`render(data) -> uint8 [size, size, 3]`, `observation_size`, `action_size` and, if it has
-terminal states, `terminal(data)`. `with_precision` and `check_options` are the checks and the
+`render(data) -> uint8 [size, size, 3]`, `observation_size`, `action_size`, if it has
+terminal states, `terminal(data)`, and if it has a success criterion, `success(data)` with
+`has_success = True`. `with_precision` and `check_options` are the checks and the
 float32 matmul precision every task shares.
 """
 
@@ -65,6 +68,7 @@ class PixelEnv(Env):
   action_repeat: int                 # control steps per agent step
   episode_control_steps: int         # control steps per episode (the time limit)
   matmul_precision = None            # float32 matmul precision of the hooks (with_precision)
+  has_success = False                # the task defines `success` (the loop then logs its rate)
 
   # -- the task's hooks --------------------------------------------------------------------
 
@@ -91,6 +95,11 @@ class PixelEnv(Env):
     del data
     return jnp.zeros((), jnp.bool_)
 
+  def success(self, data) -> jax.Array:
+    """Whether `data` meets the task's success criterion (bool scalar); never, by default."""
+    del data
+    return jnp.zeros((), jnp.bool_)
+
   def finite(self, data) -> jax.Array:
     """Whether the physics state is finite (MJX's qpos and qvel)."""
     return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
@@ -113,6 +122,7 @@ class PixelEnv(Env):
         'rng': rng, 'control_step': jnp.zeros((), jnp.int32),
         'is_first': jnp.ones((), jnp.bool_), 'is_last': jnp.zeros((), jnp.bool_),
         'is_terminal': jnp.zeros((), jnp.bool_), 'episode_return': zero,
+        'episode_success': jnp.zeros((), jnp.bool_),
     }
     metrics = {'physics_resets': jnp.zeros((), jnp.int32)}
     return State(pipeline_state=data, obs=self.render(data), reward=zero, done=zero,
@@ -130,8 +140,10 @@ class PixelEnv(Env):
     is_terminal = ~new_episode & self.terminal(data)
     is_last = (control >= self.episode_control_steps) | is_terminal
     episode_return = jnp.where(new_episode, 0.0, state.info['episode_return'] + reward)
+    episode_success = ~new_episode & (state.info['episode_success'] | self.success(data))
     info = dict(state.info, rng=rng, control_step=control, is_first=new_episode,
-                is_last=is_last, is_terminal=is_terminal, episode_return=episode_return)
+                is_last=is_last, is_terminal=is_terminal, episode_return=episode_return,
+                episode_success=episode_success)
     metrics = dict(state.metrics, physics_resets=state.metrics['physics_resets']
                    + (~finite).astype(jnp.int32))
     return state.replace(pipeline_state=data, obs=self.render(data), reward=reward,

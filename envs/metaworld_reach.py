@@ -31,7 +31,9 @@ project's MuJoCo, and only its asset files are read).
   MuJoCo's frames of the three; BENCHMARKS.md gives the figures), the table's leg frame not.
 
 On the CPU, XLA's fusion emitters take ~0.3 s per MJX kinematics call for the Sawyer's 34-body
-tree; `XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` brings it under 1 ms (the tests set it).
+tree; `XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` brings it under 1 ms. Importing `envs`
+sets that flag (envs.CPU_FLAG) unless XLA_FLAGS names it; the env warns on a CPU where a JAX
+backend had started before that import, so that the flag came too late.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import warnings
 from typing import Optional
 
 import jax
@@ -82,6 +85,14 @@ def asset_dir() -> str:
   if not os.path.isfile(os.path.join(folder, XML)):
     raise FileNotFoundError(f'{os.path.join(folder, XML)} is missing; reinstall: {INSTALL}')
   return folder
+
+
+def _warn_if_slow_on_cpu():
+  import envs
+  if not envs.CPU_FLAG_SET and jax.default_backend() == 'cpu':
+    warnings.warn(f'metaworld_reach on the CPU without XLA_FLAGS={envs.CPU_FLAG} in effect (the '
+                  'flags name it otherwise, or a JAX backend started before `import envs` set '
+                  'it): its physics runs ~300x slower', stacklevel=3)
 
 
 def reach_reward(tcp, goal):
@@ -133,11 +144,14 @@ def hand_reset_state(m: mujoco.MjModel) -> mujoco.MjData:
 class MetaWorldReach(PixelEnv):
   """One reach-v3 world. Observation: uint8 image [size, size, 3]."""
 
+  has_success = True
+
   def __init__(self, action_repeat: int = 2, image_size: int = 64, camera: str = 'corner2',
                shadows: bool = True, reflection: bool = False, mesh_fit: str = 'ellipsoid',
                solver_iterations: Optional[int] = 10, ls_iterations: Optional[int] = 4,
                matmul_precision: Optional[str] = 'highest', render_backend: str = 'auto'):
     check_options(matmul_precision, action_repeat=action_repeat, image_size=image_size)
+    _warn_if_slow_on_cpu()
     if camera not in CAMERAS:
       raise ValueError(f'metaworld_reach camera must be one of {CAMERAS}, got {camera!r}')
     if reflection:
@@ -227,6 +241,7 @@ class MetaWorldReach(PixelEnv):
     return data, reach_reward(self.tcp(data), self.goal(data))[0]
 
   def success(self, data) -> jax.Array:
+    """MetaWorld's per-step `info['success']`: the hand within 0.05 m of the goal."""
     return reach_reward(self.tcp(data), self.goal(data))[1]
 
   @with_precision

@@ -360,7 +360,7 @@ class Agent:
     mix = jnp.where(state.updates % ac.slow_critic_every == 0, ac.slow_critic_rate, 0.0)
     slow = jax.tree_util.tree_map(lambda s, p: (1 - mix) * s + mix * p, state.slow_critic,
                                   params['critic'])
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     metrics = dict(metrics, **{'opt/grad_norm': grad_norm,
                                'opt/finite': jnp.isfinite(grad_norm) & jnp.isfinite(metrics['loss/total'])})
     return AgentState(params, slow, opt_state, retnorm, state.updates + 1), metrics, latents

@@ -1,5 +1,6 @@
 """Run logs: metrics.jsonl (one JSON object per line, flushed each write), TensorBoard scalars
-(tensorboardX, when installed) and a one-line progress bar on stderr."""
+(tensorboardX, when installed) and a progress line on stderr (a bar rewritten in place on a
+terminal, one line per metric line in a log file)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,8 @@ class Logger:
     self.seed = seed
     self.path = os.path.join(logdir, 'metrics.jsonl')
     self.shown = False
+    self.tty = sys.stderr.isatty()
+    self.last = {}                  # the newest value of each progress field
     self.last_train = self.last_eval = None
     self.total = total_frames
     self.start = time.time()
@@ -64,27 +67,37 @@ class Logger:
           self.tb.add_scalar(k, v, frames)
       self.tb.flush()
 
-  def progress(self, frames: int, train_return, eval_return, fps: float):
-    """One progress line (rewritten in place): frames, the last training-episode and eval
-    returns (each kept until a newer one comes), FPS, elapsed time and ETA."""
+  def progress(self, frames: int, values: dict, fps: float):
+    """The progress line: frames, the newest training-episode and eval returns (and success
+    rates where `values` has them; each kept until a newer one comes), FPS, elapsed time and
+    ETA. On a terminal it is rewritten in place; elsewhere (a log file) it is one line per
+    call."""
     self.shown = True
-    if train_return is not None:
-      self.last_train = train_return
-    if eval_return is not None:
-      self.last_eval = eval_return
+    self.last.update({k: v for k, v in values.items() if v is not None})
+    self.last_train, self.last_eval = self.last.get('train/return'), self.last.get('eval/return')
     done = min(1.0, frames / self.total)
     elapsed = time.time() - self.start
     eta = (self.total - frames) / fps if fps > 0 else float('inf')
-    bar = '#' * int(30 * done) + '-' * (30 - int(30 * done))
-    text = lambda v: f'{v:7.1f}' if v is not None else '    n/a'
-    eta_text = f'{eta / 60:6.1f} min' if math.isfinite(eta) else '     n/a'
-    sys.stderr.write(f'\r[{bar}] {frames:>9,}/{self.total:,} frames  train return '
-                     f'{text(self.last_train)}  eval {text(self.last_eval)}  {fps:7.1f} FPS  '
-                     f'elapsed {elapsed / 60:5.1f} min  ETA {eta_text}')
+    eta_text = f'{eta / 60:.1f} min' if math.isfinite(eta) else 'n/a'
+    train = (f'{self.last_train:7.1f}' if self.last_train is not None else
+             'none yet (no episode has ended)')
+    parts = [f'{frames:>9,}/{self.total:,} frames', f'train return {train}']
+    if self.last_eval is not None:
+      parts.append(f'eval {self.last_eval:7.1f}')
+    for key, name in (('train/success', 'train success'), ('eval/success', 'eval success')):
+      if key in self.last:
+        parts.append(f'{name} {self.last[key]:.2f}')
+    parts += [f'{fps:7.1f} FPS', f'elapsed {elapsed / 60:5.1f} min', f'ETA {eta_text}']
+    text = '  '.join(parts)
+    if self.tty:
+      bar = '#' * int(30 * done) + '-' * (30 - int(30 * done))
+      sys.stderr.write(f'\r[{bar}] {text}')
+    else:
+      sys.stderr.write(f'{text}\n')
     sys.stderr.flush()
 
   def close(self):
-    if self.shown:
+    if self.shown and self.tty:
       sys.stderr.write('\n')
     if self.tb is not None:
       self.tb.close()

@@ -79,7 +79,8 @@ def zero_sums():
   sums = {k: jnp.zeros((), jnp.float32) for k in METRIC_KEYS}
   sums.update({'updates': jnp.zeros((), jnp.int32), 'episodes': jnp.zeros((), jnp.int32),
                'episode_return_sum': jnp.zeros((), jnp.float32),
-               'episode_return_max': jnp.full((), -jnp.inf, jnp.float32)})
+               'episode_return_max': jnp.full((), -jnp.inf, jnp.float32),
+               'episode_successes': jnp.zeros((), jnp.int32)})
   return sums
 
 
@@ -152,6 +153,8 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
         jnp.where(finished, info['episode_return'], 0.0))
     sums['episode_return_max'] = jnp.maximum(sums['episode_return_max'], jnp.max(
         jnp.where(finished, info['episode_return'], -jnp.inf)))
+    sums['episode_successes'] = sums['episode_successes'] + jnp.sum(
+        (finished & info['episode_success']).astype(jnp.int32))
     env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0))
 
     is_ready = replay_lib.ready(replay, length, min_steps)
@@ -183,8 +186,9 @@ def due_updates(state: TrainState, cfg) -> int:
 
 
 def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
-  """(params, key) -> (episode returns [num_envs], frames [steps, H, W, 3] of env 0 or None):
-  one full episode per environment with the sampled policy, on separate environments."""
+  """(params, key) -> (episode returns [num_envs], successes [num_envs] (bool: the task's
+  success at any step; all False for a task without one), frames [steps, H, W, 3] of env 0 or
+  None): one full episode per environment with the sampled policy, on separate environments."""
   steps = env.agent_steps_per_episode
 
   def evaluate(params, key):
@@ -200,8 +204,8 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
       return (env_state, policy_carry, returns + env_state.reward), frame
 
     init = (env_state, agent.initial_carry(num_envs), jnp.zeros((num_envs,), jnp.float32))
-    (_, _, returns), frames = jax.lax.scan(body, init, jax.random.split(k_run, steps))
-    return returns, frames
+    (env_state, _, returns), frames = jax.lax.scan(body, init, jax.random.split(k_run, steps))
+    return returns, env_state.info['episode_success'], frames
 
   return evaluate
 

@@ -79,8 +79,10 @@ def check_logdir(path: str, resume: bool):
     raise UsageError(f'--resume: no checkpoint in {path}')
 
 
-def prepare_logdir(path: str):
-  """Creates the logdir and proves it writable, before anything is compiled."""
+def prepare_logdir(path: str) -> bool:
+  """Creates the logdir and proves it writable, before anything is compiled; returns whether
+  it created the folder (`unprepare_logdir` then removes it where a later check fails)."""
+  created = not os.path.isdir(path)
   try:
     os.makedirs(path, exist_ok=True)
     probe = os.path.join(path, '.write-test')
@@ -89,29 +91,73 @@ def prepare_logdir(path: str):
     os.remove(probe)
   except OSError as e:
     raise UsageError(f'--logdir {path} is not writable: {e}') from None
+  return created
+
+
+def unprepare_logdir(path: str, created: bool):
+  """Removes the logdir `prepare_logdir` created, where it is still empty."""
+  if created and os.path.isdir(path) and not os.listdir(path):
+    os.rmdir(path)
+
+
+def frames_per_iteration(cfg) -> int:
+  """Env frames of one loop iteration: every environment's agent step, action_repeat frames."""
+  return cfg.train.num_envs * cfg.env.action_repeat
+
+
+def log_iterations(cfg) -> int:
+  """Loop iterations per metric line: run.log_every env frames, rounded down (at least 1)."""
+  return max(1, cfg.run.log_every // frames_per_iteration(cfg))
+
+
+def call_iterations(cfg) -> int:
+  """Loop iterations per jitted call: the largest divisor of a metric line's iterations not
+  above impl.call_iterations, so that metric lines are whole calls."""
+  n, most = log_iterations(cfg), cfg.impl.call_iterations
+  return max(d for d in range(1, min(n, most) + 1) if n % d == 0)
 
 
 def total_iterations(cfg) -> int:
-  """Loop iterations to reach run.steps env frames (the last one may pass it)."""
-  return -(-cfg.run.steps // (cfg.train.num_envs * cfg.env.action_repeat))
+  """Loop iterations of the run: run.steps env frames rounded up to whole calls (the run
+  stops exactly there; `steps_note` says so where that is past run.steps)."""
+  per_call = call_iterations(cfg) * frames_per_iteration(cfg)
+  return -(-cfg.run.steps // per_call) * call_iterations(cfg)
+
+
+def total_frames(cfg) -> int:
+  """The env frames the run trains for: total_iterations x frames per iteration."""
+  return total_iterations(cfg) * frames_per_iteration(cfg)
+
+
+def steps_note(cfg) -> str | None:
+  """One line where run.steps is not a whole number of calls, naming the frames trained."""
+  if total_frames(cfg) == cfg.run.steps:
+    return None
+  return (f'run.steps = {cfg.run.steps:,} is not a whole number of calls of '
+          f'{call_iterations(cfg)} iterations x {frames_per_iteration(cfg)} frames: the run '
+          f'trains {total_frames(cfg):,} env frames')
 
 
 def run_facts(cfg, logdir: str, resume: bool, seeds) -> dict:
-  """The run's fixed facts (replay capacity per env, seed count): fresh, or on a resume those
-  the run wrote to run_state.json, so a resumed run keeps the buffer and state shape its
-  checkpoints hold."""
+  """The run's fixed facts: the replay's capacity per env (train.replay_capacity, or the run's
+  length where that is less) and the seed count. On a resume, those the run wrote to
+  run_state.json, so that the state has the shape its checkpoints hold; where the resumed run
+  is longer than the replay holds, the capacity it grows to after the restore, with
+  'restored_capacity_per_env' the checkpoint's (a replay never shrinks: its data stay)."""
+  needed = loop.replay_capacity(cfg, total_iterations(cfg) * cfg.train.num_envs)
   path = os.path.join(logdir, 'run_state.json')
-  if resume and os.path.exists(path):
-    with open(path) as f:
-      saved = json.load(f)
-    saved.setdefault('seeds', 1)
-    if seeds is not None and seeds != saved['seeds']:
-      raise UsageError(f'--seeds {seeds}: the run in {logdir} was started with '
-                       f'--seeds {saved["seeds"]}')
-    return saved
-  total_agent_steps = total_iterations(cfg) * cfg.train.num_envs
-  return {'replay_capacity_per_env': loop.replay_capacity(cfg, total_agent_steps),
-          'seeds': seeds or 1}
+  if not (resume and os.path.exists(path)):
+    return {'replay_capacity_per_env': needed, 'seeds': seeds or 1}
+  with open(path) as f:
+    saved = json.load(f)
+  saved.setdefault('seeds', 1)
+  if seeds is not None and seeds != saved['seeds']:
+    raise UsageError(f'--seeds {seeds}: the run in {logdir} was started with '
+                     f'--seeds {saved["seeds"]}')
+  held = saved['replay_capacity_per_env']
+  if needed > held:
+    return dict(saved, replay_capacity_per_env=needed, restored_capacity_per_env=held)
+  return saved
 
 
 def dry_run(cfg, action_size: int) -> dict:
@@ -203,12 +249,13 @@ def check_device_memory(cfg, action_size: int, facts: dict, n_dev: int):
 
 
 def check_cpu_time(cfg, agent, seeds: int, allow_cpu: bool):
-  """On a CPU-only machine: prints the estimate; UsageError where it runs to hours and
-  `allow_cpu` is not set."""
+  """On a CPU-only machine: says so; UsageError where the lower bound on the updates' time
+  (`cpu_estimate`) passes an hour and `allow_cpu` is not set."""
   if jax.devices()[0].platform != 'cpu':
     return
   seconds, text = cpu_estimate(cfg, agent, seeds)
   if seconds > 3600 and not allow_cpu:
     raise UsageError(f'no GPU found, and on this CPU the run takes {text}. Pass --allow-cpu to '
                      'train here anyway, or run it on a GPU')
-  print(f'train.py: no GPU found, training on the CPU. Estimate: {text}.', flush=True)
+  print('train.py: no GPU found, training on the CPU (the progress line gives the measured '
+        'ETA)', flush=True)

@@ -66,6 +66,25 @@ def capacity_of(replay: Replay) -> int:
   return replay.image.shape[1]
 
 
+def grow(replay: Replay, capacity: int) -> Replay:
+  """The replay with room for `capacity` steps per environment and its data kept in order:
+  a ring that wrapped is unrolled (the oldest step moved to position 0), the new room follows
+  the newest step. A resumed run that trains longer than the first run asked for grows its
+  replay this way up to train.replay_capacity."""
+  c = capacity_of(replay)
+  if capacity < c:
+    raise ValueError(f'replay.grow: {capacity} steps per environment is less than the {c} held')
+  shift = jnp.where(replay.count > c, replay.count % c, 0)
+
+  def one(x):
+    pad = [(0, 0)] * x.ndim
+    pad[1] = (0, capacity - c)
+    return jnp.pad(jnp.roll(x, -shift, axis=1), pad)
+
+  return Replay(**{k: one(getattr(replay, k)) for k in Replay._fields if k != 'count'},
+                count=jnp.minimum(replay.count, c))
+
+
 def add(replay: Replay, step: dict) -> Replay:
   """Writes one step of every environment: step[k] is [E, ...]; stoch is one-hot [E, S, C]."""
   pos = replay.count % capacity_of(replay)

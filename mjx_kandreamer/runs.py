@@ -246,13 +246,12 @@ def params(run: Run):
 
 
 def card(run: Run):
-  """The accelerator the run trained on, where a metrics line or its config.json records one
-  under the key `card`; None where neither does."""
+  """The accelerator the run trained on, as its metric lines record it (`perf/card`, which
+  train.py writes); None where they do not."""
   for row in reversed(run.rows):
-    if isinstance(row.get('card'), str):
-      return row['card']
-  value = run.settings.get('card')
-  return value if isinstance(value, str) else None
+    if isinstance(row.get('perf/card'), str):
+      return row['perf/card']
+  return None
 
 
 def hours_at(run: Run, frames):

@@ -18,6 +18,7 @@ import concurrent.futures
 import json
 import os
 import sys
+import threading
 import time
 from typing import Any, Callable, NamedTuple
 
@@ -26,6 +27,7 @@ import numpy as np
 
 import envs
 from mjx_kandreamer import checkpoint, config, logger, loop, nets, preflight, video
+from mjx_kandreamer import replay as replay_lib
 from mjx_kandreamer.agent import Agent
 from mjx_kandreamer.parallel import Placement, Seeds
 from mjx_kandreamer.preflight import UsageError
@@ -84,17 +86,43 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
     if openloop is not None:
       openloop = _run_compiled(openloop, _compile_in_background(
           openloop, state.agent.params, state.replay, key))
-  return Programs(stop.wait(compiling, 'compiling', on_stop), update_step, evaluate, openloop,
-                  chunk, fused)
+  print('train.py: compiling the training program (a run after the first on this machine loads '
+        'it from the compilation cache)', flush=True)
+  t0 = time.time()
+  train_step, cached = stop.wait(compiling, 'compiling', on_stop)
+  print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
+        f' in {time.time() - t0:.0f} s', flush=True)
+  return Programs(train_step, update_step, evaluate, openloop, chunk, fused)
+
+
+_CACHE_EVENTS: list = []          # (thread id, event) of JAX's compilation-cache events
+
+
+def _note_cache_event(event: str, **_):
+  if event.startswith('/jax/compilation_cache/cache_'):
+    _CACHE_EVENTS.append((threading.get_ident(), event))
+
+
+jax.monitoring.register_event_listener(_note_cache_event)
+
+
+def _compile(jitted, specs):
+  """(jitted compiled for `specs`, whether JAX's persistent cache held it: a cache hit and no
+  miss in this thread while compiling)."""
+  me, start = threading.get_ident(), len(_CACHE_EVENTS)
+  compiled = jitted.lower(*specs).compile()
+  mine = [e for tid, e in _CACHE_EVENTS[start:] if tid == me]
+  return compiled, bool(mine) and all(e.endswith('cache_hits') for e in mine)
 
 
 def _compile_in_background(jitted, *example_args):
-  """A future of `jitted` compiled ahead of time for arguments shaped like `example_args`, in
-  a background thread (XLA releases the GIL while it compiles)."""
+  """A future of (`jitted` compiled ahead of time for arguments shaped like `example_args`,
+  loaded from the cache or not), in a background thread (XLA releases the GIL while it
+  compiles)."""
   specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(
       x, 'sharding', None)), example_args)
   pool = concurrent.futures.ThreadPoolExecutor(1)
-  future = pool.submit(lambda: jitted.lower(*specs).compile())
+  future = pool.submit(_compile, jitted, specs)
   pool.shutdown(wait=False)
   return future
 
@@ -104,7 +132,7 @@ def _run_compiled(jitted, future):
   failed (the plain jit path then reports the error)."""
   def call(*args):
     try:
-      compiled = future.result()
+      compiled, _ = future.result()
     except Exception:                     # noqa: BLE001
       return jitted(*args)
     return compiled(*args)
@@ -149,10 +177,6 @@ def merge_sums(a: dict | None, b: dict) -> dict:
   return {k: (np.maximum(a[k], b[k]) if k == 'episode_return_max' else a[k] + b[k]) for k in b}
 
 
-def largest_divisor(n: int, at_most: int) -> int:
-  return max(d for d in range(1, min(n, at_most) + 1) if n % d == 0)
-
-
 # ---------------------------------------------------------------------- logs and videos
 
 def write_videos(logdir: str, frames: int, eval_frames, true, model):
@@ -168,38 +192,40 @@ def write_videos(logdir: str, frames: int, eval_frames, true, model):
     print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
 
 
-def seed_metrics(cfg, sums: dict, dt: float, fps: float, wall_s: float, counts: dict,
-                 peak_bytes) -> dict:
+def seed_metrics(run, sums: dict, dt: float, fps: float, wall_s: float, peak_bytes) -> dict:
   """One seed's metric line from its sums over one metric interval (None where nothing was
-  measured)."""
+  measured; the success rate only for a task with a success criterion)."""
+  cfg = run.cfg
   n_up = int(sums['updates'])
   metrics = {k: float(sums[k]) / n_up for k in loop.METRIC_KEYS} if n_up else {}
   episodes = int(sums['episodes'])
+  per_episode = lambda total: float(total) / episodes if episodes else None
   metrics.update({
       'train/episodes': episodes,
-      'train/return': float(sums['episode_return_sum']) / episodes if episodes else None,
+      'train/return': per_episode(sums['episode_return_sum']),
       'train/return_max': float(sums['episode_return_max']) if episodes else None,
+      **({'train/success': per_episode(sums['episode_successes'])} if run.success else {}),
       'perf/fps_policy': fps,
       'perf/fps_train': n_up * cfg.train.batch_size * cfg.train.batch_length / dt,
       'perf/updates_per_s': n_up / dt, 'perf/updates': n_up, 'perf/wall_s': wall_s,
-      'params/total': sum(counts.values()), **{f'params/{k}': v for k, v in counts.items()},
+      'perf/card': run.card,
+      'params/total': sum(run.counts.values()),
+      **{f'params/{k}': v for k, v in run.counts.items()},
   })
   if peak_bytes is not None:
     metrics['perf/device_peak_gib'] = peak_bytes / 2**30
   return metrics
 
 
-def _write_logs(logs, frames: int, rows: list, evaluated, fps: float):
-  """Each seed's metric line (with the eval return where one ran) and videos; the progress
-  bar with the seeds' mean training and eval returns."""
+def _write_logs(logs, frames: int, rows: list, videos, fps: float):
+  """Each seed's metric line and videos; the progress line with the seeds' means."""
   for i, (log, metrics) in enumerate(zip(logs, rows)):
-    if evaluated is not None:
-      metrics['eval/return'] = float(evaluated[0][i].mean())
     log.write(frames, metrics)
-    if evaluated is not None and evaluated[1] is not None:
-      write_videos(log.logdir, frames, *evaluated[1][i])
-  mean = lambda key: _mean([m.get(key) for m in rows])
-  logs[0].progress(frames, mean('train/return'), mean('eval/return'), fps)
+    if videos is not None:
+      write_videos(log.logdir, frames, *videos[i])
+  keys = ('train/return', 'eval/return', 'train/success', 'eval/success')
+  logs[0].progress(frames, {k: _mean([m.get(k) for m in rows]) for k in keys
+                            if any(k in m for m in rows)}, fps)
 
 
 def _mean(values):
@@ -207,16 +233,22 @@ def _mean(values):
   return sum(known) / len(known) if known else None
 
 
-def _evaluate(programs: Programs, state, seeds: Seeds, host: dict, cfg):
-  """(per-seed eval returns, per-seed video triples or None) of one evaluation."""
+def _evaluate(run, state, host: dict):
+  """(per-seed eval metrics {'eval/return', and 'eval/success' for a task with a success
+  criterion}, per-seed video triples or None) of one evaluation: the means over
+  run.eval_episodes episodes."""
+  programs, seeds, cfg = run.programs, run.seeds, run.cfg
   k = seeds.fold_in(seeds.k_eval, host['evals'])
-  returns, frames = programs.evaluate(state.agent.params, k)
+  returns, successes, frames = programs.evaluate(state.agent.params, k)
   host['evals'] += 1
   videos = None
   if programs.openloop is not None and host['evals'] % cfg.run.video_every == 0:
     true, model = programs.openloop(state.agent.params, state.replay, seeds.fold_in(k, 1))
     videos = list(zip(seeds.split(frames), seeds.split(true), seeds.split(model)))
-  return seeds.split(returns), videos
+  rows = [{'eval/return': float(r.mean()),
+           **({'eval/success': float(x.mean())} if run.success else {})}
+          for r, x in zip(seeds.split(returns), seeds.split(successes))]
+  return rows, videos
 
 
 # ---------------------------------------------------------------------- training
@@ -231,6 +263,8 @@ class Run(NamedTuple):
   counts: dict
   stop: Stop
   iters_per_log: int
+  success: bool               # the task has a success criterion: its rate is logged
+  card: str                   # the device the run trains on, as its metric lines name it
 
 
 def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
@@ -249,15 +283,26 @@ def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
   return placement.put(state), host
 
 
+def _grow_replay(state, seeds: Seeds, placement: Placement, held: int, facts: dict, logdir):
+  """The restored state with its replay grown to facts' capacity (replay.grow), and
+  run_state.json saying so; the stored data are kept."""
+  capacity = facts['replay_capacity_per_env']
+  grow = jax.jit(seeds.batched(lambda r: replay_lib.grow(r, capacity)))
+  state = placement.put(state._replace(replay=grow(state.replay)))
+  with open(os.path.join(logdir, 'run_state.json'), 'w') as f:
+    json.dump({k: v for k, v in facts.items() if k != 'restored_capacity_per_env'}, f)
+  print(f'train.py: the replay grows from {held:,} to {capacity:,} steps per environment for '
+        'the longer run; its data are kept', flush=True)
+  return state
+
+
 def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -> int:
   """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
   program: with several, the state gets a leading seed axis (vmap) and each seed logs to
   seedN/. Returns the exit status (the module docstring)."""
-  frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
-  iters_per_log = max(1, cfg.run.log_every // frames_per_iter)
   seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
-  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg,
-                                                 facts['replay_capacity_per_env'], k))
+  held = facts.get('restored_capacity_per_env', facts['replay_capacity_per_env'])
+  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg, held, k))
   try:
     placement = Placement(cfg, seeds, init)
   except ValueError as e:
@@ -284,17 +329,20 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
   if resume:
     state, host = restore(ckpt, state, logdir, placement,
                           [os.path.join(d, 'metrics.jsonl') for d in log_dirs])
+    if held != facts['replay_capacity_per_env']:
+      state = _grow_replay(state, seeds, placement, held, facts, logdir)
   # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
   with open(os.path.join(logdir, 'config.json'), 'w') as f:
     f.write(config.to_json(cfg))
   counts = agent.param_counts(seeds.first(state.agent.params))
-  logs = [logger.Logger(d, cfg.run.steps, seed=s) for d, s in zip(log_dirs, seeds.ids)]
+  logs = [logger.Logger(d, preflight.total_frames(cfg), seed=s)
+          for d, s in zip(log_dirs, seeds.ids)]
   status = 0
   try:
     programs = build_programs(cfg, agent, env, seeds, placement,
-                              largest_divisor(iters_per_log, cfg.impl.call_iterations), state,
-                              stop, on_stop)
-    run = Run(cfg, seeds, programs, logs, ckpt, counts, stop, iters_per_log)
+                              preflight.call_iterations(cfg), state, stop, on_stop)
+    run = Run(cfg, seeds, programs, logs, ckpt, counts, stop, preflight.log_iterations(cfg),
+              env.has_success, _card())
     while host['iterations'] < preflight.total_iterations(cfg) and status == 0:
       state, status = one_log_interval(run, state, host)
   finally:
@@ -310,9 +358,10 @@ def one_log_interval(run: Run, state, host: dict):
   """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due.
   Returns (state, the exit status so far: 0 to go on)."""
   cfg, stop = run.cfg, run.stop
-  frames_per_iter = cfg.train.num_envs * cfg.env.action_repeat
+  frames_per_iter = preflight.frames_per_iteration(cfg)
+  todo = min(run.iters_per_log, preflight.total_iterations(cfg) - host['iterations'])
   t0 = time.time()
-  state, sums, done = run_calls(run.programs, cfg, state, run.iters_per_log, stop)
+  state, sums, done = run_calls(run.programs, cfg, state, todo, stop)
   dt = time.time() - t0
   bad = [s for s, flag in zip(run.seeds.ids, run.seeds.split(state.nonfinite)) if flag]
   if bad:
@@ -328,12 +377,14 @@ def one_log_interval(run: Run, state, host: dict):
   due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
   fps = done * frames_per_iter / dt
   peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
-  evaluated = (_evaluate(run.programs, state, run.seeds, host, cfg)
-               if run.programs.evaluate is not None and stop.signum is None
-               and (due(cfg.run.eval_every) or last) else None)
-  rows = [seed_metrics(cfg, seed_sums, dt, fps, host['wall_s'], run.counts, peak)
+  evaluated, videos = (_evaluate(run, state, host)
+                       if run.programs.evaluate is not None and stop.signum is None
+                       and (due(cfg.run.eval_every) or last) else (None, None))
+  rows = [seed_metrics(run, seed_sums, dt, fps, host['wall_s'], peak)
           for seed_sums in run.seeds.sums(sums)]
-  _write_logs(run.logs, frames, rows, evaluated, fps)
+  for row, extra in zip(rows, evaluated or [{}] * len(rows)):
+    row.update(extra)
+  _write_logs(run.logs, frames, rows, videos, fps)
   if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
     run.ckpt.save(frames, state, host)
   if stop.signum is not None:
@@ -343,8 +394,13 @@ def one_log_interval(run: Run, state, host: dict):
   return state, 0
 
 
+def _card() -> str:
+  d = jax.devices()[0]
+  return 'CPU' if d.platform == 'cpu' else d.device_kind
+
+
 def _report_done(cfg, logdir: str, host: dict, log):
-  frames = host['iterations'] * cfg.train.num_envs * cfg.env.action_repeat
+  frames = host['iterations'] * preflight.frames_per_iteration(cfg)
   ret = log.last_eval
   print(f'\ntrain.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
         + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}',
@@ -389,16 +445,23 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   logdir = logdir or os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
   preflight.check_logdir(logdir, resume)
   newest = preflight.checkpoint_steps(logdir)[-1:]
-  if (resume and newest[0] >= cfg.run.steps
+  if (resume and newest[0] >= preflight.total_frames(cfg)
       and checkpoint.intact(os.path.join(logdir, 'checkpoints', str(newest[0])))):
     print(f'train.py: the run in {logdir} is complete ({newest[0]:,} env frames of run.steps = '
           f'{cfg.run.steps:,}); nothing to do (--steps N continues it)')
     return 0
-  preflight.configure_compile_cache(compile_cache)
-  env = make_env(cfg)
-  agent = Agent(cfg, env.action_size)
-  facts = preflight.run_facts(cfg, logdir, resume, seeds)
-  preflight.check_cpu_time(cfg, agent, facts['seeds'], allow_cpu)
-  preflight.check_device_memory(cfg, env.action_size, facts, jax.device_count())
-  preflight.prepare_logdir(logdir)
+  created = preflight.prepare_logdir(logdir)
+  try:
+    preflight.configure_compile_cache(compile_cache)
+    env = make_env(cfg)
+    agent = Agent(cfg, env.action_size)
+    facts = preflight.run_facts(cfg, logdir, resume, seeds)
+    preflight.check_cpu_time(cfg, agent, facts['seeds'], allow_cpu)
+    preflight.check_device_memory(cfg, env.action_size, facts, jax.device_count())
+  except UsageError:
+    preflight.unprepare_logdir(logdir, created)
+    raise
+  note = preflight.steps_note(cfg)
+  if note:
+    print(f'train.py: {note}', flush=True)
   return train(cfg, env, agent, logdir, resume, facts, stop)

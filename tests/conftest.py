@@ -8,8 +8,9 @@ import pytest
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # Tests run on the CPU (CI has no GPU); keep XLA from grabbing every core for compilation.
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
-# Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution. XLA:CPU's
-# fusion emitters take ~0.3 s per MJX kinematics call of MetaWorld's Sawyer; without them, 1 ms.
+# Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution. The fusion
+# emitters' flag is the one `import envs` sets (envs.CPU_FLAG), here also for the tests that
+# start a JAX backend before they import envs.
 os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0 '
                       '--xla_cpu_use_fusion_emitters=false')
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -82,3 +82,24 @@ def test_non_finite_physics_restarts_and_counts():
   assert np.all(np.isfinite(np.asarray(rows[2].pipeline_state.qpos)))
   assert float(rows[2].reward) == 0.0 and not bool(rows[2].info['is_terminal'])
   assert int(rows[3].metrics['physics_resets']) == 1
+
+
+class Reach(Line):
+  """Line with a success criterion: the point at 0.3 or past it."""
+  has_success = True
+
+  def success(self, data):
+    return data.qpos[0] >= 0.3
+
+  def terminal(self, data):
+    return jnp.zeros((), jnp.bool_)
+
+
+def test_episode_success_is_success_at_any_step_and_resets_with_the_episode():
+  # 0.2, 0.4 (success), 0.2 (back below): the episode stays a success; the next one starts
+  # over. A task without a criterion never succeeds.
+  _, rows = _run(Reach(), [0.1, 0.1, -0.1, 0.0, 0.0])
+  assert [bool(s.info['episode_success']) for s in rows] == [False, False, True, True, True,
+                                                               False]
+  _, rows = _run(Line(), [0.5] * 3)
+  assert not Line.has_success and not any(bool(s.info['episode_success']) for s in rows)

@@ -122,3 +122,22 @@ def test_importing_envs_prints_nothing():
                        env=_env(), cwd=ROOT, timeout=300)
   assert out.returncode == 0 and out.stdout == '', out.stdout
   assert 'warp' not in out.stderr, out.stderr
+
+
+def test_importing_envs_sets_xlas_cpu_flag_and_keeps_the_users_own():
+  # XLA:CPU's fusion emitters make MJX kinematics of the Sawyer ~300x slower: `import envs`
+  # turns them off unless XLA_FLAGS names the flag, keeps the user's other flags, and knows
+  # when a JAX backend started first (the flag then comes too late).
+  def flags(xla_flags, code='import os, envs; print(os.environ["XLA_FLAGS"], envs.CPU_FLAG_SET)'):
+    env = dict(_env(), XLA_FLAGS=xla_flags) if xla_flags is not None else {
+        k: v for k, v in _env().items() if k != 'XLA_FLAGS'}
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, env=env,
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.strip()
+  assert flags(None) == '--xla_cpu_use_fusion_emitters=false True'
+  assert flags('--xla_backend_optimization_level=0') == (
+      '--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false True')
+  assert flags('--xla_cpu_use_fusion_emitters=true') == '--xla_cpu_use_fusion_emitters=true False'
+  late = 'import jax; jax.numpy.ones(1).block_until_ready(); import envs; print(envs.CPU_FLAG_SET)'
+  assert flags(None, late) == 'False'

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mjx_kandreamer import replay as replay_lib
 
@@ -63,3 +64,19 @@ def test_memory_estimate_matches_the_arrays():
   r = replay_lib.create(E, C, 8, A, D, S, jnp.bfloat16)
   actual = sum(x.nbytes for x in jax.tree_util.tree_leaves(r)) - r.count.nbytes
   assert replay_lib.nbytes(E, C, 8, A, D, S, jnp.bfloat16) == actual
+
+
+def test_grow_keeps_the_data_in_order_and_continues_the_ring():
+  # A replay that never wrapped (4 of 6 steps) and one that did (steps 3..8 of 9): grown to 10
+  # steps, both hold the same steps in time order from position 0, windows sample only
+  # stored steps, and the next add lands after the newest.
+  for n, kept in ((4, list(range(4))), (9, list(range(3, 9)))):
+    g = replay_lib.grow(_filled(n), 10)
+    assert g.image.shape[1] == 10 and int(g.count) == len(kept)
+    np.testing.assert_array_equal(np.asarray(g.reward[0, :len(kept)]), kept)
+    env, idx = replay_lib.sample_indices(g, jax.random.PRNGKey(0), 64, 3)
+    assert np.asarray(idx).max() < len(kept)
+    g = replay_lib.add(g, _step(50))
+    assert float(g.reward[0, len(kept)]) == 50.0
+  with pytest.raises(ValueError, match='less than the 6 held'):
+    replay_lib.grow(_filled(2), 3)

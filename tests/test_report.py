@@ -177,11 +177,12 @@ def test_every_smoothed_line_is_the_named_centred_window_mean(tmp_path):
 
 def _baseline_seeds(root):
   """Seed 0: train/return frames / 250, eval frames / 200, to 220k. Seed 1: train frames / 200,
-  its config.json naming its card."""
+  its metric lines naming its card."""
   _write_run(f'{root}/baseline-seed0', 'baseline', 0, _lines(
       220_000, train__return=lambda f: f / 250, eval__return=lambda f: f / 200))
-  _write_run(f'{root}/baseline-seed1', 'baseline', 1, _lines(
-      220_000, train__return=lambda f: f / 200), cfg={'card': 'NVIDIA H100 80GB HBM3'})
+  rows = _lines(220_000, train__return=lambda f: f / 200)
+  _write_run(f'{root}/baseline-seed1', 'baseline', 1,
+             [dict(r, **{'perf/card': 'NVIDIA H100 80GB HBM3'}) for r in rows])
 
 
 def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):

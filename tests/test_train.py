@@ -74,6 +74,7 @@ def test_resume_past_a_truncated_checkpoint_reproduces_the_uninterrupted_run(ful
   out = capsys.readouterr()
   assert 'checkpoint: step 240 is corrupt (its files differ from its manifest); moved to' in out.err
   assert 'resumed from checkpoint at 160 env frames (1 metric lines past it dropped)' in out.out
+  assert 'training program loaded from the compilation cache' in out.out
   assert os.path.isdir(os.path.join(logdir, 'checkpoints_corrupt', '240'))
   a, b = _metrics(full_run)[-1], _metrics(logdir)[-1]
   assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160, 240]
@@ -102,6 +103,31 @@ def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run,
   for name, text in before.items():
     assert open(os.path.join(logdir, name)).read() == text, name
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
+
+
+def test_a_run_ends_at_its_steps_and_a_longer_resume_grows_the_replay(tmp_path, capsys):
+  # Calls are 10 iterations x 8 frames here: --steps 120 is rounded up to whole calls, said
+  # once, and the run stops exactly there. Its replay holds the run (20 steps per env, below
+  # train.replay_capacity); a resume to 320 frames grows it to 40 and keeps the data. Off a
+  # terminal the progress is one line per metric line.
+  logdir, cache = str(tmp_path / 'run'), str(tmp_path / 'cache')
+  args = TINY + ['--set', 'train.replay_capacity=1000', '--compile-cache', cache]
+  assert train.main(args + ['--steps', '120', '--logdir', logdir]) == 0
+  out = capsys.readouterr()
+  assert ('run.steps = 120 is not a whole number of calls of 10 iterations x 8 frames: the run '
+          'trains 160 env frames') in out.out
+  assert 'compiling the training program' in out.out and 'training program compiled in' in out.out
+  assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160]
+  assert re.findall(r'(\d+)/160 frames', out.err) == ['80', '160'] and '\r' not in out.err
+  state = lambda: json.load(open(os.path.join(logdir, 'run_state.json')))
+  assert state()['replay_capacity_per_env'] == 20
+  assert train.main(['--logdir', logdir, '--resume', '--steps', '320', '--compile-cache',
+                     cache]) == 0
+  out = capsys.readouterr()
+  assert 'the replay grows from 20 to 40 steps per environment' in out.out
+  assert state() == {'replay_capacity_per_env': 40, 'seeds': 1}
+  assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160, 240, 320]
+  assert all(r['perf/card'] == 'CPU' for r in _metrics(logdir))
 
 
 @pytest.mark.xdist_group('full_run')
