@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_kandreamer.layers import RMSNorm, dreamer_init
+from mjx_kandreamer.layers import RMS_EPS, RMSNorm, dreamer_init, rms_norm
 
 # The paper's values (Section 4.4); configs/ repeat them per module.
 KAN_GRID, KAN_ORDER, KAN_RANGE = 8, 3, (-5.0, 5.0)
@@ -143,6 +143,40 @@ class FastKAN(nn.Module):
                     kernel_init=dreamer_init(), bias_init=nn.initializers.zeros,
                     name='base')(nn.silu(x.astype(self.dtype)))
     return (base + rbf).reshape(*lead, self.features)
+
+
+def kan_edge_outputs(params, x, grid_range=KAN_RANGE, grid_size: int = KAN_GRID,
+                     order: int = KAN_ORDER, **_) -> jax.Array:
+  """phi_oi(x_i) of every edge of a KAN layer, float32 [N, D, O], from its params and inputs
+  x [N, D]: w_b silu(x_i) + w_s sum_j c_oij B_j(x_i) (the module docstring; the layer's output
+  is their sum over i). The layer's other options do not change phi."""
+  x = jnp.asarray(x, jnp.float32)
+  coef, w_s = params['spline_coef'], 1.0 / np.sqrt(x.shape[-1])
+  if 'spline_scale' in params:
+    coef, w_s = coef * params['spline_scale'][..., None], 1.0
+  basis = bspline_basis(x, *grid_range, grid_size, order)
+  return (jax.nn.silu(x)[..., None] * params['base_weight']
+          + w_s * jnp.einsum('nib,iob->nio', basis, coef))
+
+
+def fastkan_edge_outputs(params, x, grid_range=FASTKAN_RANGE, grid_size: int = FASTKAN_GRID,
+                         input_norm: bool = True) -> jax.Array:
+  """phi_oi of every edge of a FastKAN layer, float32 [N, D, O], from its params and inputs
+  x [N, D]: W_io silu(x_i) + sum_k w_iko exp(-((u_i - mu_k)/h)^2), u = RMSNorm(x) where the
+  layer normalises its RBF input (the layer's output is their sum over i plus the base bias)."""
+  x = jnp.asarray(x, jnp.float32)
+  u = rms_norm(x, params['rbf_norm']['scale'], RMS_EPS, jnp.float32) if input_norm else x
+  rbf = jnp.einsum('ndg,dgo->ndo', rbf_basis(u, *grid_range, grid_size), params['rbf_weight'])
+  return jax.nn.silu(x)[..., None] * params['base']['kernel'] + rbf
+
+
+def fastkan_rbf_curves(params, u, grid_range=FASTKAN_RANGE, grid_size: int = FASTKAN_GRID,
+                       **_) -> jax.Array:
+  """The RBF branch sum_k w_iko exp(-((u - mu_k)/h)^2) of every edge at normalised inputs u
+  [G]: float32 [G, D, O]. It is FastKAN's learned univariate function; the base branch adds
+  W_io silu(x_i), one linear map of silu for every edge."""
+  basis = rbf_basis(jnp.asarray(u, jnp.float32), *grid_range, grid_size)        # [G, K]
+  return jnp.einsum('gk,dko->gdo', basis, params['rbf_weight'])
 
 
 def kan_param_count(d_in: int, d_out: int, grid_size: int = KAN_GRID, order: int = KAN_ORDER,

@@ -27,6 +27,7 @@ import numpy as np
 
 import envs
 from mjx_kandreamer import checkpoint, config, logger, loop, nets, preflight, video
+from mjx_kandreamer import probe as probe_lib
 from mjx_kandreamer import replay as replay_lib
 from mjx_kandreamer.agent import Agent
 from mjx_kandreamer.parallel import Placement, Seeds
@@ -57,6 +58,7 @@ class Programs(NamedTuple):
   update_step: Callable | None
   evaluate: Callable | None
   openloop: Callable | None
+  probe: Callable | None       # the KAN edge functions (probe.py); None without KAN heads
   chunk: int
   fused: bool
 
@@ -78,6 +80,8 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
                                            record_video=True)))
               if cfg.run.eval_every else None)
   openloop = jax.jit(b(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
+  probe = (jax.jit(b(probe_lib.make_probe(cfg)))
+           if cfg.run.eval_every and probe_lib.probed(cfg) else None)
   if placement.mesh is None:
     key = seeds.fold_in(seeds.k_eval, 0)
     if evaluate is not None:
@@ -86,13 +90,16 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
     if openloop is not None:
       openloop = _run_compiled(openloop, _compile_in_background(
           openloop, state.agent.params, state.replay, key))
+    if probe is not None:
+      probe = _run_compiled(probe, _compile_in_background(
+          probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None)))
   print('train.py: compiling the training program (a run after the first on this machine loads '
         'it from the compilation cache)', flush=True)
   t0 = time.time()
   train_step, cached = stop.wait(compiling, 'compiling', on_stop)
   print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
         f' in {time.time() - t0:.0f} s', flush=True)
-  return Programs(train_step, update_step, evaluate, openloop, chunk, fused)
+  return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused)
 
 
 _CACHE_EVENTS: list = []          # (thread id, event) of JAX's compilation-cache events
@@ -248,7 +255,32 @@ def _evaluate(run, state, host: dict):
   rows = [{'eval/return': float(r.mean()),
            **({'eval/success': float(x.mean())} if run.success else {})}
           for r, x in zip(seeds.split(returns), seeds.split(successes))]
+  if programs.probe is not None:
+    _probe(run, state, host, seeds.fold_in(k, 2))
   return rows, videos
+
+
+def _edges(cfg, seeds: Seeds, chosen):
+  """The probe's `edges` argument: each seed's chosen edges (host['kan_edges']), or none yet."""
+  if chosen is None:
+    edges = probe_lib.no_edges(cfg)
+    return jax.tree_util.tree_map(lambda e: jax.numpy.stack([e] * seeds.n), edges) \
+        if seeds.n > 1 else edges
+  stacked = {m: np.asarray([c[m] for c in chosen], np.int32) for m in chosen[0]}
+  return stacked if seeds.n > 1 else {m: e[0] for m, e in stacked.items()}
+
+
+def _probe(run, state, host: dict, key):
+  """Writes each seed's KAN edge functions (probe.py) to its logdir; the first evaluation
+  chooses the edges, kept in host['kan_edges'] (and so in the checkpoints)."""
+  chosen = host.get('kan_edges')
+  out = jax.device_get(run.programs.probe(state.agent.params, state.replay, key,
+                                          _edges(run.cfg, run.seeds, chosen)))
+  per_seed = [jax.tree_util.tree_map(lambda x, i=i: x[i], out) for i in range(run.seeds.n)] \
+      if run.seeds.n > 1 else [out]
+  frames = host['iterations'] * preflight.frames_per_iteration(run.cfg)
+  host['kan_edges'] = [probe_lib.write_line(log.logdir, frames, o, chosen and chosen[i])
+                       for i, (log, o) in enumerate(zip(run.logs, per_seed))]
 
 
 # ---------------------------------------------------------------------- training
@@ -267,9 +299,10 @@ class Run(NamedTuple):
   card: str                   # the device the run trains on, as its metric lines name it
 
 
-def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
-  """(state, host counters) of the newest readable checkpoint. The metric lines past it are
-  dropped, so that the resumed run writes none twice."""
+def restore(ckpt, state, logdir: str, placement: Placement, log_dirs):
+  """(state, host counters) of the newest readable checkpoint. The lines past it in each
+  seed's metrics.jsonl and kan_functions.jsonl are dropped, so that the resumed run writes
+  none twice."""
   try:
     restored = ckpt.restore(state)
   except checkpoint.StateMismatch as e:
@@ -277,7 +310,9 @@ def restore(ckpt, state, logdir: str, placement: Placement, log_paths):
   if restored is None:
     raise UsageError(f'--resume: no readable checkpoint in {logdir}')
   state, host, step = restored
-  dropped = sum(logger.drop_after(p, step) for p in log_paths)
+  dropped = sum(logger.drop_after(os.path.join(d, 'metrics.jsonl'), step) for d in log_dirs)
+  for d in log_dirs:
+    logger.drop_after(os.path.join(d, probe_lib.FILE), step)
   print(f'resumed from checkpoint at {step:,} env frames'
         + (f' ({dropped} metric lines past it dropped)' if dropped else ''), flush=True)
   return placement.put(state), host
@@ -327,8 +362,7 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
               [os.path.join(logdir, f'seed{s}') for s in seeds.ids])
   host = {'iterations': 0, 'evals': 0, 'wall_s': 0.0}
   if resume:
-    state, host = restore(ckpt, state, logdir, placement,
-                          [os.path.join(d, 'metrics.jsonl') for d in log_dirs])
+    state, host = restore(ckpt, state, logdir, placement, log_dirs)
     if held != facts['replay_capacity_per_env']:
       state = _grow_replay(state, seeds, placement, held, facts, logdir)
   # Written once the state is known to fit: a resume that fails leaves the run's config as it was.

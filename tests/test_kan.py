@@ -121,3 +121,32 @@ def test_bad_basis_arguments():
     kan.bspline_basis(jnp.zeros(3), -1, 1, 0, 3)
   with pytest.raises(ValueError, match='hi > lo'):
     kan.rbf_basis(jnp.zeros(3), 1, -1, 8)
+
+
+@pytest.mark.parametrize('layer,edges,options', [
+    (kan.KAN(5, spline_scale='per_edge'), kan.kan_edge_outputs, {}),
+    (kan.KAN(5, grid_size=5, order=2), kan.kan_edge_outputs, dict(grid_size=5, order=2)),
+    (kan.FastKAN(5), kan.fastkan_edge_outputs, {}),
+    (kan.FastKAN(5, input_norm=False), kan.fastkan_edge_outputs, dict(input_norm=False)),
+])
+def test_edge_outputs_sum_to_the_layers_output(layer, edges, options):
+  # y_o = sum_i phi_oi(x_i) (+ the FastKAN base bias): the per-edge functions report.py draws
+  # are the layer's own.
+  x = jax.random.normal(jax.random.PRNGKey(0), (7, 4)) * 2.0
+  params = layer.init(jax.random.PRNGKey(1), x)['params']
+  params = jax.tree.map(lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+  per_edge = edges(params, x, **options)
+  bias = params['base']['bias'] if 'base' in params else 0.0
+  assert per_edge.shape == (7, 4, 5)
+  np.testing.assert_allclose(per_edge.sum(1) + bias, layer.apply({'params': params}, x),
+                             rtol=1e-5, atol=1e-5)
+
+
+def test_fastkan_rbf_curves_are_its_rbf_branch():
+  layer = kan.FastKAN(3, input_norm=False)
+  x = jnp.linspace(-2, 2, 9)[:, None] * jnp.ones((1, 4))        # every input at the grid value
+  params = layer.init(jax.random.PRNGKey(1), x)['params']
+  curves = kan.fastkan_rbf_curves(params, jnp.linspace(-2, 2, 9))
+  base = jax.nn.silu(x)[..., None] * params['base']['kernel']
+  np.testing.assert_allclose(curves, kan.fastkan_edge_outputs(params, x, input_norm=False) - base,
+                             rtol=1e-5, atol=1e-6)

@@ -8,7 +8,7 @@ PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Each module may import only modules before it. Leaves (no package imports) come first.
 ORDER = ('config', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel', 'video',
          'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_fused', 'heads', 'agent',
-         'loop', 'preflight', 'trainer')
+         'loop', 'probe', 'preflight', 'trainer')
 
 
 def _modules():

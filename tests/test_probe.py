@@ -1,0 +1,61 @@
+"""The KAN edge functions a run writes (probe.py): the most varying edges on replayed latents,
+phi on the layer's grid, and kan_functions.jsonl from a short CPU run."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import train
+from mjx_kandreamer import agent as agent_lib
+from mjx_kandreamer import config, kan, probe, replay as replay_lib
+
+KINDS = ['model.reward.kind="fastkan"', 'model.actor.kind="kan"']
+
+
+def test_probe_picks_the_most_varying_edges_and_samples_their_phi():
+  cfg = config.load('smoke', KINDS)
+  assert probe.probed(cfg) == ('reward', 'actor')
+  agent = agent_lib.Agent(cfg, 6)
+  params = agent.init_params(jax.random.PRNGKey(0))
+  m = cfg.model
+  r = replay_lib.create(2, 8, 64, 6, m.deter, m.stoch, jnp.float32)
+  k1, k2 = jax.random.split(jax.random.PRNGKey(1))
+  r = r._replace(deter=jax.random.normal(k1, r.deter.shape),
+                 stoch=jax.random.randint(k2, r.stoch.shape, 0, m.classes).astype(jnp.int8),
+                 count=jnp.array(8, jnp.int32))
+  out = jax.jit(probe.make_probe(cfg))(params, r, jax.random.PRNGKey(2), probe.no_edges(cfg))
+  layer = params['actor']['actor']['kan0']
+  top = np.asarray(out['actor']['top_edges'])
+  x = np.asarray(out['actor']['x'])
+  np.testing.assert_allclose(x[[0, -1]], cfg.model.kan.grid_range)
+  full = kan.kan_edge_outputs(layer, jnp.broadcast_to(x[:, None], (len(x), m.deter + m.stoch * m.classes)),
+                              **dict(cfg.model.kan))
+  np.testing.assert_allclose(out['actor']['top_phi'], np.asarray(full)[:, top[:, 0], top[:, 1]].T,
+                             rtol=1e-5, atol=1e-6)
+  var = np.asarray(out['actor']['top_var'])
+  assert np.all(np.diff(var) <= 0) and var.shape == (probe.EDGES,)
+  # Asked for given edges, it samples those.
+  edges = {k: v['top_edges'][::-1] for k, v in out.items()}
+  again = probe.make_probe(cfg)(params, r, jax.random.PRNGKey(2), edges)
+  np.testing.assert_allclose(again['reward']['phi'], out['reward']['top_phi'][::-1], rtol=1e-6)
+
+
+def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path):
+  logdir = str(tmp_path / 'run')
+  args = ['--config', 'smoke', '--steps', '160', '--logdir', logdir, '--set', 'run.log_every=80',
+          '--set', 'run.eval_every=80', '--set', 'run.video_every=0', '--set',
+          'train.replay_capacity=80', '--compile-cache', 'none']
+  assert train.main(args + [f'--set={k}' for k in KINDS]) == 0
+  with open(os.path.join(logdir, probe.FILE)) as f:
+    lines = [json.loads(line) for line in f]
+  assert [line['env_frames'] for line in lines] == [80, 160]
+  assert sorted(lines[0]['layers']) == ['actor/0', 'reward/0']
+  for name in ('actor/0', 'reward/0'):
+    a, b = lines[0]['layers'][name], lines[1]['layers'][name]
+    assert a['edges'] == b['edges'] and len(a['edges']) == probe.EDGES    # kept for the run
+    assert np.shape(b['phi']) == (probe.EDGES, probe.POINTS) and len(b['output_var']) == probe.EDGES
+    assert a['phi'] != b['phi']                                              # they learn
+  assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 20_000
