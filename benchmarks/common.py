@@ -109,6 +109,12 @@ def device_trace(folder):
     yield
 
 
+def action_size(cfg) -> int:
+  """The action size of the config's task (the walker's 6, MetaWorld Reach's 4)."""
+  from mjx_kandreamer.trainer import make_env
+  return make_env(cfg).action_size
+
+
 def write_jsonl(path, record):
   if path:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -101,9 +101,10 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
-  agent = agent_lib.Agent(cfg, 6)
+  from benchmarks.common import action_size
+  agent = agent_lib.Agent(cfg, action_size(cfg))
   on_gpu = gpu_sharding(target_config)
-  shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k), k),
+  shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k, agent.action_size), k),
                           jax.random.PRNGKey(0))
   abstract = jax.tree_util.tree_map(
       lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)

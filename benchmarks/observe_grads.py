@@ -27,7 +27,8 @@ def gradients(name, overrides, seed=0):
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
-  agent = agent_lib.Agent(cfg, 6)
+  from benchmarks.common import action_size
+  agent = agent_lib.Agent(cfg, action_size(cfg))
   params, start, prev, obs, embed = scan_inputs(agent, cfg, seed)
   embed = embed.astype(jnp.float32)
   b, t = obs['is_first'].shape

@@ -22,7 +22,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def fake_batch(cfg, key):
+def fake_batch(cfg, key, action_size: int):
   import jax
   import jax.numpy as jnp
   t = cfg.train
@@ -33,7 +33,7 @@ def fake_batch(cfg, key):
   first = jnp.zeros((b, n), bool).at[:, 0].set(True)
   return dict(
       image=jax.random.randint(ks[0], (b, n, size, size, 3), 0, 256).astype(jnp.uint8),
-      action=jax.random.uniform(ks[1], (b, n, 6), minval=-1, maxval=1),
+      action=jax.random.uniform(ks[1], (b, n, action_size), minval=-1, maxval=1),
       reward=jax.random.uniform(ks[2], (b, n)),
       is_first=first, is_last=jnp.zeros((b, n), bool), is_terminal=jnp.zeros((b, n), bool),
       deter=jnp.tanh(jax.random.normal(ks[3], (b, n, m.deter))),
@@ -45,7 +45,7 @@ def scan_inputs(agent, cfg, seed: int = 0):
   fake_batch, with the encoder applied (update_parts.py, observe_grads.py)."""
   import jax
   params = jax.jit(agent.init_params)(jax.random.PRNGKey(seed))
-  start, prev, obs = agent.split_context(fake_batch(cfg, jax.random.PRNGKey(1)))
+  start, prev, obs = agent.split_context(fake_batch(cfg, jax.random.PRNGKey(1), agent.action_size))
   embed = jax.jit(lambda p, x: agent.encoder.apply({'params': p}, x))(params['encoder'], obs['image'])
   return params, start, prev, obs, embed
 
@@ -56,9 +56,10 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
-  agent = agent_lib.Agent(cfg, 6)
+  from benchmarks.common import action_size
+  agent = agent_lib.Agent(cfg, action_size(cfg))
   state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
-  batch = fake_batch(cfg, jax.random.PRNGKey(1))
+  batch = fake_batch(cfg, jax.random.PRNGKey(1), agent.action_size)
   update = jax.jit(agent.update, donate_argnums=0)
   t0 = time.perf_counter()
   compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()

@@ -37,9 +37,10 @@ def run_one(name, overrides, repeats, only=PIECES):
   from mjx_kandreamer import config
   from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
-  agent = agent_lib.Agent(cfg, 6)
+  from benchmarks.common import action_size
+  agent = agent_lib.Agent(cfg, action_size(cfg))
   params, start, prev, obs, embed = scan_inputs(agent, cfg)
-  batch = fake_batch(cfg, jax.random.PRNGKey(1))
+  batch = fake_batch(cfg, jax.random.PRNGKey(1), agent.action_size)
   b, t = obs['is_first'].shape
   dt = agent.dtype
   feat_of = agent_lib.features                  # the agent's own [deter, flat stoch] feature

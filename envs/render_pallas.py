@@ -2,7 +2,7 @@
 
 envs/render.py writes the ray caster as array code; XLA splits it into some 26 GPU kernels
 whose per-pixel float32 intermediates go through HBM: 1,462 MB written per 2,048 frames of
-25 MB (BENCHMARKS.md, "What bounds the render on the GPU"). Here every pixel's whole shading
+25 MB (BENCHMARKS.md, "Environment and render"). Here every pixel's whole shading
 stays in registers: a program reads its tile's ray directions and sky colours and one frame's
 capsule segments (a few hundred bytes), and writes the tile's uint8 colours and nothing else.
 
