@@ -4,6 +4,7 @@
       --seeds 0 1 2 --steps 300000 --root runs/ablation
   python sweep.py ... --together        # one program per config, its seeds vmapped (--seeds K)
   python sweep.py ... --dry-run         # print the plan only
+  python sweep.py ... --dry-run --minutes 26   # and the frames each run reaches in 26 minutes
   python report.py runs/ablation --out docs/figures
 
 Each run gets ROOT/CONFIG-seedS (with --together ROOT/CONFIG-seedsS0-K). The sweep looks at
@@ -12,6 +13,11 @@ checkpoints is resumed. Anything else starts fresh. A run that fails does not st
 sweep. Its outcome (finished, diverged: non-finite loss, interrupted, failed) goes to
 ROOT/sweep.jsonl with the command, exit code and wall time, so a report can name the runs
 that diverged or were cut short.
+
+With --minutes, the plan also gives each run's expected minutes and the env frames it reaches
+within the sweep's budget, one run after another: each config's measured speed is the median
+FPS(Pol.) of its runs under --fps-from (the baseline's where a config has none yet, marked),
+plus --startup-min per run for building and compiling.
 """
 
 from __future__ import annotations
@@ -67,6 +73,47 @@ def plan(configs, seeds, steps: int, root: str, together: bool = False) -> list[
   return entries
 
 
+def measured_fps(root: str) -> dict:
+  """{config: (median FPS(Pol.), card or None)} over the runs under `root` (none: {})."""
+  import numpy as np
+  from mjx_kandreamer import runs as runs_lib
+  try:
+    found = runs_lib.find_runs([root])
+  except FileNotFoundError:
+    return {}
+  out = {}
+  for config in sorted({r.config for r in found}):
+    mine = [r for r in found if r.config == config]
+    fps = np.concatenate([runs_lib.series(r, 'perf/fps_policy')[2][1:] for r in mine])
+    if len(fps):
+      out[config] = (float(np.median(fps)), next(filter(None, map(runs_lib.card, mine)), None))
+  return out
+
+
+def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float) -> list[str]:
+  """One line per entry: the minutes it needs and the frames it reaches within `minutes`
+  when the entries run one after another."""
+  left, lines = minutes, []
+  for e in entries:
+    done = _last_frames(e['logdir']) if e['action'] == 'resume' else 0
+    if e['action'] == 'skip':
+      lines.append(f'{e["logdir"]}: finished')
+      continue
+    rate, card = fps.get(e['config']) or fps.get('baseline') or (None, None)
+    if rate is None:
+      lines.append(f'{e["logdir"]}: no measured FPS under --fps-from')
+      continue
+    rate *= 1 if len(e['seeds']) == 1 else 1 / len(e['seeds'])       # vmapped seeds share it
+    guess = '' if e['config'] in fps else ' (the baseline\'s FPS: none measured for it)'
+    need = startup_min + (steps - done) / rate / 60
+    reach = min(steps, done + max(0.0, left - startup_min) * 60 * rate)
+    left -= min(left, need)
+    lines.append(f'{e["logdir"]}: {rate:.0f} FPS(Pol.){guess}{f" on {card}" if card else ""}: '
+                 f'{need:.1f} min to {steps:,} frames; reaches {reach:,.0f} frames'
+                 + (' (short)' if reach < steps else ''))
+  return lines
+
+
 def main(argv=None, runner=subprocess.call) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--configs', nargs='+', required=True)
@@ -76,6 +123,12 @@ def main(argv=None, runner=subprocess.call) -> int:
   p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE')
   p.add_argument('--together', action='store_true', help="one program per config (train.py --seeds)")
   p.add_argument('--dry-run', action='store_true')
+  p.add_argument('--minutes', type=float, default=None,
+                 help="the sweep's budget in minutes: print each run's expected frames")
+  p.add_argument('--fps-from', default=os.path.join(HERE, 'docs', 'runs'),
+                 help='logdirs whose median FPS(Pol.) per config the estimate uses')
+  p.add_argument('--startup-min', type=float, default=2.5,
+                 help='minutes per run before its first metric line (build and compile)')
   args = p.parse_args(argv)
   from mjx_kandreamer import config
   try:                                       # every config and override checked before any run
@@ -87,6 +140,10 @@ def main(argv=None, runner=subprocess.call) -> int:
     return 2
   for e in entries:
     print(f'{e["action"]:>6}  {e["logdir"]}')
+  if args.minutes is not None:
+    for line in estimate(entries, args.steps, args.minutes, measured_fps(args.fps_from),
+                         args.startup_min):
+      print(f'  {line}')
   if args.dry_run:
     return 0
   os.makedirs(args.root, exist_ok=True)

@@ -57,3 +57,23 @@ def test_bad_config_fails_before_any_run(tmp_path, capsys):
   assert sweep.main(['--configs', 'smoke', '--steps', '80', '--root', str(tmp_path),
                      '--set', 'train.batch_sise=2'], runner=runner) == 2
   assert 'batch_sise' in capsys.readouterr().err
+
+
+def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, capsys):
+  # Measured: baseline at 100 FPS(Pol.) (median, the first line left out) on a named card.
+  measured = tmp_path / 'measured' / 'baseline-seed0'
+  os.makedirs(measured)
+  (measured / 'config.json').write_text(json.dumps({'name': 'baseline', 'run': {'seed': 0}}))
+  rows = [{'env_frames': 5000 * i, 'perf/fps_policy': fps, 'perf/card': 'H100'}
+          for i, fps in enumerate([10.0, 90.0, 100.0, 110.0], 1)]
+  (measured / 'metrics.jsonl').write_text(''.join(json.dumps(r) + '\n' for r in rows))
+  root = str(tmp_path / 'sw')
+  assert sweep.main(['--configs', 'baseline', 'smoke', '--seeds', '0', '--steps', '60000',
+                     '--root', root, '--dry-run', '--minutes', '16', '--fps-from',
+                     str(tmp_path / 'measured'), '--startup-min', '2']) == 0
+  out = capsys.readouterr().out
+  # 60k frames at 100 FPS: 10 min + 2 to start; the second run has 4 of its 12 minutes left.
+  assert 'baseline-seed0: 100 FPS(Pol.) on H100: 12.0 min to 60,000 frames; reaches 60,000 frames' in out
+  assert ("smoke-seed0: 100 FPS(Pol.) (the baseline's FPS: none measured for it) on H100: 12.0 min to "
+          '60,000 frames; reaches 12,000 frames (short)') in out
+  assert not os.path.exists(root)
