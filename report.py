@@ -10,7 +10,8 @@ logdir as found; the distinct seeds of one config under one argument are average
 Every return and success rate is the mean over the lines logged within +-10k env frames of the
 point it is drawn or tabled at (runs.centred_mean), the window of the official DreamerV3 file,
 whose returns are training episodes: so our training episodes (train/return) are compared with
-it, and eval (eval/return, greedy) is shown beside them, labelled.
+it, and eval (eval/return: sampled actions of the policy of the moment on separate
+environments) is shown beside them, labelled.
 
 Writes into --out:
 - return_vs_frames.png, return_vs_hours.png, losses.png: every walker_walk run (training episodes
@@ -50,11 +51,11 @@ CAPTION = ('Bold: the mean of the values logged within +-10k env frames of each 
            'logged values faint.')
 
 WALKER_KEYS = (('train/return', 'training-episode return (sampled actions)'),
-               ('eval/return', 'eval return (greedy)'))
+               ('eval/return', 'eval return (separate envs)'))
 MW_SUCCESS = (('train/success', 'training-episode success rate'),
-              ('eval/success', 'eval success rate (greedy)'))
+              ('eval/success', 'eval success rate (separate envs)'))
 MW_KEYS = MW_SUCCESS + (('train/return', 'training-episode return'),
-                        ('eval/return', 'eval return (greedy)'))
+                        ('eval/return', 'eval return (separate envs)'))
 # Env frames at which the tables give window means, and the levels they time.
 MARKS = (100_000, 150_000, 200_000, 250_000)
 LEVELS = (600, 800, 900)
@@ -503,8 +504,8 @@ return below is the mean of the lines logged within +-10k env frames of the mark
 `train/return` is the mean of the training episodes that ended since the line before; all
 environments' episodes end together, so each line holds as many), and "frames to" is the first
 10k-frame window centre whose mean reaches the level. So our training episodes (`train/return`)
-are the like-for-like comparison; eval (`eval/return`, the greedy policy) is shown beside them,
-labelled. sd is over seeds (population, as the official ten's). A run that stopped before 250k
+are the like-for-like comparison; eval (`eval/return`: sampled actions of one fixed policy on
+separate environments) is shown beside them, labelled. sd is over seeds (population, as the official ten's). A run that stopped before 250k
 frames is kept: its last env frame is marked."""
 
 PAPER_TEXT = f"""\

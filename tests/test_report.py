@@ -122,8 +122,8 @@ def test_two_runs_of_one_seed_in_two_folders_are_two_entries(tmp_path, monkeypat
   assert {'runs/a/smoke-seed0', 'runs/b/smoke-seed0'} <= _legend_matches_drawing(axes[0, 1])
   assert report.main(['runs', '--out', 'figs']) == 0
   table = open('figs/table.md').read()
-  assert '| smoke | runs/a/smoke-seed0 (seed 0) | eval return (greedy) | - |' in table
-  assert '| smoke | runs/b/smoke-seed0 (seed 0) | eval return (greedy) | - |' in table
+  assert '| smoke | runs/a/smoke-seed0 (seed 0) | eval return (separate envs) | - |' in table
+  assert '| smoke | runs/b/smoke-seed0 (seed 0) | eval return (separate envs) | - |' in table
   assert 'seeds in' not in table
   _write_run('more/smoke-seed0', 'smoke', 0, _lines(20_000, eval__return=lambda f: 1.0))
   _write_run('more/smoke-seed1', 'smoke', 1, _lines(20_000, eval__return=lambda f: 1.0))
@@ -198,7 +198,7 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
            'training-episode return (sampled actions) |')
   assert (f'{train} 450.0 +- 50.0 | 675.0 +- 75.0 | 900.0 +- 100.0 | - | 135k +- 15k | '
           '180k +- 20k | 180k (reached by 1 of 2 seeds) | 220,000 (short of 250k) |') in text
-  assert ('| baseline | runs/baseline-seed0 (seed 0) | eval return (greedy) | 500.0 | 750.0 | '
+  assert ('| baseline | runs/baseline-seed0 (seed 0) | eval return (separate envs) | 500.0 | 750.0 | '
           '1000.0 | - | 120k | 160k | 180k | 220,000 (short of 250k) |') in text
   assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | 170.0 | 45,000 | '
           'NVIDIA H100 80GB HBM3, card not recorded | 10.00 | 10,494,158 |') in text
@@ -260,7 +260,7 @@ def test_metaworld_runs_get_their_own_section(tmp_path, monkeypatch):
   assert ('| mw_reach_baseline | mw_reach_baseline: 2 seeds in mw: mean +- sd | '
           'training-episode success rate | 100% | - | - | 85k +- 15k | 150,000 (short of 500k) |'
           ) in text
-  assert '| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (greedy) | 100% |' in text
+  assert '| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (separate envs) | 100% |' in text
   assert 'No walker_walk run here.' in text and 'DreamerV3 official' not in text
   assert sorted(os.listdir('figs')) == ['metaworld_vs_frames.png']
 
