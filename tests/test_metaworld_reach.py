@@ -59,17 +59,26 @@ def test_tcp_is_the_fingertip_midpoint(env, ref):
   np.testing.assert_allclose(np.asarray(jax.vmap(env.goal)(d)), ref['goal'][:64], atol=1e-6)
 
 
+# States per vmapped call. On a CPU, a batch of MJX steps above ~300 worlds can deadlock
+# jaxlib's batched LAPACK Cholesky (MJX's Newton solver): its ParallelBatchMap waits for tasks
+# on the intra-op pool whose threads XLA's own parallel loop already holds (seen on 2 cores:
+# 0% CPU, every thread in a futex wait; 384 states hung in 4 of 4 tries, 320 in 1 of 2, 288
+# and fewer never in 7). The GPU's solver is cuSOLVER's.
+CHUNK = 192
+
+
 def test_one_control_step_moves_the_hand_as_metaworld(env, ref):
-  """From 64 recorded states and actions (every 6th), one control step (5 physics steps) of
-  our MJX model: the hand lands within 1 mm of MetaWorld's (median), the mocap target exactly."""
-  ref = {k: v[::6] for k, v in ref.items() if np.ndim(v) and len(v) == 384}
+  """From all 384 recorded states and actions, one control step (5 physics steps) of our MJX
+  model: the hand lands within 1 mm of MetaWorld's (median), the mocap target exactly."""
+  ref = {k: v for k, v in ref.items() if np.ndim(v) and len(v) == 384}
   def step(q, v, ctrl, warm, mocap, goal, action):
     d = _data(env, q, mocap, goal, v, ctrl, warm)
     d, reward = env.control_step(d, action)
     return d.xpos[env.mj_model.body('hand').id], d.mocap_pos[0], reward
-  hand, target, reward = jax.jit(jax.vmap(step))(
-      ref['qpos'], ref['qvel'], ref['ctrl'], ref['qacc_warmstart'], ref['mocap_pos'],
-      ref['goal'], ref['action'])
+  run = jax.jit(jax.vmap(step))
+  keys = ('qpos', 'qvel', 'ctrl', 'qacc_warmstart', 'mocap_pos', 'goal', 'action')
+  parts = [run(*(ref[k][i:i + CHUNK] for k in keys)) for i in range(0, 384, CHUNK)]
+  hand, target, reward = (np.concatenate(p) for p in zip(*parts))
   err = np.linalg.norm(np.asarray(hand) - ref['next_hand_xpos'], axis=1)
   moved = np.linalg.norm(ref['next_hand_xpos'] - ref['hand_xpos'], axis=1)
   assert np.median(err) < 1e-3, (np.median(err), np.median(moved))
