@@ -3,6 +3,7 @@
   python sweep.py --configs baseline kan_vis fkan_vis kan_pred fkan_pred kan_ac fkan_ac \\
       --seeds 0 1 2 --steps 300000 --root runs/ablation
   python sweep.py ... --together        # one program per config, its seeds vmapped (--seeds K)
+  python sweep.py ... --processes 3     # three train.py processes side by side on one GPU
   python sweep.py ... --dry-run         # print the plan only
   python sweep.py ... --dry-run --minutes 26   # and the frames each run reaches in 26 minutes
   python report.py runs/ablation --out docs/figures
@@ -23,10 +24,12 @@ plus --startup-min per run for building and compiling.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -114,7 +117,11 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
   return lines
 
 
-def main(argv=None, runner=subprocess.call) -> int:
+def _call(cmd, env=None) -> int:
+  return subprocess.call(cmd, env=env)
+
+
+def main(argv=None, runner=_call) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--configs', nargs='+', required=True)
   p.add_argument('--seeds', nargs='+', type=int, default=[0])
@@ -122,6 +129,8 @@ def main(argv=None, runner=subprocess.call) -> int:
   p.add_argument('--root', default='runs/sweep')
   p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE')
   p.add_argument('--together', action='store_true', help="one program per config (train.py --seeds)")
+  p.add_argument('--processes', type=int, default=1, metavar='K',
+                 help='train.py processes side by side on one GPU, each with 0.9 / K of its memory')
   p.add_argument('--dry-run', action='store_true')
   p.add_argument('--minutes', type=float, default=None,
                  help="the sweep's budget in minutes: print each run's expected frames")
@@ -131,6 +140,9 @@ def main(argv=None, runner=subprocess.call) -> int:
                  help='minutes per run before its first metric line (build and compile)')
   args = p.parse_args(argv)
   from mjx_kandreamer import config
+  if args.processes < 1:
+    print(f'sweep.py: --processes {args.processes}: must be >= 1', file=sys.stderr)
+    return 2
   try:                                       # every config and override checked before any run
     for name in args.configs:
       config.load(name, args.overrides)
@@ -147,26 +159,43 @@ def main(argv=None, runner=subprocess.call) -> int:
   if args.dry_run:
     return 0
   os.makedirs(args.root, exist_ok=True)
-  failed = 0
-  for e in entries:
-    if e['action'] == 'skip':
-      continue
-    cmd = [sys.executable, os.path.join(HERE, 'train.py'), *e['args']]
-    cmd += sum((['--set', o] for o in args.overrides), [])
-    print(f'\n$ {" ".join(cmd)}', flush=True)
-    t0 = time.time()
-    code = runner(cmd)
-    outcome = OUTCOMES.get(code, f'failed (exit code {code})')
-    failed += code != 0
+  todo = [e for e in entries if e['action'] != 'skip']
+  env = _process_env(args.processes)
+  lock, stopped = threading.Lock(), threading.Event()
+  with concurrent.futures.ThreadPoolExecutor(args.processes) as pool:
+    codes = list(pool.map(lambda e: _run(e, args, runner, env, lock, stopped), todo))
+  return 1 if any(c not in (0, None) for c in codes) else 0
+
+
+def _process_env(processes: int):
+  """The environment of each train.py: with several side by side on one GPU, each gets
+  0.9 / processes of its memory (XLA_PYTHON_CLIENT_MEM_FRACTION, unless already set)."""
+  if processes == 1 or 'XLA_PYTHON_CLIENT_MEM_FRACTION' in os.environ:
+    return None
+  return dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f'{0.9 / processes:.3f}')
+
+
+def _run(e, args, runner, env, lock, stopped):
+  """Runs one entry's train.py (None where the sweep was stopped before it) and records its
+  outcome in ROOT/sweep.jsonl; a run the user stopped (130 / 143) stops the sweep."""
+  if stopped.is_set():
+    return None
+  cmd = [sys.executable, os.path.join(HERE, 'train.py'), *e['args']]
+  cmd += sum((['--set', o] for o in args.overrides), [])
+  print(f'\n$ {" ".join(cmd)}', flush=True)
+  t0 = time.time()
+  code = runner(cmd, env)
+  outcome = OUTCOMES.get(code, f'failed (exit code {code})')
+  with lock:
     with open(os.path.join(args.root, 'sweep.jsonl'), 'a') as f:
       f.write(json.dumps(dict(config=e['config'], seeds=e['seeds'], logdir=e['logdir'],
                               action=e['action'], command=cmd, exit_code=code, outcome=outcome,
                               wall_s=round(time.time() - t0, 1),
                               frames=_last_frames(e['logdir']))) + '\n')
     print(f'sweep.py: {e["logdir"]}: {outcome}', flush=True)
-    if code in (130, 143):                   # the user stopped it: stop the sweep too
-      break
-  return 1 if failed else 0
+  if code in (130, 143):                   # the user stopped it: stop the sweep too
+    stopped.set()
+  return code
 
 
 if __name__ == '__main__':

@@ -35,7 +35,7 @@ def test_plan_skips_resumes_and_starts(tmp_path):
 
 def test_sweep_records_outcomes_and_goes_on_after_a_failure(tmp_path, capsys):
   calls = []
-  def runner(cmd):
+  def runner(cmd, env=None):
     calls.append(cmd)
     return {0: 3, 1: 0}[len(calls) - 1]                 # first run diverges, second finishes
   root = str(tmp_path / 'sw')
@@ -50,7 +50,7 @@ def test_sweep_records_outcomes_and_goes_on_after_a_failure(tmp_path, capsys):
 
 
 def test_bad_config_fails_before_any_run(tmp_path, capsys):
-  runner = lambda cmd: pytest.fail('nothing may run')
+  runner = lambda cmd, env=None: pytest.fail('nothing may run')
   assert sweep.main(['--configs', 'smoke', 'nonexistent', '--steps', '80', '--root',
                      str(tmp_path)], runner=runner) == 2
   assert 'nonexistent' in capsys.readouterr().err
@@ -77,3 +77,25 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
   assert ("smoke-seed0: 100 FPS(Pol.) (the baseline's FPS: none measured for it) on H100: 12.0 min to "
           '60,000 frames; reaches 12,000 frames (short)') in out
   assert not os.path.exists(root)
+
+
+def test_processes_run_side_by_side_with_a_share_of_the_memory_each(tmp_path, monkeypatch):
+  monkeypatch.delenv('XLA_PYTHON_CLIENT_MEM_FRACTION', raising=False)
+  import threading
+  barrier, seen = threading.Barrier(3, timeout=10), []
+  def runner(cmd, env=None):
+    barrier.wait()                       # all three are running at once, or this times out
+    seen.append(env['XLA_PYTHON_CLIENT_MEM_FRACTION'])
+    return 0
+  root = str(tmp_path / 'sw')
+  assert sweep.main(['--configs', 'smoke', '--seeds', '0', '1', '2', '--steps', '80', '--root',
+                     root, '--processes', '3'], runner=runner) == 0
+  assert seen == ['0.300'] * 3
+  with open(os.path.join(root, 'sweep.jsonl')) as f:
+    assert sorted(json.loads(l)['logdir'][-5:] for l in f) == ['seed0', 'seed1', 'seed2']
+  stops = []
+  def stopped(cmd, env=None):            # the first run is stopped by the user: no more start
+    stops.append(cmd)
+    return 130
+  assert sweep.main(['--configs', 'smoke', '--seeds', '3', '4', '--steps', '80', '--root', root],
+                    runner=stopped) == 1 and len(stops) == 1
