@@ -70,30 +70,21 @@ def test_overrides_take_toml_values_and_bare_words():
   assert cfg.impl.observe_impl == 'autodiff' and cfg.model.cnn.mults == (2, 2, 2, 2)
 
 
-def test_bad_files_name_the_file_and_key(tmp_path):
+@pytest.mark.parametrize('text,match', [
+    ('description = "no base"\n', r'missing config key env.task \(and \d+ more\)'),
+    ('base = "{other}"\n', 'circular base chain'),
+    ('base = "baseline"\n[train\n', 'not valid TOML'),
+    ('base = "baseline"\n[train.batch_size]\nx = 1\n', 'train.batch_size: expected a value, got a table'),
+    ('base = "baseline"\nname = "x"\n', '"name" is not a key'),
+])
+def test_bad_files_name_the_file_and_key(tmp_path, text, match):
+  path, other = tmp_path / 'a.toml', tmp_path / 'b.toml'
+  path.write_text(text.format(other=other))
+  other.write_text(f'base = "{path}"\n')                 # b names a back: a circle
+  with pytest.raises(config.ConfigError, match=match):
+    config.load(str(path))
   with pytest.raises(config.ConfigError, match="unknown config 'nope'"):
     config.load('nope')
-  lone = tmp_path / 'lone.toml'
-  lone.write_text('description = "no base"\n')
-  with pytest.raises(config.ConfigError, match=r'missing config key env.task \(and \d+ more\)'):
-    config.load(str(lone))
-  a, b = tmp_path / 'a.toml', tmp_path / 'b.toml'
-  a.write_text(f'base = "{b}"\n')
-  b.write_text(f'base = "{a}"\n')
-  with pytest.raises(config.ConfigError, match='circular base chain'):
-    config.load(str(a))
-  broken = tmp_path / 'broken.toml'
-  broken.write_text('base = "baseline"\n[train\n')
-  with pytest.raises(config.ConfigError, match='not valid TOML'):
-    config.load(str(broken))
-  nested = tmp_path / 'nested.toml'
-  nested.write_text('base = "baseline"\n[train.batch_size]\nx = 1\n')
-  with pytest.raises(config.ConfigError, match='train.batch_size: expected a value, got a table'):
-    config.load(str(nested))
-  named = tmp_path / 'named.toml'
-  named.write_text('base = "baseline"\nname = "x"\n')
-  with pytest.raises(config.ConfigError, match='"name" is not a key'):
-    config.load(str(named))
 
 
 def test_a_runs_config_json_loads_back_the_same(tmp_path):

@@ -325,16 +325,15 @@ def test_report_names_a_bad_logdir(tmp_path, capsys):
   (tmp_path / 'empty').mkdir()
   assert report.main([str(tmp_path / 'empty')]) == 2
   assert 'no metrics.jsonl' in capsys.readouterr().err
-  _write_run(tmp_path / 'bad', 'baseline', 0, _lines(10_000))
-  with open(tmp_path / 'bad' / 'metrics.jsonl', 'a') as f:
-    f.write('garbage\n{"env_frames": 5}\n')
-  assert report.main([str(tmp_path / 'bad')]) == 2
-  assert 'metrics.jsonl:3: not a JSON line' in capsys.readouterr().err
-  _write_run(tmp_path / 'frameless', 'baseline', 0, [{'env_frames': 5}])
-  with open(tmp_path / 'frameless' / 'metrics.jsonl', 'a') as f:
-    f.write('{"env_frames": null}\n{"env_frames": 15}\n')
-  assert report.main([str(tmp_path / 'frameless')]) == 2
-  assert 'metrics.jsonl:2: no numeric env_frames' in capsys.readouterr().err
+  for name, rows, tail, error in (
+      ('bad', _lines(10_000), 'garbage\n{"env_frames": 5}\n', 'metrics.jsonl:3: not a JSON line'),
+      ('frameless', [{'env_frames': 5}], '{"env_frames": null}\n{"env_frames": 15}\n',
+       'metrics.jsonl:2: no numeric env_frames')):
+    _write_run(tmp_path / name, 'baseline', 0, rows)
+    with open(tmp_path / name / 'metrics.jsonl', 'a') as f:
+      f.write(tail)
+    assert report.main([str(tmp_path / name)]) == 2
+    assert error in capsys.readouterr().err
   _write_run(tmp_path / 'cfg', 'baseline', 0, _lines(10_000))
   with open(tmp_path / 'cfg' / 'config.json', 'w') as f:
     f.write('{"name": ')
