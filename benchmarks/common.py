@@ -103,7 +103,7 @@ def timing_lock():
 @contextlib.contextmanager
 def device_trace(folder):
   """A JAX profiler trace of the block into `folder`, with the perfetto JSON that
-  benchmarks/trace_summary.py reads (kernel count, busy time, top kernels)."""
+  benchmarks/profiling/trace_summary.py reads (kernel count, busy time, top kernels)."""
   import jax.profiler
   with jax.profiler.trace(folder, create_perfetto_trace=True):
     yield

@@ -56,7 +56,7 @@ def main():
   p.add_argument('--out', default=None, help='append JSON lines here')
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='after timing, a device trace of one call of each (size, part) into DIR/SIZE_PART '
-                      '(benchmarks/trace_summary.py DIR/SIZE_PART --updates 1)')
+                      '(benchmarks/profiling/trace_summary.py DIR/SIZE_PART --updates 1)')
   p.add_argument('--hlo', default=None, metavar='DIR',
                  help="write each (size, part)'s optimised HLO to DIR/SIZE_PART.hlo.txt: what "
                       "a trace's fusion names compute")

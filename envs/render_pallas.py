@@ -34,7 +34,7 @@ from jax.experimental import pallas as pl
 from envs import render as render_lib
 
 FAR = render_lib.FAR
-TILE = 128         # pixels per program: one per thread at 4 warps (156 registers, no spills: gpu_hlo.py --ptxas)
+TILE = 128         # pixels per program: one per thread at 4 warps (156 registers, no spills: benchmarks/profiling/gpu_hlo.py --ptxas)
 NUM_WARPS = 4
 
 

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from benchmarks import trace_summary
+from benchmarks.profiling import trace_summary
 
 
 def _trace(tmp_path):
@@ -117,7 +117,7 @@ def test_gpu_hlo_without_cuda_plugin_says_what_to_install(monkeypatch):
   """Where JAX has no CUDA compiler (CI), gpu_hlo.py stops with the pip line to fix it; a bad
   --target-config path is refused by name before anything is built."""
   import importlib.util
-  from benchmarks import gpu_hlo
+  from benchmarks.profiling import gpu_hlo
   with pytest.raises(SystemExit) as e:
     gpu_hlo.main(['--configs', 'smoke', '--target-config', '/nonexistent/target.txtpb'])
   assert e.value.code == 2
@@ -157,7 +157,7 @@ def test_render_ab_saves_frames_and_compares_them_with_mujoco(tmp_path, capsys):
 
 
 def test_gpu_hlo_written_bytes_of_one_and_several_results():
-  from benchmarks import gpu_hlo
+  from benchmarks.profiling import gpu_hlo
   one = '  %loop_divide_fusion = f32[2048,4096,3]{2,1,0} fusion(%p.1, %p.2), kind=kLoop, calls=%f'
   several = ('  %fusion.7 = (pred[2048,4096]{1,0}, f32[2048,4096]{1,0}, s32[2,3]{1,0}) '
              'fusion(%a), kind=kLoop, calls=%g')
@@ -167,7 +167,7 @@ def test_gpu_hlo_written_bytes_of_one_and_several_results():
 
 
 def test_gpu_hlo_parses_ptxas_reports():
-  from benchmarks import gpu_hlo
+  from benchmarks.profiling import gpu_hlo
   text = """ptxas info    : 0 bytes gmem
 ptxas info    : Compiling entry function 'walker_render' for 'sm_90a'
 ptxas info    : Function properties for walker_render
@@ -184,7 +184,7 @@ ptxas info    : Used 18 registers, used 0 barriers
 
 
 def test_gpu_hlo_bytes_written_per_region_count_trip_counts():
-  from benchmarks import gpu_hlo
+  from benchmarks.profiling import gpu_hlo
   # Each kernel writes f32[4] (16 bytes): once at the top, 4 times in while.2, 32 in while.9.
   assert gpu_hlo.written_per_region(HLO) == {
       'top': 16, 'while.2 (x4)': 4 * 16, 'while.2 (x4)/while.9 (x8)': 32 * 16}

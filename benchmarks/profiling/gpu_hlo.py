@@ -1,12 +1,12 @@
 """Compile a config's update for an H100 on a machine without a GPU, and count its kernels.
 
-python benchmarks/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
-python benchmarks/gpu_hlo.py --configs baseline --set impl.decoder_subpixel=false
-XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/gpu_hlo.py --configs baseline
-python benchmarks/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
-python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
-python benchmarks/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
-python benchmarks/gpu_hlo.py --kan-branch fastkan --rows 15360   # one KAN branch, both XLA forms
+python benchmarks/profiling/gpu_hlo.py --configs baseline fkan_pred --out /tmp/gpu_hlo
+python benchmarks/profiling/gpu_hlo.py --configs baseline --set impl.decoder_subpixel=false
+XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/profiling/gpu_hlo.py --configs baseline
+python benchmarks/profiling/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
+python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
+python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
+python benchmarks/profiling/gpu_hlo.py --kan-branch fastkan --rows 15360   # one KAN branch, both XLA forms
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -40,7 +40,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 # Before JAX starts: the CUDA plugin's start-up check of the driver fails where there is none,
 # and compiling needs no driver.
 os.environ.setdefault('JAX_SKIP_CUDA_CONSTRAINTS_CHECK', '1')
@@ -194,10 +194,10 @@ def written_bytes(line: str) -> int:
 
 def _launches(text: str):
   """(instruction, region, bytes written) of every kernel-launching instruction, in order."""
-  from benchmarks.trace_summary import _FUSED_CALLEE, _LAUNCH, _instruction_lines, hlo_regions
-  regions, fused = hlo_regions(text), set(_FUSED_CALLEE.findall(text))
-  for comp, line in _instruction_lines(text):
-    m = _LAUNCH.match(line)
+  from benchmarks.profiling.trace_summary import FUSED_CALLEE, LAUNCH, instruction_lines, hlo_regions
+  regions, fused = hlo_regions(text), set(FUSED_CALLEE.findall(text))
+  for comp, line in instruction_lines(text):
+    m = LAUNCH.match(line)
     if m and comp not in fused:
       yield m.group(1), regions.get(m.group(1), 'top'), written_bytes(line)
 
@@ -251,7 +251,7 @@ def main(argv=None):
     ptxas_path()                                   # fail before compiling, not after
     dump_dir = tempfile.mkdtemp(prefix='gpu_hlo_ptx_')
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + f' --xla_dump_to={dump_dir}').strip()
-  from benchmarks.trace_summary import kernel_launches, kernel_table
+  from benchmarks.profiling.trace_summary import kernel_launches, kernel_table
 
   def report_ptxas():
     if dump_dir is None:

@@ -1,7 +1,7 @@
 """Summarise a JAX profiler trace (the perfetto JSON that `update.py --trace` writes).
 
-python benchmarks/trace_summary.py TRACE_DIR_OR_FILE [--updates 3] [--top 25] [--hlo FILE]
-python benchmarks/trace_summary.py - --hlo FILE --kernels      # the HLO alone, no trace
+python benchmarks/profiling/trace_summary.py TRACE_DIR_OR_FILE [--updates 3] [--top 25] [--hlo FILE]
+python benchmarks/profiling/trace_summary.py - --hlo FILE --kernels      # the HLO alone, no trace
 
 Reads every *perfetto_trace.json.gz under the path. Device events are the complete ('X')
 events of processes named like /device:GPU. Prints per update: the kernel count, the busy time
@@ -61,7 +61,7 @@ _CALLEES = re.compile(r'(?:body|to_apply|calls|condition|true_computation|false_
 _TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"')
 
 
-def _instruction_lines(text: str):
+def instruction_lines(text: str):
   """(computation name, line) for every instruction line of optimised HLO text."""
   current = None
   for line in text.splitlines():
@@ -76,7 +76,7 @@ def hlo_regions(text: str) -> dict:
   """{instruction name: region} from optimised HLO text, where the region is 'top' or the
   chain of while loops around the instruction, e.g. 'while.3 (x4)/while.9 (x8)'."""
   comp_of, calls, loops = {}, collections.defaultdict(list), {}
-  for current, line in _instruction_lines(text):
+  for current, line in instruction_lines(text):
     name = _INSTRUCTION.match(line).group(1)
     comp_of[name] = current
     is_while = re.search(r'=\s*[^=]*\bwhile\(', line) is not None
@@ -104,8 +104,8 @@ def hlo_regions(text: str) -> dict:
   return {name: region(comp) for name, comp in comp_of.items()}
 
 
-_LAUNCH = re.compile(r'^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*.*?\s(fusion|custom-call|copy)\(')
-_FUSED_CALLEE = re.compile(r'\s(?:fusion|reduce|reduce-window|scatter|sort|map|select-and-scatter|all-reduce)\(.*?(?:calls|to_apply)=%?([\w.\-]+)')
+LAUNCH = re.compile(r'^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*.*?\s(fusion|custom-call|copy)\(')
+FUSED_CALLEE = re.compile(r'\s(?:fusion|reduce|reduce-window|scatter|sort|map|select-and-scatter|all-reduce)\(.*?(?:calls|to_apply)=%?([\w.\-]+)')
 _OP_NAME = re.compile(r'op_name="([^"]+)"')
 _WRAPPERS = ('jit(', 'jvp(', 'transpose(', 'eval_jaxpr', 'checkpoint', 'vmap(', 'pjit', 'while', 'body',
              'remat', 'custom_jvp', 'custom_vjp', 'closed_call')
@@ -118,10 +118,10 @@ def kernel_launches(text: str, scope_depth: int = 2) -> list:
   the first `scope_depth` parts of its op_name with JAX's wrappers (jvp, transpose, ...) left
   out, e.g. 'RSSM.post_step/RSSM.post_logits'."""
   regions = hlo_regions(text)
-  fused = set(_FUSED_CALLEE.findall(text))
+  fused = set(FUSED_CALLEE.findall(text))
   out = []
-  for current, line in _instruction_lines(text):
-    m = _LAUNCH.match(line)
+  for current, line in instruction_lines(text):
+    m = LAUNCH.match(line)
     if not m or current in fused:
       continue
     region = regions.get(m.group(1), 'top')
@@ -146,10 +146,10 @@ def hlo_scopes(text: str, depth: int = 2) -> dict:
   """{instruction name: scope} for every kernel-launching HLO instruction (see `_scope`), so
   that `by_region` can sum a trace's kernel time per part of the program (encoder, decoder,
   posterior step, imagination, optimizer) and per direction (forward, 'grad')."""
-  fused = set(_FUSED_CALLEE.findall(text))
+  fused = set(FUSED_CALLEE.findall(text))
   return {m.group(1): _scope(line, depth, mark_grads=True)
-          for current, line in _instruction_lines(text)
-          if (m := _LAUNCH.match(line)) and current not in fused}
+          for current, line in instruction_lines(text)
+          if (m := LAUNCH.match(line)) and current not in fused}
 
 
 def kernel_table(launches, top: int = 25) -> tuple:
