@@ -197,7 +197,8 @@ def _panel(ax, entries, key, what, colours, unit, reference, xmax):
 
 
 def _k_ticks(value, _=None) -> str:
-  return f'{value / 1000:.0f}k'
+  """Env frames as 250k, or as plain numbers below 10k (a short CPU run's ticks)."""
+  return f'{value / 1000:.0f}k' if abs(value) >= 10_000 or value == 0 else f'{value:,.0f}'
 
 
 def _frames_axis(ax) -> None:

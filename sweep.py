@@ -111,7 +111,7 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     need = startup_min + (steps - done) / rate / 60
     reach = min(steps, done + max(0.0, left - startup_min) * 60 * rate)
     left -= min(left, need)
-    lines.append(f'{e["logdir"]}: {rate:.0f} FPS(Pol.){guess}{f" on {card}" if card else ""}: '
+    lines.append(f'{e["logdir"]}: {rate:.0f} FPS(Pol.){guess} on {card or "a card not recorded"}: '
                  f'{need:.1f} min to {steps:,} frames; reaches {reach:,.0f} frames'
                  + (' (short)' if reach < steps else ''))
   return lines

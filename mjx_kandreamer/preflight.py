@@ -129,6 +129,23 @@ def total_frames(cfg) -> int:
   return total_iterations(cfg) * frames_per_iteration(cfg)
 
 
+def first_update_frames(cfg) -> int:
+  """The env frames at which the first update trains: the replay then holds a window of
+  batch_length + replay_context steps per environment and batch_size x batch_length in all."""
+  length, min_steps = loop.window(cfg)
+  iterations = max(length, -(-min_steps // cfg.train.num_envs))
+  return iterations * frames_per_iteration(cfg)
+
+
+def training_note(cfg) -> str | None:
+  """One line where the run ends before its first update (it would collect only)."""
+  if total_frames(cfg) >= first_update_frames(cfg):
+    return None
+  return (f'the run ends at {total_frames(cfg):,} env frames, before the replay can feed its '
+          f'first update (at {first_update_frames(cfg):,}): it collects and trains nothing; '
+          'raise run.steps')
+
+
 def steps_note(cfg) -> str | None:
   """One line where run.steps is not a whole number of calls, naming the frames trained."""
   if total_frames(cfg) == cfg.run.steps:
@@ -229,12 +246,12 @@ def check_device_memory(cfg, action_size: int, facts: dict, n_dev: int):
   seeds, capacity = facts['seeds'], facts['replay_capacity_per_env']
   mem = seeds * replay_lib.nbytes(cfg.train.num_envs, capacity, cfg.env.image_size,
                                   action_size, cfg.model.deter, cfg.model.stoch, jnp.bfloat16)
-  print(f'device: {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
+  print(f'train.py: device {device.device_kind if device.platform != "cpu" else "CPU"}; replay '
         f'{capacity:,} steps x {cfg.train.num_envs} envs'
         + (f' x {seeds} seeds' if seeds > 1 else '') + f' = {mem / 2**30:.2f} GiB', flush=True)
   if n_dev > 1:
     split = 'seeds' if seeds > 1 else 'environments and batch'
-    print(f'data-parallel over {n_dev} devices ({split} split); replay per device '
+    print(f'train.py: data-parallel over {n_dev} devices ({split} split); replay per device '
           f'{mem / n_dev / 2**30:.2f} GiB', flush=True)
     mem /= n_dev
   if device.platform == 'cpu':

@@ -93,8 +93,8 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
     if probe is not None:
       probe = _run_compiled(probe, _compile_in_background(
           probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None)))
-  print('train.py: compiling the training program (a run after the first on this machine loads '
-        'it from the compilation cache)', flush=True)
+  print('train.py: compiling the training program (a later run of the same shapes on this '
+        'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
   train_step, cached = stop.wait(compiling, 'compiling', on_stop)
   print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
@@ -313,7 +313,7 @@ def restore(ckpt, state, logdir: str, placement: Placement, log_dirs):
   dropped = sum(logger.drop_after(os.path.join(d, 'metrics.jsonl'), step) for d in log_dirs)
   for d in log_dirs:
     logger.drop_after(os.path.join(d, probe_lib.FILE), step)
-  print(f'resumed from checkpoint at {step:,} env frames'
+  print(f'train.py: resumed from checkpoint at {step:,} env frames'
         + (f' ({dropped} metric lines past it dropped)' if dropped else ''), flush=True)
   return placement.put(state), host
 
@@ -411,8 +411,9 @@ def one_log_interval(run: Run, state, host: dict):
   due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
   fps = done * frames_per_iter / dt
   peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
+  # The last interval finishes the run whole (its evaluation too), even after a signal.
   evaluated, videos = (_evaluate(run, state, host)
-                       if run.programs.evaluate is not None and stop.signum is None
+                       if run.programs.evaluate is not None and (stop.signum is None or last)
                        and (due(cfg.run.eval_every) or last) else (None, None))
   rows = [seed_metrics(run, seed_sums, dt, fps, host['wall_s'], peak)
           for seed_sums in run.seeds.sums(sums)]
@@ -421,7 +422,10 @@ def one_log_interval(run: Run, state, host: dict):
   _write_logs(run.logs, frames, rows, videos, fps)
   if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
     run.ckpt.save(frames, state, host)
-  if stop.signum is not None:
+  if stop.signum is not None and last:
+    print(f'\ntrain.py: signal {stop.signum} came in the last call: the run finished',
+          file=sys.stderr)
+  elif stop.signum is not None:
     print(f'\ntrain.py: signal {stop.signum}: checkpoint saved at {frames:,} env frames',
           file=sys.stderr)
     return state, stop.status
@@ -436,7 +440,7 @@ def _card() -> str:
 def _report_done(cfg, logdir: str, host: dict, log):
   frames = host['iterations'] * preflight.frames_per_iteration(cfg)
   ret = log.last_eval
-  print(f'\ntrain.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
+  print(f'train.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
         + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}',
         flush=True)
 
@@ -486,7 +490,6 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
     return 0
   created = preflight.prepare_logdir(logdir)
   try:
-    preflight.configure_compile_cache(compile_cache)
     env = make_env(cfg)
     agent = Agent(cfg, env.action_size)
     facts = preflight.run_facts(cfg, logdir, resume, seeds)
@@ -495,7 +498,8 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   except UsageError:
     preflight.unprepare_logdir(logdir, created)
     raise
-  note = preflight.steps_note(cfg)
-  if note:
-    print(f'train.py: {note}', flush=True)
+  for note in (preflight.steps_note(cfg), preflight.training_note(cfg)):
+    if note:
+      print(f'train.py: {note}', flush=True)
+  preflight.configure_compile_cache(compile_cache)
   return train(cfg, env, agent, logdir, resume, facts, stop)

@@ -352,3 +352,8 @@ def test_official_reference_holds_the_score_files_ten_seeds():
   assert (first[0], np.median(first), first[-1]) == (130_000, 190_000, 330_000)
   with pytest.raises(ValueError, match='no point at 255000'):
     ref.at(255_000)
+
+
+def test_frame_ticks_read_for_short_and_long_runs():
+  assert report._k_ticks(250_000) == '250k' and report._k_ticks(0) == '0k'
+  assert report._k_ticks(320) == '320' and report._k_ticks(9_600) == '9,600'

@@ -219,3 +219,36 @@ def test_cpu_estimate_counts_the_runs_updates():
   assert text.startswith('600 updates x ') and 'lower bound' in text and seconds > 0
   gflop = float(text.split(' x ')[1].split(' GFLOP')[0])
   assert gflop > 0.1
+
+
+def test_a_signal_in_the_last_call_still_finishes_the_run(tmp_path, monkeypatch, capsys):
+  # The signal comes while the last call runs: the run evaluates, checkpoints and exits 0,
+  # complete; it never leaves a "complete" run without its last evaluation.
+  import signal
+  from mjx_kandreamer import trainer
+  calls = []
+  real = trainer.run_calls
+  def run_calls(programs, cfg, state, iterations, stop):
+    calls.append(iterations)
+    if len(calls) == 2:
+      stop.signum = signal.SIGTERM
+    return real(programs, cfg, state, iterations, stop)
+  monkeypatch.setattr(trainer, 'run_calls', run_calls)
+  logdir = str(tmp_path / 'run')
+  args = TINY[:4] + ['--set', 'run.eval_every=160', '--set', 'run.video_every=0'] + TINY[6:]
+  assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache', 'none']) == 0
+  assert 'came in the last call: the run finished' in capsys.readouterr().err
+  rows = _metrics(logdir)
+  assert [r['env_frames'] for r in rows] == [80, 160] and 'eval/return' in rows[-1]
+  assert train.main(['--logdir', logdir, '--resume']) == 0
+  assert 'is complete' in capsys.readouterr().out
+
+
+def test_a_run_too_short_to_train_says_so():
+  from mjx_kandreamer import config
+  cfg = config.load('smoke', ['run.steps=100'])
+  assert preflight.first_update_frames(cfg) == 136          # 17 steps per env (T + K) x 8 frames
+  assert preflight.training_note(cfg) == (
+      'the run ends at 120 env frames, before the replay can feed its first update (at 136): it '
+      'collects and trains nothing; raise run.steps')
+  assert preflight.training_note(config.load('smoke')) is None
