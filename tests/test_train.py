@@ -105,18 +105,19 @@ def test_resume_with_another_state_structure_fails_and_changes_nothing(full_run,
   assert sorted(os.listdir(os.path.join(logdir, 'checkpoints'))) == ['160', '240']
 
 
-def test_a_run_ends_at_its_steps_and_a_longer_resume_grows_the_replay(tmp_path, capsys):
+@pytest.mark.xdist_group('full_run')
+def test_a_run_ends_at_its_steps_and_a_longer_resume_grows_the_replay(full_run, tmp_path, capsys):
   # Calls are 10 iterations x 8 frames here: --steps 120 is rounded up to whole calls, said
   # once, and the run stops exactly there. Its replay holds the run (20 steps per env, below
   # train.replay_capacity); a resume to 320 frames grows it to 40 and keeps the data. Off a
   # terminal the progress is one line per metric line.
-  logdir, cache = str(tmp_path / 'run'), str(tmp_path / 'cache')
+  logdir, cache = str(tmp_path / 'run'), _cache(full_run)        # its first program is cached
   args = TINY + ['--set', 'train.replay_capacity=1000', '--compile-cache', cache]
   assert train.main(args + ['--steps', '120', '--logdir', logdir]) == 0
   out = capsys.readouterr()
   assert ('run.steps = 120 is not a whole number of calls of 10 iterations x 8 frames: the run '
           'trains 160 env frames') in out.out
-  assert 'compiling the training program' in out.out and 'training program compiled in' in out.out
+  assert 'compiling the training program' in out.out
   assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160]
   assert re.findall(r'(\d+)/160 frames', out.err) == ['80', '160'] and '\r' not in out.err
   state = lambda: json.load(open(os.path.join(logdir, 'run_state.json')))
@@ -221,7 +222,9 @@ def test_cpu_estimate_counts_the_runs_updates():
   assert gflop > 0.1
 
 
-def test_a_signal_in_the_last_call_still_finishes_the_run(tmp_path, monkeypatch, capsys):
+@pytest.mark.xdist_group('full_run')
+def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, monkeypatch,
+                                                          capsys):
   # The signal comes while the last call runs: the run evaluates, checkpoints and exits 0,
   # complete; it never leaves a "complete" run without its last evaluation.
   import signal
@@ -236,7 +239,8 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(tmp_path, monkeypatch,
   monkeypatch.setattr(trainer, 'run_calls', run_calls)
   logdir = str(tmp_path / 'run')
   args = TINY[:4] + ['--set', 'run.eval_every=160', '--set', 'run.video_every=0'] + TINY[6:]
-  assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache', 'none']) == 0
+  assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache',
+                            _cache(full_run)]) == 0
   assert 'came in the last call: the run finished' in capsys.readouterr().err
   rows = _metrics(logdir)
   assert [r['env_frames'] for r in rows] == [80, 160] and 'eval/return' in rows[-1]
