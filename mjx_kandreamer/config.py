@@ -114,6 +114,11 @@ def schema() -> dict[str, Key]:
   return out
 
 
+def _tables(keys) -> set:
+  """The dotted names of the tables that hold `keys` (env, env.walker, model.cnn, ...)."""
+  return {k.rsplit('.', i)[0] for k in keys for i in range(1, k.count('.') + 1)}
+
+
 def _flatten(raw: dict, prefix: str = '') -> dict:
   out = {}
   for k, v in raw.items():
@@ -208,7 +213,7 @@ def _check_type(path: str, tp: Any, value: Any) -> Any:
 def _build(raw: dict, name: str) -> Config:
   """The checked Config tree of a raw nested dict against the schema."""
   keys = schema()
-  tables = {k.rsplit('.', i)[0] for k in keys for i in range(1, k.count('.') + 1)}
+  tables = _tables(keys)
   flat = {}
   for key, value in _flatten(raw).items():
     if key in tables:

@@ -43,7 +43,6 @@ class Logger:
     self.shown = False
     self.tty = sys.stderr.isatty()
     self.last = {}                  # the newest value of each progress field
-    self.last_train = self.last_eval = None
     self.total = total_frames
     self.start = time.time()
     try:
@@ -74,7 +73,6 @@ class Logger:
     call."""
     self.shown = True
     self.last.update({k: v for k, v in values.items() if v is not None})
-    self.last_train, self.last_eval = self.last.get('train/return'), self.last.get('eval/return')
     done = min(1.0, frames / self.total)
     elapsed = time.time() - self.start
     eta = (self.total - frames) / fps if fps > 0 else float('inf')
@@ -95,6 +93,14 @@ class Logger:
     else:
       sys.stderr.write(f'{text}\n')
     sys.stderr.flush()
+
+  @property
+  def last_train(self):
+    return self.last.get('train/return')
+
+  @property
+  def last_eval(self):
+    return self.last.get('eval/return')
 
   def close(self):
     if self.shown and self.tty:

@@ -23,13 +23,15 @@ import os
 import jax
 import jax.numpy as jnp
 
-from mjx_kandreamer import kan, nets
+from mjx_kandreamer import kan, nets, runs
 from mjx_kandreamer import replay as replay_lib
+from mjx_kandreamer.agent import features
+from mjx_kandreamer.rssm import RSSMState
 
 PROBED = ('reward', 'continue', 'actor')     # modules whose first KAN layer is probed
 KINDS = ('kan', 'fastkan')
 EDGES, POINTS, ROWS = 6, 33, 512
-FILE = 'kan_functions.jsonl'
+FILE = runs.KAN_FUNCTIONS     # the file report.py reads
 
 
 def probed(cfg) -> tuple[str, ...]:
@@ -57,7 +59,7 @@ def make_probe(cfg):
   def probe(params, replay, key, edges):
     env, idx = replay_lib.sample_indices(replay, key, ROWS, 1)
     batch = replay_lib.gather(replay, env, idx, classes)
-    feat = jnp.concatenate([batch['deter'][:, 0], batch['stoch'][:, 0].reshape(ROWS, -1)], -1)
+    feat = features(RSSMState(batch['deter'][:, 0], batch['stoch'][:, 0]))
     out = {}
     for module in modules:
       kind = cfg.model[module].kind

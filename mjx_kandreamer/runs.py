@@ -274,11 +274,14 @@ def seed_mean(runs, key: str):
   return at[keep], means[:, keep].mean(0), means[:, keep].std(0)
 
 
+KAN_FUNCTIONS = 'kan_functions.jsonl'    # a KAN run's edge functions (probe.py writes them)
+
+
 def read_kan_functions(run: Run):
   """The run's kan_functions.jsonl, one line per evaluation, sorted by env frames:
   [{'env_frames': int, 'layers': {name: {'x': [G], 'edges': [[in, out]] (E), 'phi': [E][G],
   'output_var': [E]}}}]; None where the run has no such file."""
-  path = os.path.join(run.path, 'kan_functions.jsonl')
+  path = os.path.join(run.path, KAN_FUNCTIONS)
   if not os.path.isfile(path):
     return None
   evals = _read_metrics(path)

@@ -35,15 +35,21 @@ from mjx_kandreamer.preflight import UsageError
 from mjx_kandreamer.stopping import Stop, quit_now
 
 
-def make_env(cfg):
-  """The run's environment: [env], the task's own table ([env.walker], ...) and the env keys
-  of [impl]. ConfigError naming env.task for an unknown task."""
-  e, i = cfg.env, cfg.impl
+def task_table(cfg) -> str:
+  """The [env] table of the config's task (envs.options_table); ConfigError naming env.task
+  for an unknown task."""
   try:
-    table = envs.options_table(e.task)
+    return envs.options_table(cfg.env.task)
   except ValueError as err:
     raise config.ConfigError(f'env.task: {err}') from None
-  return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size, **e[table],
+
+
+def make_env(cfg):
+  """The run's environment: [env], the task's own table ([env.walker], ...) and the env keys
+  of [impl]."""
+  e, i = cfg.env, cfg.impl
+  return envs.make(e.task, action_repeat=e.action_repeat, image_size=e.image_size,
+                   **e[task_table(cfg)],
                    solver_iterations=i.solver_iterations, ls_iterations=i.ls_iterations,
                    matmul_precision=i.physics_precision, render_backend=i.render_backend)
 
@@ -472,11 +478,9 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
     cfg = preflight.load_config(config_name, overrides, steps, seed,
                                 logdir if resume and logdir else None)
     nets.check_config(cfg)
-    envs.options_table(cfg.env.task)
+    task_table(cfg)
   except config.ConfigError as e:
     raise UsageError(f'config error: {e}') from None
-  except ValueError as e:
-    raise UsageError(f'config error: env.task: {e}') from None
   if dry_run:
     preflight.dry_run(cfg, make_env(cfg).action_size)
     return 0
