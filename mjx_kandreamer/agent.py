@@ -128,7 +128,8 @@ class Agent:
     self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
                               m.obs_layers, m.unimix, dtype=self.dtype)
     spec = lambda name: nets.Spec(name, dtype=self.dtype, image_shape=self.image_shape,
-                                  deter=m.deter, decoder_subpixel=cfg.impl.decoder_subpixel)
+                                  deter=m.deter, decoder_subpixel=cfg.impl.decoder_subpixel,
+                                  seed_conv_loop=cfg.impl.seed_conv == 'loop')
     backbone = lambda name: (m[name].kind, m[name].width, m[name].depth)
     self.encoder = make_backbone(spec('encoder'), *backbone('encoder'),
                                  nets.options(cfg, m.encoder.kind))

@@ -79,7 +79,8 @@ class Conv(nn.Module):
   """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters ('kernel'
   [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
 
-  With `upsample` the layer is the decoder's nearest-2x upsample followed by the conv,
+  With `per_seed` the conv is `seed_conv`: the same function, one plain conv per seed under a
+  vmap over seeds. With `upsample` the layer is the decoder's nearest-2x upsample followed by the conv,
   computed in its sub-pixel form (`_subpixel_kernel`): one conv on the low-resolution input
   with a 3x3 kernel (for k = 5) and 4x the output channels, then depth-to-space. The same
   function of the same parameters; per output pixel 9 taps instead of 25, on a quarter of the
@@ -89,6 +90,7 @@ class Conv(nn.Module):
   kernel: int = 5
   dtype: Any = jnp.float32
   upsample: bool = False
+  per_seed: bool = False
 
   @nn.compact
   def __call__(self, x):
@@ -97,12 +99,69 @@ class Conv(nn.Module):
     b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
     if self.upsample:            # taps summed in float32, before the cast
       w = _subpixel_kernel(w)
-    y = jax.lax.conv_general_dilated(x.astype(self.dtype), w.astype(self.dtype), (1, 1), 'SAME',
-                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    conv = seed_conv if self.per_seed else _conv
+    y = conv(x.astype(self.dtype), w.astype(self.dtype))
     if self.upsample:            # [N, H, W, (p, q, C)] -> [N, 2H, 2W, C]: phase p of row 2i + p
       n, h, wd = y.shape[:3]
       y = y.reshape(n, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * wd, cout)
     return y + b.astype(self.dtype)
+
+
+def _conv(x, w):
+  """SAME conv, stride 1: x [N, H, W, I], w [k, k, I, O] -> [N, H, W, O]."""
+  return jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME',
+                                      dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+
+def _conv_grads(x, w, g):
+  """(dL/dx, dL/dw) of `_conv` at (x, w) for the output cotangent g: the conv is linear in
+  each argument, so each is its transpose in that argument (no forward conv is computed)."""
+  dx, = jax.linear_transpose(lambda x_: _conv(x_, w), x)(g)
+  dw, = jax.linear_transpose(lambda w_: _conv(x, w_), w)(g)
+  return dx, dw
+
+
+def _kernel_loop(f):
+  """`f(x, w, ...)` whose vmap over a batched kernel `w` (the leading seed axis of `--seeds`)
+  calls `f` once per index and stacks the results. JAX's own rule turns a conv whose kernel is
+  batched into one grouped conv (feature_group_count = K), which cuDNN runs as its own, slower
+  algorithm; per seed it stays the plain conv of a single run. Where `w` is not batched, JAX's
+  rule applies (the mapped axis joins the conv's batch)."""
+  g = jax.custom_batching.custom_vmap(f)
+
+  @g.def_vmap
+  def rule(axis_size, in_batched, *args):
+    if not in_batched[1]:
+      out = jax.vmap(f, in_axes=[0 if b else None for b in in_batched])(*args)
+    else:
+      outs = [g(*(a[i] if b else a for a, b in zip(args, in_batched)))
+              for i in range(axis_size)]
+      out = jax.tree_util.tree_map(lambda *o: jnp.stack(o), *outs)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+  return g
+
+
+_looped_conv = _kernel_loop(_conv)
+_looped_conv_grads = _kernel_loop(_conv_grads)
+
+
+@jax.custom_vjp
+def seed_conv(x, w):
+  """`_conv`, whose forward and backward convs each run once per seed under a vmap over
+  seeds (`_kernel_loop`) rather than as one grouped conv; without a vmap, `_conv` itself."""
+  return _looped_conv(x, w)
+
+
+def _seed_conv_fwd(x, w):
+  return _looped_conv(x, w), (x, w)
+
+
+def _seed_conv_bwd(res, g):
+  return _looped_conv_grads(*res, g)
+
+
+seed_conv.defvjp(_seed_conv_fwd, _seed_conv_bwd)
 
 
 def _subpixel_taps(kernel: int) -> np.ndarray:
@@ -150,6 +209,7 @@ class ConvEncoder(nn.Module):
   mults: Sequence[int] = (2, 3, 4, 4)
   kernel: int = 5
   dtype: Any = jnp.float32
+  per_seed: bool = False        # Conv's per_seed
 
   @nn.compact
   def __call__(self, image):
@@ -157,7 +217,8 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = Conv(self.depth * m, self.kernel, self.dtype, name=f'conv{i}')(x)
+      x = Conv(self.depth * m, self.kernel, self.dtype, per_seed=self.per_seed,
+               name=f'conv{i}')(x)
       x = _max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
@@ -181,6 +242,7 @@ class ConvDecoder(nn.Module):
   blocks: int = 8
   subpixel: bool = True
   dtype: Any = jnp.float32
+  per_seed: bool = False        # Conv's per_seed
 
   @nn.compact
   def __call__(self, feat):
@@ -214,9 +276,10 @@ class ConvDecoder(nn.Module):
     """Nearest-2x upsample, then Conv 5x5: in one sub-pixel conv (Conv's `upsample`) unless
     `subpixel` is off."""
     if self.subpixel:
-      return Conv(features, self.kernel, self.dtype, upsample=True, name=name)(x)
+      return Conv(features, self.kernel, self.dtype, upsample=True, per_seed=self.per_seed,
+                  name=name)(x)
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    return Conv(features, self.kernel, self.dtype, name=name)(x)
+    return Conv(features, self.kernel, self.dtype, per_seed=self.per_seed, name=name)(x)
 
 
 class KANEncoder(nn.Module):
@@ -249,8 +312,9 @@ class KANDecoder(nn.Module):
 class Spec(NamedTuple):
   """What every builder gets: the module ('reward', ..., 'decoder') and its size (width and
   depth; None for a kind that its options size), and the agent's context: the compute dtype,
-  the image shape, the RSSM's deter size (the CNN decoder splits its input there) and
-  whether the CNN decoder computes upsample + conv as one sub-pixel conv ([impl])."""
+  the image shape, the RSSM's deter size (the CNN decoder splits its input there), whether
+  the CNN decoder computes upsample + conv as one sub-pixel conv and whether the CNNs' convs
+  run once per seed under a vmap over seeds ([impl])."""
   module: str
   width: int | None = None
   depth: int | None = None
@@ -258,6 +322,7 @@ class Spec(NamedTuple):
   image_shape: tuple = (64, 64, 3)
   deter: int | None = None
   decoder_subpixel: bool = True
+  seed_conv_loop: bool = False
 
 
 def _mlp(s: Spec):
@@ -279,7 +344,8 @@ def _kan_decoder(layer, s: Spec, **options):
 
 def _conv_encoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5, **_):
   """[model.cnn]'s decoder keys do not concern the encoder."""
-  return ConvEncoder(depth, tuple(mults), kernel, dtype=s.dtype, name=s.module)
+  return ConvEncoder(depth, tuple(mults), kernel, dtype=s.dtype, per_seed=s.seed_conv_loop,
+                     name=s.module)
 
 
 def _conv_decoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5,
@@ -288,7 +354,7 @@ def _conv_decoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5,
     raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
   return ConvDecoder(s.deter, tuple(s.image_shape), depth, tuple(mults), kernel,
                      decoder_stoch_units, decoder_blocks, s.decoder_subpixel, dtype=s.dtype,
-                     name=s.module)
+                     per_seed=s.seed_conv_loop, name=s.module)
 
 
 def _layers(layer):

@@ -106,6 +106,50 @@ def test_cnn_decoder_subpixel_equals_direct():
   np.testing.assert_allclose(sub.apply(p, feat), direct.apply(p, feat), atol=1e-5)
 
 
+def _conv_groups(fn, *args) -> list:
+  """feature_group_count of every convolution in fn's lowered program."""
+  import re
+  text = jax.jit(fn).lower(*args).as_text()
+  convs = text.count('stablehlo.convolution')
+  groups = [int(g) for g in re.findall(r'feature_group_count = (\d+)', text)]
+  return groups + [1] * (convs - len(groups))
+
+
+def test_seed_conv_under_vmap_is_per_seed_plain_convs_with_the_same_values_and_grads():
+  """Vmapped over 3 seeds (kernels and images batched), the loss and gradients of an encoder +
+  decoder with per-seed convs equal those of JAX's grouped convs (float32), and its program
+  holds no grouped conv; the grouped one does."""
+  kw = dict(depth=4, mults=(2, 2, 2))
+  enc = {loop: nets.ConvEncoder(**kw, per_seed=loop) for loop in (False, True)}
+  dec = {loop: nets.ConvDecoder(deter=16, image_shape=(16, 16, 3), **kw, stoch_units=8,
+                                blocks=4, per_seed=loop) for loop in (False, True)}
+  images = jax.random.randint(jax.random.PRNGKey(0), (3, 2, 16, 16, 3), 0, 255).astype(jnp.uint8)
+  feat = jax.random.normal(jax.random.PRNGKey(1), (3, 2, 24))
+
+  def init(key):
+    k1, k2 = jax.random.split(key)
+    return enc[False].init(k1, images[0]), dec[False].init(k2, feat[0])
+
+  params = jax.vmap(init)(jax.random.split(jax.random.PRNGKey(2), 3))
+
+  def loss(loop, p, image, f):
+    return (enc[loop].apply(p[0], image) ** 2).mean() + (dec[loop].apply(p[1], f) ** 2).mean()
+
+  grads = {loop: jax.vmap(jax.value_and_grad(lambda *a, loop=loop: loss(loop, *a)))
+           for loop in (False, True)}
+  (v0, g0), (v1, g1) = (grads[loop](params, images, feat) for loop in (False, True))
+  np.testing.assert_allclose(v1, v0, rtol=1e-5)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g1, g0)
+  groups = {loop: _conv_groups(grads[loop], params, images, feat) for loop in (False, True)}
+  assert set(groups[True]) == {1} and 3 in groups[False]
+  # Unbatched kernels (a vmap over images only) keep JAX's rule: one conv per layer.
+  apply = jax.vmap(lambda image: enc[True].apply(jax.tree.map(lambda x: x[0], params[0]), image))
+  assert _conv_groups(apply, images) == [1] * len(kw['mults'])
+  np.testing.assert_allclose(apply(images), jax.vmap(
+      lambda image: enc[False].apply(jax.tree.map(lambda x: x[0], params[0]), image))(images),
+      rtol=1e-5)
+
+
 def test_cnn_decoder_needs_deter():
   with pytest.raises(ValueError, match='decoder.*deter'):
     nets.make_backbone('decoder', 'cnn')
