@@ -145,6 +145,13 @@ def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsy
     np.testing.assert_allclose(seed0[1][key], single[1][key], rtol=5e-3, atol=1e-5, err_msg=key)
   assert abs(seed1[1]['loss/total'] - seed0[1]['loss/total']) > 1e-3 * abs(seed0[1]['loss/total'])
   assert seed0[1]['params/total'] == single[1]['params/total']       # counted once, not per seed
+  # With one plain conv per seed (impl.seed_conv = loop) seed 0 is again the single-seed run.
+  looped = str(tmp_path / 'looped')
+  assert train.main(TINY + ['--steps', '160', '--logdir', looped, '--seeds', '2',
+                            '--set', 'impl.seed_conv=loop']) == 0
+  for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
+    np.testing.assert_allclose(_metrics(os.path.join(looped, 'seed0'))[1][key], single[1][key],
+                               rtol=5e-3, atol=1e-5, err_msg=key)
   # A resume must keep the seed count its checkpoints hold.
   assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3']) == 2
   assert 'started with --seeds 2' in capsys.readouterr().err
