@@ -45,6 +45,7 @@ class Logger:
     self.last = {}                  # the newest value of each progress field
     self.total = total_frames
     self.start = time.time()
+    self.anchor = None              # (frames, time) of the first progress line
     try:
       from tensorboardX import SummaryWriter
       self.tb = SummaryWriter(logdir)
@@ -70,12 +71,21 @@ class Logger:
     """The progress line: frames, the newest training-episode and eval returns (and success
     rates where `values` has them; each kept until a newer one comes), FPS, elapsed time and
     ETA. On a terminal it is rewritten in place; elsewhere (a log file) it is one line per
-    call."""
+    call.
+
+    The ETA divides the frames left by the wall-clock rate since the first line, so that it
+    counts evaluations, videos and checkpoints, and not the first line's replay prefill
+    (collection only) nor the compile before it; at the first line it is the training FPS's."""
     self.shown = True
     self.last.update({k: v for k, v in values.items() if v is not None})
     done = min(1.0, frames / self.total)
-    elapsed = time.time() - self.start
-    eta = (self.total - frames) / fps if fps > 0 else float('inf')
+    now = time.time()
+    elapsed = now - self.start
+    if self.anchor is None:
+      self.anchor = (frames, now)
+    since = (frames - self.anchor[0], now - self.anchor[1])
+    rate = since[0] / since[1] if since[0] > 0 and since[1] > 0 else fps
+    eta = (self.total - frames) / rate if rate > 0 else float('inf')
     eta_text = f'{eta / 60:.1f} min' if math.isfinite(eta) else 'n/a'
     train = (f'{self.last_train:7.1f}' if self.last_train is not None else
              'none yet (no episode has ended)')
