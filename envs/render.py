@@ -13,7 +13,8 @@ jit-compiles, vmaps and scans on the CPU and the GPU alike (no host callback, no
 - optionally `supersample` x `supersample` rays per pixel, averaged (MuJoCo renders offscreen
   with 4x multisampling, so 2 matches its anti-aliased edges).
 
-The scene constants are read from the `mujoco.MjModel` (one source of truth: the XML). A few
+The scene constants are read from the `mujoco.MjModel` (one source of truth: the XML), through
+envs/raycast.py as envs/render_primitives.py reads MetaWorld's. A few
 constants of MuJoCo's GL pipeline that the model does not carry (the sky gradient's profile) were
 fitted to MuJoCo's own frames; `tests/test_render.py` checks the result against
 `mujoco.Renderer`.
@@ -22,14 +23,17 @@ fitted to MuJoCo's own frames; `tests/test_render.py` checks the result against
 from __future__ import annotations
 
 import dataclasses
-from typing import Tuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-FAR = 1e6
+from envs import raycast
+from envs.raycast import dot, normalize
+
+FAR = raycast.FAR
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,26 +80,19 @@ class Scene:
   sky_table: jax.Array          # [181, 3] skybox colour per degree of elevation, -90..90
 
 
-def _texture_rgb(model: mujoco.MjModel, texid: int) -> Tuple[np.ndarray, np.ndarray]:
-  """The two colours of a builtin checker or gradient texture, read from its pixels."""
-  adr, w, h = model.tex_adr[texid], model.tex_width[texid], model.tex_height[texid]
-  nch = model.tex_nchannel[texid]
-  data = model.tex_data[adr:adr + w * h * nch].reshape(h, w, nch)[..., :3].astype(np.float64)
-  return data / 255.0, np.array([w, h])
-
-
 def _sky_table(model: mujoco.MjModel) -> np.ndarray:
   """Skybox colour as a function of elevation, sampled from the model's own cube texture.
 
   The builtin gradient depends on elevation only; its random white dots are averaged in over
-  a window of texels, as the renderer's texture filtering does at 64 x 64. Faces are stored +x, -x, +y (up), -y (down), +z, -z as MuJoCo
-  lays out skybox textures; rows run from the top of each face.
+  a window of texels, as the renderer's texture filtering does at 64 x 64. Faces are stored
+  +x, -x, +y (up), -y (down), +z, -z as MuJoCo lays out skybox textures; rows run from the
+  top of each face.
   """
-  sky_tex = [t for t in range(model.ntex) if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_SKYBOX]
-  if not sky_tex:
+  sky = raycast.skybox(model)
+  if sky is None:
     return np.zeros((181, 3))
-  tex, (w, h6) = _texture_rgb(model, sky_tex[0])
-  size = w
+  tex = raycast.texture_pixels(model, sky)
+  size = tex.shape[1]
   faces = tex.reshape(6, size, size, 3)
   table = np.zeros((181, 3))
   for i, el in enumerate(np.deg2rad(np.arange(-90, 91))):
@@ -111,95 +108,81 @@ def _sky_table(model: mujoco.MjModel) -> np.ndarray:
   return table
 
 
-def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
-  """Reads every constant the ray caster needs from `model`."""
-  cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, options.camera)
-  if cam_id < 0:
-    names = [model.camera(i).name for i in range(model.ncam)]
-    raise ValueError(f'camera {options.camera!r} not in the model; known: {names}')
-  if model.cam_mode[cam_id] != mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM:
-    raise ValueError(f'camera {options.camera!r} must use mode="trackcom"')
+def _geom_material(model: mujoco.MjModel, g: int):
+  return raycast.material(model, model.geom_rgba[g], model.geom_matid[g])
+
+
+def _camera_and_light(model: mujoco.MjModel, camera: str) -> dict:
+  """The trackcom camera's and the spot light's fields of the Scene. Trackcom offsets are the
+  world offsets from the subtree COM at qpos0."""
+  cam = raycast.camera_id(model, camera)
+  if model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM:
+    raise ValueError(f'camera {camera!r} must use mode="trackcom"')
   if model.nlight != 1:
     raise ValueError(f'the walker scene has one spot light; this model has {model.nlight}')
-
-  # Trackcom offsets are the world offsets from the subtree COM at qpos0.
   data = mujoco.MjData(model)
   mujoco.mj_forward(model, data)
-  body = model.cam_bodyid[cam_id]
-  com0 = data.subtree_com[body]
-  cam_offset = data.cam_xpos[cam_id] - com0
-  light_offset = data.light_xpos[0] - data.subtree_com[model.light_bodyid[0]]
+  body = model.cam_bodyid[cam]
+  vis = model.vis.headlight
+  return dict(
+      track_body=jnp.asarray(np.int32(body)),
+      cam_offset=_f32(data.cam_xpos[cam] - data.subtree_com[body]),
+      cam_mat=_f32(data.cam_xmat[cam].reshape(3, 3)),
+      tan_half_fovy=_f32(raycast.tan_half_fovy(model, cam)),
+      light_offset=_f32(data.light_xpos[0] - data.subtree_com[model.light_bodyid[0]]),
+      light_dir=_f32(model.light_dir0[0] / np.linalg.norm(model.light_dir0[0])),
+      light_cos_cutoff=_f32(np.cos(np.deg2rad(model.light_cutoff[0]))),
+      light_exponent=_f32(model.light_exponent[0]),
+      light_diffuse=_f32(model.light_diffuse[0]),
+      light_specular=_f32(model.light_specular[0]),
+      light_ambient=_f32(model.light_ambient[0]),
+      head_ambient=_f32(vis.ambient), head_diffuse=_f32(vis.diffuse),
+      head_specular=_f32(vis.specular))
 
-  capsules = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+
+def _floor(model: mujoco.MjModel) -> dict:
+  """The floor plane's fields of the Scene: its rectangle and its checker material."""
   planes = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
   if len(planes) != 1:
     raise ValueError(f'the walker scene has one floor plane; this model has {len(planes)}')
   floor = planes[0]
-
-  def material(g):
-    mat = model.geom_matid[g]
-    if mat < 0:
-      return model.geom_rgba[g, :3], 0.5, 0.5, 0.0
-    return (model.mat_rgba[mat, :3], model.mat_specular[mat], model.mat_shininess[mat],
-            model.mat_reflectance[mat])
-
-  caps_mat = [material(g) for g in capsules]
-  floor_rgb, floor_spec, floor_shin, floor_refl = material(floor)
-  floor_mat = model.geom_matid[floor]
-  tex = model.mat_texid[floor_mat, mujoco.mjtTextureRole.mjTEXROLE_RGB]
-  checker, _ = _texture_rgb(model, tex)
+  rgb, specular, shininess, reflectance = _geom_material(model, floor)
+  mat = model.geom_matid[floor]
+  checker = raycast.texture_pixels(model, model.mat_texid[mat, mujoco.mjtTextureRole.mjTEXROLE_RGB])
   # The checker builtin is a 2 x 2 pattern: rgb1 in two opposite quadrants, rgb2 in the others.
   h, w = checker.shape[:2]
-  rgb1 = checker[h // 4, w // 4] * floor_rgb
-  rgb2 = checker[h // 4, 3 * w // 4] * floor_rgb
-  texrepeat = model.mat_texrepeat[floor_mat, 0]
-  sky_table = _sky_table(model)
-
   half = np.array([model.geom_size[floor, 0], model.geom_size[floor, 1]])
   centre = model.geom_pos[floor, :2]
-  vis = model.vis.headlight
-  f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float32))
-  return Scene(
-      capsule_ids=jnp.asarray(np.array(capsules, dtype=np.int32)),
-      capsule_radius=f32(model.geom_size[capsules, 0]),
-      capsule_half=f32(model.geom_size[capsules, 1]),
-      capsule_rgb=f32([c[0] for c in caps_mat]),
-      capsule_specular=f32([c[1] for c in caps_mat]),
-      capsule_shininess=f32([128.0 * c[2] for c in caps_mat]),
-      track_body=jnp.asarray(np.int32(body)),
-      cam_offset=f32(cam_offset),
-      cam_mat=f32(data.cam_xmat[cam_id].reshape(3, 3)),
-      tan_half_fovy=f32(np.tan(np.deg2rad(model.cam_fovy[cam_id]) / 2)),
-      light_offset=f32(light_offset),
-      light_dir=f32(model.light_dir0[0] / np.linalg.norm(model.light_dir0[0])),
-      light_cos_cutoff=f32(np.cos(np.deg2rad(model.light_cutoff[0]))),
-      light_exponent=f32(model.light_exponent[0]),
-      light_diffuse=f32(model.light_diffuse[0]),
-      light_specular=f32(model.light_specular[0]),
-      light_ambient=f32(model.light_ambient[0]),
-      head_ambient=f32(vis.ambient),
-      head_diffuse=f32(vis.diffuse),
-      head_specular=f32(vis.specular),
-      floor_lo=f32(centre - half),
-      floor_hi=f32(centre + half),
-      checker_rgb1=f32(rgb1),
-      checker_rgb2=f32(rgb2),
-      checker_period=f32(2.0 / texrepeat),
-      floor_specular=f32(floor_spec),
-      floor_shininess=f32(128.0 * floor_shin),
-      floor_reflectance=f32(floor_refl),
-      sky_table=f32(sky_table),
-  )
+  return dict(
+      floor_lo=_f32(centre - half), floor_hi=_f32(centre + half),
+      checker_rgb1=_f32(checker[h // 4, w // 4] * rgb),
+      checker_rgb2=_f32(checker[h // 4, 3 * w // 4] * rgb),
+      checker_period=_f32(2.0 / model.mat_texrepeat[mat, 0]),
+      floor_specular=_f32(specular), floor_shininess=_f32(shininess),
+      floor_reflectance=_f32(reflectance))
 
 
-def _dot(a, b):
-  """Dot product over the last axis (3 wide), written out as products and sums: a reduction
-  would end XLA's fusion and send each [rays, capsules] intermediate to memory."""
-  return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+def _capsules(model: mujoco.MjModel) -> dict:
+  """Every capsule's fields of the Scene."""
+  ids = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+  mats = [_geom_material(model, g) for g in ids]
+  return dict(
+      capsule_ids=jnp.asarray(np.array(ids, dtype=np.int32)),
+      capsule_radius=_f32(model.geom_size[ids, 0]),
+      capsule_half=_f32(model.geom_size[ids, 1]),
+      capsule_rgb=_f32([m[0] for m in mats]),
+      capsule_specular=_f32([m[1] for m in mats]),
+      capsule_shininess=_f32([m[2] for m in mats]))
 
 
-def _normalize(v):
-  return v * jax.lax.rsqrt(jnp.maximum(_dot(v, v), 1e-20))[..., None]
+def _f32(x):
+  return jnp.asarray(np.asarray(x, dtype=np.float32))
+
+
+def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
+  """Reads every constant the ray caster needs from `model`."""
+  return Scene(**_capsules(model), **_camera_and_light(model, options.camera), **_floor(model),
+               sky_table=_f32(_sky_table(model)))
 
 
 def _capsule_hits(origin, rd, a, b, radius, t_min):
@@ -213,8 +196,8 @@ def _capsule_hits(origin, rd, a, b, radius, t_min):
   """
   ba, oa = b - a, origin - a                          # [G, 3]
   rd_ = rd[:, None, :]
-  return capsule_entry(_dot(ba, ba), _dot(ba, oa), _dot(oa, oa), radius * radius,
-                       _dot(rd_, ba[None]), _dot(rd_, oa[None]), t_min)
+  return capsule_entry(dot(ba, ba), dot(ba, oa), dot(oa, oa), radius * radius,
+                       dot(rd_, ba[None]), dot(rd_, oa[None]), t_min)
 
 
 def capsule_entry(baba, baoa, oaoa, r2, bard, rdoa, t_min):
@@ -257,15 +240,15 @@ def _blocked(origin, rd, dist, a, b, radius, own):
 
 def _capsule_normal(p, a, b, radius):
   ba = b - a
-  h = jnp.clip(_dot(p - a, ba) / jnp.maximum(_dot(ba, ba), 1e-12), 0.0, 1.0)
+  h = jnp.clip(dot(p - a, ba) / jnp.maximum(dot(ba, ba), 1e-12), 0.0, 1.0)
   return (p - a - h[..., None] * ba) / radius[..., None]
 
 
 def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_specular):
   """One light's diffuse + specular term of the fixed-function OpenGL model."""
-  ndl = _dot(n, l)
-  h = _normalize(l + v)
-  ndh = jnp.maximum(_dot(n, h), 0.0)
+  ndl = dot(n, l)
+  h = normalize(l + v)
+  ndh = jnp.maximum(dot(n, h), 0.0)
   spec = jnp.where(ndl > 0, jnp.power(ndh, shininess), 0.0)
   return (jnp.maximum(ndl, 0.0)[..., None] * light_diffuse * diffuse
           + (spec * specular)[..., None] * light_specular)
@@ -273,8 +256,8 @@ def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_spe
 
 def _spot(scene, p, light_pos):
   """Direction to the spot light and its cone factor at points p."""
-  to_light = _normalize(light_pos - p)
-  cos_angle = _dot(-to_light, scene.light_dir)
+  to_light = normalize(light_pos - p)
+  cos_angle = dot(-to_light, scene.light_dir)
   cone = jnp.where(cos_angle >= scene.light_cos_cutoff,
                    jnp.power(jnp.maximum(cos_angle, 0.0), scene.light_exponent), 0.0)
   return to_light, cone
@@ -300,24 +283,11 @@ def sky_colour(scene, rd):
   return (1.0 - frac) * scene.sky_table[lo] + frac * scene.sky_table[lo + 1]
 
 
-def _pixel_rays(scene: Scene, size: int, supersample: int):
-  """Unit ray directions in the camera frame, [size * size * s * s, 3], row-major from the top."""
-  n = size * supersample
-  c = (jnp.arange(n, dtype=jnp.float32) + 0.5) / n * 2.0 - 1.0
-  x = c[None, :] * scene.tan_half_fovy              # square image: aspect 1
-  y = -c[:, None] * scene.tan_half_fovy
-  d = jnp.stack(jnp.broadcast_arrays(x, y, -jnp.ones_like(x)), axis=-1)
-  return _normalize(d.reshape(-1, 3)), n
-
-
 def camera_rays(scene: Scene, size: int, supersample: int, subtree_com):
-  """The camera position [3], the primary rays' unit directions [P, 3] in the world, and the
-  tracked COM."""
+  """The camera position [3], the primary rays' unit directions [P, 3] in the world (P = size^2
+  x supersample^2, row-major from the top), and the tracked COM."""
   com = subtree_com[scene.track_body]
-  dirs_cam, _ = _pixel_rays(scene, size, supersample)
-  # dirs_cam @ cam_mat.T written out: a matmul would run on TF32 tensor cores on GPUs.
-  m = scene.cam_mat
-  rd = dirs_cam[:, :1] * m[:, 0] + dirs_cam[:, 1:2] * m[:, 1] + dirs_cam[:, 2:] * m[:, 2]
+  rd = raycast.pixel_rays(scene.cam_mat, scene.tan_half_fovy, size * supersample)
   return com + scene.cam_offset, rd, com
 
 
@@ -328,78 +298,98 @@ def capsule_segments(scene: Scene, geom_xpos, geom_xmat):
   return centre - half, centre + half
 
 
-def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
-  """Renders one frame, uint8 [size, size, 3], from MJX pose data of one world.
+class _Frame(NamedTuple):
+  """One world's per-frame quantities: the camera position, the spot light's position, the
+  headlight's direction, the capsules' segments a-b and radii, and whether shadows are cast."""
+  ro: jax.Array
+  light_pos: jax.Array
+  head_dir: jax.Array
+  a: jax.Array
+  b: jax.Array
+  radius: jax.Array
+  shadows: bool
 
-  geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3], subtree_com [nbody, 3] (as in mjx.Data).
-  """
-  size, ss = options.image_size, options.supersample
-  ro, rd, com = camera_rays(scene, size, ss, subtree_com)
-  light_pos = com + scene.light_offset
-  head_dir = scene.cam_mat[:, 2]                     # towards the viewer: light along the view
-  a, b = capsule_segments(scene, geom_xpos, geom_xmat)
-  radius = scene.capsule_radius
 
-  def occluded(points, own):
-    """1 where a capsule lies between points [P, 3] and the spot light. The shadow rays are
-    cast from the light towards the points, so that they share one origin. A point's own
-    capsule (`own` [P], -1 for the floor) is left out: a convex body shadows only its own
-    back faces, which the spot light does not reach anyway, and a ray from the light that
-    grazes the body would enter it just before the point through rounding."""
-    if not options.shadows:
-      return jnp.zeros(points.shape[:-1])
-    to_point = points - light_pos
-    dist = jnp.sqrt(_dot(to_point, to_point))
-    return _blocked(light_pos, to_point / dist[..., None], dist, a, b, radius,
-                    own).astype(jnp.float32)
+def _occluded(f: _Frame, points, own):
+  """1 where a capsule lies between points [P, 3] and the spot light. The shadow rays are cast
+  from the light towards the points, so that they share one origin. A point's own capsule
+  (`own` [P], -1 for the floor) is left out: a convex body shadows only its own back faces,
+  which the spot light does not reach anyway, and a ray from the light that grazes the body
+  would enter it just before the point through rounding."""
+  if not f.shadows:
+    return jnp.zeros(points.shape[:-1])
+  to_point = points - f.light_pos
+  dist = jnp.sqrt(dot(to_point, to_point))
+  return _blocked(f.light_pos, to_point / dist[..., None], dist, f.a, f.b, f.radius,
+                  own).astype(jnp.float32)
 
-  def shade_capsules(p, rd_, idx):
-    nrm = _capsule_normal(p, a[idx], b[idx], radius[idx])
-    return _shade(scene, p, nrm, -rd_, scene.capsule_rgb[idx], scene.capsule_specular[idx],
-                  scene.capsule_shininess[idx], light_pos, head_dir, occluded(p, idx))
 
-  # The floor plane and its rectangle.
+def _floor_hits(scene: Scene, ro, rd):
+  """(t [P] of the floor rectangle along the rays, FAR off it; the points on the floor plane;
+  which rays meet the rectangle)."""
   t_floor = jnp.where(rd[:, 2] < -1e-6, -ro[2] / jnp.minimum(rd[:, 2], -1e-6), FAR)
   pf = ro + t_floor[:, None] * rd
-  on_floor = (t_floor < FAR) & jnp.all((pf[:, :2] >= scene.floor_lo) & (pf[:, :2] <= scene.floor_hi), -1)
-  t_floor = jnp.where(on_floor, t_floor, FAR)
+  on_floor = (t_floor < FAR) & jnp.all((pf[:, :2] >= scene.floor_lo)
+                                       & (pf[:, :2] <= scene.floor_hi), -1)
+  return jnp.where(on_floor, t_floor, FAR), pf, on_floor
 
-  # Primary rays: capsules, then the floor, then the sky.
-  t_cap, idx = _nearest_capsule(ro, rd, a, b, radius, 1e-4)
+
+def _primary(scene: Scene, f: _Frame, rd, t_floor, pf):
+  """(colour [P, 3], which rays see a capsule before the floor). Each pixel shades one
+  surface, the capsule or the floor it sees: one shadow ray and one lighting pass per pixel
+  (shading both and choosing after cost twice the shadow rays)."""
+  t_cap, idx = _nearest_capsule(f.ro, rd, f.a, f.b, f.radius, 1e-4)
   hit_cap = t_cap < t_floor
-
-  # Each pixel shades one surface, the capsule or the floor it sees: one shadow ray and one
-  # lighting pass per pixel (shading both and choosing after cost twice the shadow rays).
   check = (jnp.floor(pf[:, 0] / (0.5 * scene.checker_period))
            + jnp.floor(pf[:, 1] / (0.5 * scene.checker_period))) % 2
   albedo = jnp.where((check == 0)[:, None], scene.checker_rgb1, scene.checker_rgb2)
-  pc = ro + t_cap[:, None] * rd
+  pc = f.ro + t_cap[:, None] * rd
   p = jnp.where(hit_cap[:, None], pc, pf)
   up = jnp.array([0.0, 0.0, 1.0])
-  nrm = jnp.where(hit_cap[:, None], _capsule_normal(pc, a[idx], b[idx], radius[idx]), up)
+  nrm = jnp.where(hit_cap[:, None], _capsule_normal(pc, f.a[idx], f.b[idx], f.radius[idx]), up)
   pick = lambda cap, floor: jnp.where(hit_cap.reshape(hit_cap.shape + (1,) * (cap.ndim - 1)),
                                       cap, floor)
   color = _shade(scene, p, nrm, -rd, pick(scene.capsule_rgb[idx], albedo),
                  pick(scene.capsule_specular[idx], scene.floor_specular),
                  pick(scene.capsule_shininess[idx], scene.floor_shininess),
-                 light_pos, head_dir, occluded(p, jnp.where(hit_cap, idx, -1)))
+                 f.light_pos, f.head_dir, _occluded(f, p, jnp.where(hit_cap, idx, -1)))
+  return color, hit_cap
+
+
+def _reflected(scene: Scene, f: _Frame, rd, t_floor, hit_cap, color):
+  """`color` with the floor's planar reflection blended in. A ray reflected at the floor sees
+  what the straight ray from the camera sees of the walker mirrored in the floor plane
+  (z = 0), beyond the floor: rays from the camera again. Where no capsule is mirrored the
+  floor keeps its own colour (MuJoCo's frames show no sky in the floor)."""
+  flip = jnp.array([1.0, 1.0, -1.0])
+  t_m, idx = _nearest_capsule(f.ro, rd, f.a * flip, f.b * flip, f.radius, t_floor[:, None])
+  pm = (f.ro + t_m[:, None] * rd) * flip            # the real point the reflected ray meets
+  nrm = _capsule_normal(pm, f.a[idx], f.b[idx], f.radius[idx])
+  mirrored = _shade(scene, pm, nrm, -(rd * flip), scene.capsule_rgb[idx],
+                    scene.capsule_specular[idx], scene.capsule_shininess[idx], f.light_pos,
+                    f.head_dir, _occluded(f, pm, idx))
+  mirror = (~hit_cap & (t_m < FAR))[:, None]
+  return jnp.where(mirror, (1.0 - scene.floor_reflectance) * jnp.clip(color, 0.0, 1.0)
+                   + scene.floor_reflectance * jnp.clip(mirrored, 0.0, 1.0), color)
+
+
+def render(scene: Scene, options: RenderOptions, geom_xpos, geom_xmat, subtree_com):
+  """Renders one frame, uint8 [size, size, 3], from MJX pose data of one world: capsules, then
+  the floor (with the walker's reflection), then the sky.
+
+  geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3], subtree_com [nbody, 3] (as in mjx.Data).
+  """
+  size, ss = options.image_size, options.supersample
+  ro, rd, com = camera_rays(scene, size, ss, subtree_com)
+  a, b = capsule_segments(scene, geom_xpos, geom_xmat)
+  # The headlight points towards the viewer: light along the view.
+  f = _Frame(ro, com + scene.light_offset, scene.cam_mat[:, 2], a, b, scene.capsule_radius,
+             options.shadows)
+  t_floor, pf, on_floor = _floor_hits(scene, ro, rd)
+  color, hit_cap = _primary(scene, f, rd, t_floor, pf)
   if options.reflection:
-    # A ray reflected at the floor sees what the straight ray from the camera sees of the
-    # walker mirrored in the floor plane (z = 0), beyond the floor: rays from the camera again.
-    flip = jnp.array([1.0, 1.0, -1.0])
-    t_m, idx_m = _nearest_capsule(ro, rd, a * flip, b * flip, radius, t_floor[:, None])
-    pm = (ro + t_m[:, None] * rd) * flip          # the real point the reflected ray meets
-    # Where no capsule is mirrored the floor keeps its own colour (MuJoCo's frames show no sky
-    # in the floor).
-    floor_color = jnp.clip(color, 0.0, 1.0)
-    mirrored = jnp.clip(shade_capsules(pm, rd * flip, idx_m), 0.0, 1.0)
-    mirror = (~hit_cap & (t_m < FAR))[:, None]
-    color = jnp.where(mirror, (1.0 - scene.floor_reflectance) * floor_color
-                      + scene.floor_reflectance * mirrored, color)
-
-  sky = sky_colour(scene, rd)
-
-  color = jnp.where((hit_cap | on_floor)[:, None], color, sky)
+    color = _reflected(scene, f, rd, t_floor, hit_cap, color)
+  color = jnp.where((hit_cap | on_floor)[:, None], color, sky_colour(scene, rd))
   color = jnp.clip(color, 0.0, 1.0).reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
   return (color * 255.0 + 0.5).astype(jnp.uint8)
 

@@ -13,8 +13,8 @@ the GPU alike:
   towards each light that casts shadows;
 - mesh geoms drawn as a primitive fitted to the mesh's vertices (`fit_mesh`).
 
-The scene constants come from the `mujoco.MjModel` (`make_scene`); the task passes per-frame
-poses. `tests/test_metaworld_reach.py` compares the frames with MuJoCo's own renders.
+The scene constants come from the `mujoco.MjModel` (`make_scene`, read as envs/render.py
+reads the walker's, through envs/raycast.py); the task passes per-frame poses. `tests/test_metaworld_reach.py` compares the frames with MuJoCo's own renders.
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-FAR = 1e6
+from envs import raycast
+
+FAR = raycast.FAR
 BOX, CYLINDER, SPHERE, CAPSULE, ELLIPSOID = 0, 1, 2, 3, 4
 _TYPES = {int(mujoco.mjtGeom.mjGEOM_BOX): BOX, int(mujoco.mjtGeom.mjGEOM_CYLINDER): CYLINDER,
           int(mujoco.mjtGeom.mjGEOM_SPHERE): SPHERE, int(mujoco.mjtGeom.mjGEOM_CAPSULE): CAPSULE,
@@ -105,28 +107,96 @@ def fit_mesh(vertices: np.ndarray, how: str):
   return CAPSULE, centre, mat, np.array([radius, half, 0.0])
 
 
-def _texture_mean(model: mujoco.MjModel, texid: int) -> np.ndarray:
-  adr, w, h = model.tex_adr[texid], model.tex_width[texid], model.tex_height[texid]
-  nch = model.tex_nchannel[texid]
-  data = model.tex_data[adr:adr + w * h * nch].reshape(-1, nch)[:, :3]
-  return data.mean(0) / 255.0
-
-
-def _material(model, rgba, matid):
-  """(rgb, specular, shininess) of a geom or site: MuJoCo uses the material's colour (times
-  its texture) when the element has a material, else the element's rgba."""
-  if matid < 0:
-    return rgba[:3], 0.5, 0.5 * 128
-  rgb = model.mat_rgba[matid, :3].copy()
-  tex = model.mat_texid[matid, int(mujoco.mjtTextureRole.mjTEXROLE_RGB)]
-  if tex >= 0:
-    rgb = rgb * _texture_mean(model, tex)
-  return rgb, float(model.mat_specular[matid]), float(model.mat_shininess[matid]) * 128
-
-
 def _drawn(group, alpha) -> bool:
   """MuJoCo's default visual options draw groups 0-2 and skip fully transparent elements."""
   return group <= 2 and alpha > 0
+
+
+def _geom_row(model, g: int, mesh_fit: str, rgb_overrides):
+  """(kind, source 0, g, local_pos, local_mat, size, rgb, specular, shininess) of drawn geom
+  g, None for a mesh too sparse to draw as a solid; ValueError for a type not drawn."""
+  rgb, spec, shin, _ = raycast.material(model, model.geom_rgba[g], model.geom_matid[g],
+                                        textured=True)
+  if rgb_overrides and g in rgb_overrides:
+    rgb = np.asarray(rgb_overrides[g], np.float64)
+  gtype = int(model.geom_type[g])
+  if gtype == int(mujoco.mjtGeom.mjGEOM_MESH):
+    mid = model.geom_dataid[g]
+    v0, f0 = model.mesh_vertadr[mid], model.mesh_faceadr[mid]
+    verts = np.asarray(model.mesh_vert[v0:v0 + model.mesh_vertnum[mid]], np.float64)
+    if mesh_fill(verts, model.mesh_face[f0:f0 + model.mesh_facenum[mid]]) < MIN_FILL:
+      return None
+    kind, pos, mat, size = fit_mesh(verts, mesh_fit)
+  elif gtype in _TYPES:
+    kind, pos, mat, size = _TYPES[gtype], np.zeros(3), np.eye(3), model.geom_size[g]
+  else:
+    raise ValueError(f'geom {g} ({model.geom(g).name!r}) has a type the ray caster lacks')
+  return kind, 0, g, pos, mat, size, rgb, spec, shin
+
+
+def _site_row(model, s: int):
+  """The row of drawn site s (a sphere)."""
+  if int(model.site_type[s]) != int(mujoco.mjtGeom.mjGEOM_SPHERE):
+    raise ValueError(f'site {model.site(s).name!r}: only sphere sites are drawn')
+  rgb, spec, shin, _ = raycast.material(model, model.site_rgba[s], model.site_matid[s],
+                                        textured=True)
+  return SPHERE, 1, s, np.zeros(3), np.eye(3), model.site_size[s], rgb, spec, shin
+
+
+def _primitives(model, data, mesh_fit: str, rgb_overrides) -> dict:
+  """The Scene's primitive columns and floor fields: every drawn geom and site, and the one
+  floor plane."""
+  rows, floors = [], []
+  for g in range(model.ngeom):
+    if not _drawn(model.geom_group[g], model.geom_rgba[g, 3]):
+      continue
+    if int(model.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_PLANE):
+      floors.append(g)
+    else:
+      rows.append(_geom_row(model, g, mesh_fit, rgb_overrides))
+  rows = [r for r in rows if r is not None]
+  rows += [_site_row(model, s) for s in range(model.nsite)
+           if _drawn(model.site_group[s], model.site_rgba[s, 3])]
+  if len(floors) != 1:
+    raise ValueError(f'the scene needs one floor plane; it has {len(floors)}')
+  g = floors[0]
+  rgb, spec, shin, _ = raycast.material(model, model.geom_rgba[g], model.geom_matid[g],
+                                        textured=True)
+  if rgb_overrides and g in rgb_overrides:
+    rgb = np.asarray(rgb_overrides[g], np.float64)
+  col = lambda i, dt=np.float32: jnp.asarray(np.array([r[i] for r in rows]), dt)
+  return dict(kind=col(0, np.int32), source=col(1, np.int32), index=col(2, np.int32),
+              local_pos=col(3), local_mat=col(4), size=col(5), rgb=col(6), specular=col(7),
+              shininess=col(8), floor_centre=_f32(data.geom_xpos[g]),
+              floor_half=_f32(model.geom_size[g, :2]), floor_rgb=_f32(rgb),
+              floor_specular=_f32(spec), floor_shininess=_f32(shin))
+
+
+def _camera_and_lights(model, data, camera: str) -> dict:
+  """The Scene's fields of the fixed camera `camera`, the directional lights and the sky."""
+  cam = raycast.camera_id(model, camera)
+  if model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or model.cam_bodyid[cam] != 0:
+    raise ValueError(f'camera {camera!r} must be a fixed camera of the world body')
+  lights = [i for i in range(model.nlight) if model.light_active[i]
+            and model.light_type[i] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL]
+  if len(lights) != model.nlight:
+    raise ValueError('the ray caster draws directional lights only')
+  sky = raycast.skybox(model)
+  return dict(
+      sky_rgb=_f32(np.zeros(3) if sky is None
+                   else raycast.texture_pixels(model, sky).reshape(-1, 3).mean(0)),
+      cam_pos=_f32(data.cam_xpos[cam]), cam_mat=_f32(data.cam_xmat[cam].reshape(3, 3)),
+      tan_half_fovy=_f32(raycast.tan_half_fovy(model, cam)),
+      light_dir=_f32(data.light_xdir[lights]), light_diffuse=_f32(model.light_diffuse[lights]),
+      light_specular=_f32(model.light_specular[lights]),
+      shadow_light=jnp.asarray(np.nonzero(model.light_castshadow[lights])[0], jnp.int32),
+      ambient=_f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
+      head_diffuse=_f32(model.vis.headlight.diffuse),
+      head_specular=_f32(model.vis.headlight.specular))
+
+
+def _f32(x):
+  return jnp.asarray(x, jnp.float32)
 
 
 def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid',
@@ -134,80 +204,10 @@ def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid',
   """Reads the scene from `model`: every drawn geom and site, the floor plane, the camera
   `camera` (a fixed one), the lights and the sky. `rgb_overrides` maps a geom id to the rgb
   drawn for it instead of its material's (a textured geom whose mean is not its look)."""
-  cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-  if cam < 0:
-    names = [model.camera(i).name for i in range(model.ncam)]
-    raise ValueError(f'camera {camera!r} not in the model; known: {names}')
-  if model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or model.cam_bodyid[cam] != 0:
-    raise ValueError(f'camera {camera!r} must be a fixed camera of the world body')
   data = mujoco.MjData(model)
   mujoco.mj_forward(model, data)
-  rows, floor = [], None
-  for g in range(model.ngeom):
-    if not _drawn(model.geom_group[g], model.geom_rgba[g, 3]):
-      continue
-    gtype = int(model.geom_type[g])
-    rgb, spec, shin = _material(model, model.geom_rgba[g], model.geom_matid[g])
-    if rgb_overrides and g in rgb_overrides:
-      rgb = np.asarray(rgb_overrides[g], np.float64)
-    if gtype == int(mujoco.mjtGeom.mjGEOM_PLANE):
-      if floor is not None:
-        raise ValueError('the scene may hold one floor plane')
-      floor = (data.geom_xpos[g], model.geom_size[g, :2], rgb, spec, shin)
-      continue
-    if gtype == int(mujoco.mjtGeom.mjGEOM_MESH):
-      mid = model.geom_dataid[g]
-      v0, f0 = model.mesh_vertadr[mid], model.mesh_faceadr[mid]
-      verts = np.asarray(model.mesh_vert[v0:v0 + model.mesh_vertnum[mid]], np.float64)
-      fill = mesh_fill(verts, model.mesh_face[f0:f0 + model.mesh_facenum[mid]])
-      if fill < MIN_FILL:
-        continue
-      kind, pos, mat, size = fit_mesh(verts, mesh_fit)
-    elif gtype in _TYPES:
-      kind, pos, mat, size = _TYPES[gtype], np.zeros(3), np.eye(3), model.geom_size[g]
-    else:
-      raise ValueError(f'geom {g} ({model.geom(g).name!r}) has a type the ray caster lacks')
-    rows.append((kind, 0, g, pos, mat, size, rgb, spec, shin))
-  for s in range(model.nsite):
-    if not _drawn(model.site_group[s], model.site_rgba[s, 3]):
-      continue
-    if int(model.site_type[s]) != int(mujoco.mjtGeom.mjGEOM_SPHERE):
-      raise ValueError(f'site {model.site(s).name!r}: only sphere sites are drawn')
-    rgb, spec, shin = _material(model, model.site_rgba[s], model.site_matid[s])
-    rows.append((SPHERE, 1, s, np.zeros(3), np.eye(3), model.site_size[s], rgb, spec, shin))
-  if floor is None:
-    raise ValueError('the scene needs a floor plane')
-  col = lambda i, dt=np.float32: jnp.asarray(np.array([r[i] for r in rows]), dt)
-  lights = [i for i in range(model.nlight) if model.light_type[i] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and model.light_active[i]]
-  if len(lights) != model.nlight:
-    raise ValueError('the ray caster draws directional lights only')
-  sky = [t for t in range(model.ntex) if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_SKYBOX]
-  sky_rgb = _texture_mean(model, sky[0]) if sky else np.zeros(3)
-  f32 = lambda x: jnp.asarray(x, jnp.float32)
-  return Scene(
-      kind=col(0, np.int32), source=col(1, np.int32), index=col(2, np.int32),
-      local_pos=col(3), local_mat=col(4), size=col(5), rgb=col(6), specular=col(7),
-      shininess=col(8), floor_centre=f32(floor[0]), floor_half=f32(floor[1]),
-      floor_rgb=f32(floor[2]), floor_specular=f32(floor[3]), floor_shininess=f32(floor[4]),
-      sky_rgb=f32(sky_rgb),
-      cam_pos=f32(data.cam_xpos[cam]), cam_mat=f32(data.cam_xmat[cam].reshape(3, 3)),
-      tan_half_fovy=f32(np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)),
-      light_dir=f32(data.light_xdir[lights]), light_diffuse=f32(model.light_diffuse[lights]),
-      light_specular=f32(model.light_specular[lights]),
-      shadow_light=jnp.asarray(np.nonzero(model.light_castshadow[lights])[0], jnp.int32),
-      ambient=f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
-      head_diffuse=f32(model.vis.headlight.diffuse),
-      head_specular=f32(model.vis.headlight.specular))
-
-
-def camera_rays(scene: Scene, size: int):
-  """Unit ray directions [size, size, 3] through the pixel centres, row 0 at the top."""
-  c = (jnp.arange(size, dtype=jnp.float32) + 0.5) / size * 2 - 1
-  u = c[None, :] * scene.tan_half_fovy            # right; the image is square
-  v = -c[:, None] * scene.tan_half_fovy           # up
-  x, y, z = scene.cam_mat[:, 0], scene.cam_mat[:, 1], scene.cam_mat[:, 2]
-  d = u[..., None] * x + v[..., None] * y - z
-  return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+  return Scene(**_primitives(model, data, mesh_fit, rgb_overrides),
+               **_camera_and_lights(model, data, camera))
 
 
 def poses(scene: Scene, geom_xpos, geom_xmat, site_xpos, site_xmat):
@@ -225,61 +225,77 @@ def _quadratic(a, b, c):
   return jnp.where(ok, (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(ok, a, 1.0), FAR)
 
 
-def _hit_local(kind, size, o, d):
-  """Entry distance and local normal of a ray (origin o, direction d, in the primitive's
-  frame) into one primitive; (FAR, any) on a miss or when the ray starts inside."""
-  eps = 1e-6
-  # Box: slabs.
+EPS = 1e-6                  # hits at or before this distance are not entries
+
+
+def _box(size, o, d):
+  """(t, local normal) of a ray's entry into the box of half-extents `size`: slabs."""
   inv = 1.0 / jnp.where(jnp.abs(d) < 1e-12, 1e-12, d)
   t0, t1 = (-size - o) * inv, (size - o) * inv
   tn, tf = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
   t_enter, t_exit = tn.max(), tf.min()
-  box_t = jnp.where((t_enter <= t_exit) & (t_enter > eps), t_enter, FAR)
-  axis = jnp.argmax(tn)
-  box_n = -jnp.sign(d) * (jnp.arange(3) == axis)
-  # Sphere of radius size[0].
-  r = size[0]
-  sph_t = _quadratic(d @ d, o @ d, o @ o - r * r)
-  sph_t = jnp.where(sph_t > eps, sph_t, FAR)
-  sph_n = (o + sph_t * d) / r
-  # Infinite cylinder side (radius r about z), clipped to |z| <= h.
-  h = size[1]
-  side_t = _quadratic(d[0] ** 2 + d[1] ** 2, o[0] * d[0] + o[1] * d[1],
-                      o[0] ** 2 + o[1] ** 2 - r * r)
-  z_side = o[2] + side_t * d[2]
-  side_ok = (side_t > eps) & (jnp.abs(z_side) <= h)
-  side_t = jnp.where(side_ok, side_t, FAR)
-  p_side = o + side_t * d
-  side_n = jnp.array([p_side[0], p_side[1], 0.0]) / r
-  # Cylinder caps (discs at z = +-h).
+  t = jnp.where((t_enter <= t_exit) & (t_enter > EPS), t_enter, FAR)
+  return t, -jnp.sign(d) * (jnp.arange(3) == jnp.argmax(tn))
+
+
+def _sphere(r, o, d):
+  """(t, local normal) of a ray's entry into the sphere of radius r about the origin."""
+  t = _quadratic(d @ d, o @ d, o @ o - r * r)
+  t = jnp.where(t > EPS, t, FAR)
+  return t, (o + t * d) / r
+
+
+def _tube(r, h, o, d):
+  """(t, local normal) of a ray's entry through the side of the radius-r tube about z,
+  |z| <= h."""
+  t = _quadratic(d[0] ** 2 + d[1] ** 2, o[0] * d[0] + o[1] * d[1], o[0] ** 2 + o[1] ** 2 - r * r)
+  t = jnp.where((t > EPS) & (jnp.abs(o[2] + t * d[2]) <= h), t, FAR)
+  p = o + t * d
+  return t, jnp.array([p[0], p[1], 0.0]) / r
+
+
+def _nearer(a, b):
+  """The nearer of two (t, normal) hits."""
+  return jnp.minimum(a[0], b[0]), jnp.where(a[0] <= b[0], a[1], b[1])
+
+
+def _cylinder(r, h, o, d):
+  """(t, local normal) of a ray's entry into the cylinder of radius r about z, |z| <= h: its
+  side or the cap disc facing the ray's origin."""
   cap_z = jnp.where(o[2] > 0, h, -h)
-  cap_t = (cap_z - o[2]) / jnp.where(jnp.abs(d[2]) < 1e-12, 1e-12, d[2])
-  p_cap = o + cap_t * d
-  cap_ok = (cap_t > eps) & (p_cap[0] ** 2 + p_cap[1] ** 2 <= r * r)
-  cap_t = jnp.where(cap_ok, cap_t, FAR)
-  cap_n = jnp.array([0.0, 0.0, 1.0]) * jnp.sign(cap_z)
-  # Capsule: the side plus spheres at z = +-h.
-  ends = []
-  for sign in (1.0, -1.0):
-    c = jnp.array([0.0, 0.0, sign]) * h
-    oc = o - c
-    t = _quadratic(d @ d, oc @ d, oc @ oc - r * r)
-    t = jnp.where(t > eps, t, FAR)
-    ends.append((t, (oc + t * d) / r))
-  cyl_t = jnp.minimum(side_t, cap_t)
-  cyl_n = jnp.where(side_t <= cap_t, side_n, cap_n)
-  cap_end_t = jnp.minimum(ends[0][0], ends[1][0])
-  cap_end_n = jnp.where(ends[0][0] <= ends[1][0], ends[0][1], ends[1][1])
-  caps_t = jnp.minimum(side_t, cap_end_t)
-  caps_n = jnp.where(side_t <= cap_end_t, side_n, cap_end_n)
-  # Ellipsoid: a unit sphere after scaling by the semi-axes.
+  t = (cap_z - o[2]) / jnp.where(jnp.abs(d[2]) < 1e-12, 1e-12, d[2])
+  p = o + t * d
+  t = jnp.where((t > EPS) & (p[0] ** 2 + p[1] ** 2 <= r * r), t, FAR)
+  return _nearer(_tube(r, h, o, d), (t, jnp.array([0.0, 0.0, 1.0]) * jnp.sign(cap_z)))
+
+
+def _capsule(r, h, o, d):
+  """(t, local normal) of a ray's entry into the capsule of radius r about the z segment
+  |z| <= h: the tube, then the two end spheres."""
+  ends = [_sphere(r, o - jnp.array([0.0, 0.0, sign]) * h, d) for sign in (1.0, -1.0)]
+  return _nearer(_tube(r, h, o, d), _nearer(*ends))
+
+
+def _ellipsoid(size, o, d):
+  """(t, local normal) of a ray's entry into the ellipsoid of semi-axes `size`: a unit sphere
+  after scaling by them."""
   inv_s = 1.0 / jnp.maximum(size, 1e-9)
   os_, ds = o * inv_s, d * inv_s
-  ell_t = _quadratic(ds @ ds, os_ @ ds, os_ @ os_ - 1.0)
-  ell_t = jnp.where(ell_t > eps, ell_t, FAR)
-  ell_n = (o + ell_t * d) * inv_s * inv_s
-  ts = jnp.stack([box_t, cyl_t, sph_t, caps_t, ell_t])
-  ns = jnp.stack([box_n, cyl_n, sph_n, caps_n, ell_n])
+  t = _quadratic(ds @ ds, os_ @ ds, os_ @ os_ - 1.0)
+  t = jnp.where(t > EPS, t, FAR)
+  return t, (o + t * d) * inv_s * inv_s
+
+
+def _hit_local(kind, size, o, d):
+  """Entry distance and local normal of a ray (origin o, direction d, in the primitive's
+  frame) into one primitive of `kind` and MuJoCo's `size`; (FAR, any) on a miss or when the
+  ray starts inside. Every kind is solved and `kind` selects one (a select, so that it vmaps
+  over primitives of mixed kinds)."""
+  r, h = size[0], size[1]
+  hits = [_box(size, o, d), _cylinder(r, h, o, d), _sphere(r, o, d), _capsule(r, h, o, d),
+          _ellipsoid(size, o, d)]
+  ts = jnp.stack([t for t, _ in hits])
+  ns = jnp.stack([n for _, n in hits])
   return ts[kind], ns[kind]
 
 
@@ -318,7 +334,7 @@ def _shade(scene, rgb, specular, shininess, p, n, ray, shadowed):
 def render_mask(scene: Scene, size: int, geom_xpos, geom_xmat, site_xpos, site_xmat):
   """(uint8 rgb [size, size, 3], primitive index [size, size], -1 for floor and sky)."""
   pos, mat = poses(scene, geom_xpos, geom_xmat, site_xpos, site_xmat)
-  rays = camera_rays(scene, size).reshape(-1, 3)
+  rays = raycast.pixel_rays(scene.cam_mat, scene.tan_half_fovy, size)
   origin = scene.cam_pos
 
   def pixel(rd):
