@@ -80,11 +80,12 @@ class Conv(nn.Module):
   [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
 
   With `per_seed` the conv is `seed_conv`: the same function, one plain conv per seed under a
-  vmap over seeds. With `upsample` the layer is the decoder's nearest-2x upsample followed by the conv,
-  computed in its sub-pixel form (`_subpixel_kernel`): one conv on the low-resolution input
-  with a 3x3 kernel (for k = 5) and 4x the output channels, then depth-to-space. The same
-  function of the same parameters; per output pixel 9 taps instead of 25, on a quarter of the
-  positions, and the upsampled image is never built (0.36x the FLOPs, forward and backward).
+  vmap over seeds. With `upsample` the layer is the decoder's nearest-2x upsample followed by
+  the conv, computed in its sub-pixel form (`_subpixel_kernel`): one conv on the
+  low-resolution input with a 3x3 kernel (for k = 5) and 4x the output channels, then
+  depth-to-space. The same function of the same parameters; per output pixel 9 taps instead
+  of 25, on a quarter of the positions, and the upsampled image is never built (0.36x the
+  FLOPs, forward and backward).
   """
   features: int
   kernel: int = 5
@@ -124,9 +125,10 @@ def _conv_grads(x, w, g):
 def _kernel_loop(f):
   """`f(x, w, ...)` whose vmap over a batched kernel `w` (the leading seed axis of `--seeds`)
   calls `f` once per index and stacks the results. JAX's own rule turns a conv whose kernel is
-  batched into one grouped conv (feature_group_count = K), which cuDNN runs as its own, slower
-  algorithm; per seed it stays the plain conv of a single run. Where `w` is not batched, JAX's
-  rule applies (the mapped axis joins the conv's batch)."""
+  batched into one grouped conv (feature_group_count = K), for which cuDNN picks among other
+  algorithms than for the plain conv (impl.seed_conv times the two); per seed it stays the
+  plain conv of a single run. Where `w` is not batched, JAX's rule applies (the mapped axis
+  joins the conv's batch)."""
   g = jax.custom_batching.custom_vmap(f)
 
   @g.def_vmap
