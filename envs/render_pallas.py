@@ -25,6 +25,7 @@ Triton kernel. Supersampling is render.py's alone (RenderOptions.supersample mus
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,9 @@ from jax.experimental import pallas as pl
 from envs import render as render_lib
 
 FAR = render_lib.FAR
-TILE = 128         # pixels per program: one per thread at 4 warps (156 registers, no spills: benchmarks/profiling/gpu_hlo.py --ptxas)
+# Pixels per program: one per thread at 4 warps (156 registers, no spills:
+# benchmarks/profiling/gpu_hlo.py --ptxas).
+TILE = 128
 NUM_WARPS = 4
 
 
@@ -136,15 +139,25 @@ def _blinn_phong(n, l, v, diffuse, specular, shininess, light_diffuse, light_spe
                for ld, d, ls in zip(light_diffuse, diffuse, light_specular))
 
 
-def _kernel(sc: dict, shadows: bool, reflection: bool, frame_ref, rdx_ref, rdy_ref, rdz_ref, skyr_ref, skyg_ref, skyb_ref,
-            r_ref, g_ref, b_ref):
-  """One tile of one frame. frame_ref: [1 + 2G, 3] flattened: the tracked COM, then each
-  capsule's segment end points a, b."""
-  rd = (rdx_ref[...], rdy_ref[...], rdz_ref[...])
-  caps = len(sc['capsule_radius'])
+class _Frame(NamedTuple):
+  """One world's per-frame quantities inside the kernel (render._Frame's): the camera and spot
+  light positions, the headlight direction, each capsule's segment and radius, and the
+  per-capsule constants that a hit carries (`_nearest`)."""
+  ro: tuple
+  light_pos: tuple
+  head_dir: tuple
+  segments: list
+  radii: list
+  per_capsule: dict
+  shadows: bool
+
+
+def _frame(sc: dict, frame_ref, shadows: bool) -> _Frame:
+  """The _Frame of frame_ref: [1 + 2G, 3] flattened, the tracked COM, then each capsule's
+  segment end points a, b."""
   vec = lambda i: tuple(frame_ref[3 * i + k] for k in range(3))
   com = vec(0)
-  segments = [(vec(1 + 2 * g), vec(2 + 2 * g)) for g in range(caps)]
+  segments = [(vec(1 + 2 * g), vec(2 + 2 * g)) for g in range(len(sc['capsule_radius']))]
   radii = sc['capsule_radius']
   ro = _add(com, sc['cam_offset'])
   light_pos = _add(com, sc['light_offset'])
@@ -153,78 +166,102 @@ def _kernel(sc: dict, shadows: bool, reflection: bool, frame_ref, rdx_ref, rdy_r
   per_capsule = {'a': [s[0] for s in segments], 'b': [s[1] for s in segments],
                  'radius': radii, 'rgb': rgb, 'specular': sc['capsule_specular'],
                  'shininess': sc['capsule_shininess']}
+  return _Frame(ro, light_pos, head_dir, segments, radii, per_capsule, shadows)
 
-  def occluded(points, own):
-    if not shadows:
-      return jnp.zeros_like(points[0])
-    to_point = _sub(points, light_pos)
-    dist = jnp.sqrt(_dot(to_point, to_point))
-    d = _scale(to_point, 1.0 / dist)
-    nearest = jnp.full_like(dist, FAR)
-    for g, ((a, b), r) in enumerate(zip(segments, radii)):
-      t = _capsule_hit(light_pos, d, a, b, r, 1e-4)
-      nearest = jnp.minimum(nearest, jnp.where(own == g, FAR, t))
-    return (nearest < dist - 1e-4).astype(jnp.float32)
 
-  def capsule_normal(p, a, b, radius):
-    ba = _sub(b, a)
-    pa = _sub(p, a)
-    h = jnp.clip(_dot(pa, ba) / jnp.maximum(_dot(ba, ba), 1e-12), 0.0, 1.0)
-    return _scale(_sub(pa, _scale(ba, h)), 1.0 / radius)
+def _occluded(f: _Frame, points, own):
+  """render._occluded: 1 where a capsule other than `own` lies between the points and the
+  spot light."""
+  if not f.shadows:
+    return jnp.zeros_like(points[0])
+  to_point = _sub(points, f.light_pos)
+  dist = jnp.sqrt(_dot(to_point, to_point))
+  d = _scale(to_point, 1.0 / dist)
+  nearest = jnp.full_like(dist, FAR)
+  for g, ((a, b), r) in enumerate(zip(f.segments, f.radii)):
+    t = _capsule_hit(f.light_pos, d, a, b, r, 1e-4)
+    nearest = jnp.minimum(nearest, jnp.where(own == g, FAR, t))
+  return (nearest < dist - 1e-4).astype(jnp.float32)
 
-  def shade(p, n, v, diffuse, specular, shininess, shadowed):
-    ambient = [ha + la for ha, la in zip(sc['head_ambient'], sc['light_ambient'])]
-    color = tuple(am * d for am, d in zip(ambient, diffuse))
-    color = _add(color, _blinn_phong(n, head_dir, v, diffuse, specular, shininess,
-                                     sc['head_diffuse'], sc['head_specular']))
-    to_light = _normalize(_sub(light_pos, p))
-    cos_angle = -_dot(to_light, sc['light_dir'])
-    cone = jnp.where(cos_angle >= sc['light_cos_cutoff'],
-                     jnp.power(jnp.maximum(cos_angle, 0.0), sc['light_exponent']), 0.0)
-    spot = _blinn_phong(n, to_light, v, diffuse, specular, shininess,
-                        sc['light_diffuse'], sc['light_specular'])
-    return _add(color, _scale(spot, cone * (1.0 - shadowed)))
 
-  # The floor plane and its rectangle.
+def _capsule_normal(p, a, b, radius):
+  ba = _sub(b, a)
+  pa = _sub(p, a)
+  h = jnp.clip(_dot(pa, ba) / jnp.maximum(_dot(ba, ba), 1e-12), 0.0, 1.0)
+  return _scale(_sub(pa, _scale(ba, h)), 1.0 / radius)
+
+
+def _shade(sc: dict, f: _Frame, p, n, v, diffuse, specular, shininess, shadowed):
+  """render._shade: the headlight's and the (possibly shadowed) spot light's colour."""
+  ambient = [ha + la for ha, la in zip(sc['head_ambient'], sc['light_ambient'])]
+  color = tuple(am * d for am, d in zip(ambient, diffuse))
+  color = _add(color, _blinn_phong(n, f.head_dir, v, diffuse, specular, shininess,
+                                   sc['head_diffuse'], sc['head_specular']))
+  to_light = _normalize(_sub(f.light_pos, p))
+  cos_angle = -_dot(to_light, sc['light_dir'])
+  cone = jnp.where(cos_angle >= sc['light_cos_cutoff'],
+                   jnp.power(jnp.maximum(cos_angle, 0.0), sc['light_exponent']), 0.0)
+  spot = _blinn_phong(n, to_light, v, diffuse, specular, shininess,
+                      sc['light_diffuse'], sc['light_specular'])
+  return _add(color, _scale(spot, cone * (1.0 - shadowed)))
+
+
+def _floor_hits(sc: dict, ro, rd):
+  """render._floor_hits: (t of the floor rectangle, FAR off it; the floor-plane points; which
+  rays meet the rectangle)."""
   t_floor = jnp.where(rd[2] < -1e-6, -ro[2] / jnp.minimum(rd[2], -1e-6), FAR)
   pf = _add(ro, _scale(rd, t_floor))
   lo, hi = sc['floor_lo'], sc['floor_hi']
   on_floor = ((t_floor < FAR) & (pf[0] >= lo[0]) & (pf[0] <= hi[0])
               & (pf[1] >= lo[1]) & (pf[1] <= hi[1]))
-  t_floor = jnp.where(on_floor, t_floor, FAR)
+  return jnp.where(on_floor, t_floor, FAR), pf, on_floor
 
-  # Primary rays: capsules, then the floor, then the sky.
-  t_cap, idx, cap = _nearest(ro, rd, segments, radii, 1e-4, per_capsule)
+
+def _primary(sc: dict, f: _Frame, rd, t_floor, pf):
+  """render._primary: (colour of the capsule or floor each ray sees, whether a capsule)."""
+  t_cap, idx, cap = _nearest(f.ro, rd, f.segments, f.radii, 1e-4, f.per_capsule)
   hit_cap = t_cap < t_floor
-
   half = 0.5 * sc['checker_period']
   check = jnp.floor(pf[0] / half) + jnp.floor(pf[1] / half)
   check = check - 2.0 * jnp.floor(check / 2.0)           # jnp's % 2 for floats
   albedo = _where(check == 0, tuple(sc['checker_rgb1']), tuple(sc['checker_rgb2']))
-  pc = _add(ro, _scale(rd, t_cap))
+  pc = _add(f.ro, _scale(rd, t_cap))
   p = _where(hit_cap, pc, pf)
   zero, one = jnp.zeros_like(t_cap), jnp.ones_like(t_cap)
-  nrm = _where(hit_cap, capsule_normal(pc, cap['a'], cap['b'], cap['radius']), (zero, zero, one))
+  nrm = _where(hit_cap, _capsule_normal(pc, cap['a'], cap['b'], cap['radius']), (zero, zero, one))
   view = _scale(rd, -1.0)
-  color = shade(p, nrm, view, _where(hit_cap, cap['rgb'], albedo),
-                jnp.where(hit_cap, cap['specular'], sc['floor_specular']),
-                jnp.where(hit_cap, cap['shininess'], sc['floor_shininess']),
-                occluded(p, jnp.where(hit_cap, idx, -1)))
+  color = _shade(sc, f, p, nrm, view, _where(hit_cap, cap['rgb'], albedo),
+                 jnp.where(hit_cap, cap['specular'], sc['floor_specular']),
+                 jnp.where(hit_cap, cap['shininess'], sc['floor_shininess']),
+                 _occluded(f, p, jnp.where(hit_cap, idx, -1)))
+  return color, hit_cap
+
+
+def _reflected(sc: dict, f: _Frame, rd, t_floor, hit_cap, color):
+  """render._reflected: `color` with the floor's reflection of the walker blended in."""
+  flip = lambda u: (u[0], u[1], -u[2])
+  mirrored_segments = [(flip(a), flip(b)) for a, b in f.segments]
+  t_m, idx_m, cap_m = _nearest(f.ro, rd, mirrored_segments, f.radii, t_floor, f.per_capsule)
+  mirror = ~hit_cap & (t_m < FAR)
+  pm = flip(_add(f.ro, _scale(rd, t_m)))
+  rd_m = flip(rd)
+  mirrored = _clip01(_shade(sc, f, pm, _capsule_normal(pm, cap_m['a'], cap_m['b'],
+                                                       cap_m['radius']),
+                            _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
+                            cap_m['shininess'], _occluded(f, pm, idx_m)))
+  refl = sc['floor_reflectance']
+  return _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)), color)
+
+
+def _kernel(sc: dict, shadows: bool, reflection: bool, frame_ref, rdx_ref, rdy_ref, rdz_ref,
+            skyr_ref, skyg_ref, skyb_ref, r_ref, g_ref, b_ref):
+  """One tile of one frame: render.render's steps on the tile's rays (frame_ref: `_frame`)."""
+  rd = (rdx_ref[...], rdy_ref[...], rdz_ref[...])
+  f = _frame(sc, frame_ref, shadows)
+  t_floor, pf, on_floor = _floor_hits(sc, f.ro, rd)
+  color, hit_cap = _primary(sc, f, rd, t_floor, pf)
   if reflection:
-    flip = lambda u: (u[0], u[1], -u[2])
-    mirrored_segments = [(flip(a), flip(b)) for a, b in segments]
-    t_m, idx_m, cap_m = _nearest(ro, rd, mirrored_segments, radii, t_floor, per_capsule)
-    mirror = ~hit_cap & (t_m < FAR)
-
-    pm = flip(_add(ro, _scale(rd, t_m)))
-    rd_m = flip(rd)
-    mirrored = _clip01(shade(pm, capsule_normal(pm, cap_m['a'], cap_m['b'], cap_m['radius']),
-                             _scale(rd_m, -1.0), cap_m['rgb'], cap_m['specular'],
-                             cap_m['shininess'], occluded(pm, idx_m)))
-    refl = sc['floor_reflectance']
-    color = _where(mirror, _add(_scale(_clip01(color), 1.0 - refl), _scale(mirrored, refl)),
-                   color)
-
+    color = _reflected(sc, f, rd, t_floor, hit_cap, color)
   sky = (skyr_ref[...], skyg_ref[...], skyb_ref[...])
   color = _clip01(_where(hit_cap | on_floor, color, sky))
   for ref, c in zip((r_ref, g_ref, b_ref), color):

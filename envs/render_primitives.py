@@ -14,7 +14,8 @@ the GPU alike:
 - mesh geoms drawn as a primitive fitted to the mesh's vertices (`fit_mesh`).
 
 The scene constants come from the `mujoco.MjModel` (`make_scene`, read as envs/render.py
-reads the walker's, through envs/raycast.py); the task passes per-frame poses. `tests/test_metaworld_reach.py` compares the frames with MuJoCo's own renders.
+reads the walker's, through envs/raycast.py); the task passes per-frame poses.
+`tests/test_metaworld_reach.py` compares the frames with MuJoCo's own renders.
 """
 
 from __future__ import annotations
