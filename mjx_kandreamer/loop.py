@@ -188,7 +188,9 @@ def due_updates(state: TrainState, cfg) -> int:
 def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
   """(params, key) -> (episode returns [num_envs], successes [num_envs] (bool: the task's
   success at any step; all False for a task without one), frames [steps, H, W, 3] of env 0 or
-  None): one full episode per environment with the sampled policy, on separate environments."""
+  None): one full episode per environment with the sampled policy, on separate environments.
+  The scan runs the time limit's steps; an episode that ends sooner (a terminal state) counts
+  up to its last step, not the episode that the auto-reset starts after it."""
   steps = env.agent_steps_per_episode
 
   def evaluate(params, key):
@@ -196,16 +198,21 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
     env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
 
     def body(carry, k):
-      env_state, policy_carry, returns = carry
+      env_state, policy_carry, returns, success, running = carry
       action, policy_carry = agent.policy(params, policy_carry, env_state.obs,
                                           env_state.info['is_first'], k)
       frame = env_state.obs[0] if record_video else None
       env_state = jax.vmap(env.step)(env_state, jnp.clip(action, -1.0, 1.0))
-      return (env_state, policy_carry, returns + env_state.reward), frame
+      returns = returns + jnp.where(running, env_state.reward, 0.0)
+      success = jnp.where(running, env_state.info['episode_success'], success)
+      running = running & ~env_state.info['is_last']
+      return (env_state, policy_carry, returns, success, running), frame
 
-    init = (env_state, agent.initial_carry(num_envs), jnp.zeros((num_envs,), jnp.float32))
-    (env_state, _, returns), frames = jax.lax.scan(body, init, jax.random.split(k_run, steps))
-    return returns, env_state.info['episode_success'], frames
+    zeros = jnp.zeros((num_envs,), jnp.float32)
+    init = (env_state, agent.initial_carry(num_envs), zeros, zeros > 0, zeros == 0)
+    (_, _, returns, success, _), frames = jax.lax.scan(body, init,
+                                                       jax.random.split(k_run, steps))
+    return returns, success, frames
 
   return evaluate
 

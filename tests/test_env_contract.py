@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import PixelEnv
+from mjx_kandreamer import loop
 
 
 @flax.struct.dataclass
@@ -103,3 +104,31 @@ def test_episode_success_is_success_at_any_step_and_resets_with_the_episode():
                                                                False]
   _, rows = _run(Line(), [0.5] * 3)
   assert not Line.has_success and not any(bool(s.info['episode_success']) for s in rows)
+
+
+class _Constant:
+  """A stand-in for the agent's policy: the same action at every step, no state."""
+
+  def __init__(self, action):
+    self.action = action
+
+  def initial_carry(self, n):
+    return jnp.zeros((n,))
+
+  def policy(self, params, carry, obs, is_first, key):
+    return jnp.full((obs.shape[0], 1), self.action), carry
+
+
+def test_evaluation_counts_one_episode_even_when_a_terminal_ends_it_early():
+  # Action 1: +2 a step, terminal at qpos 4 after two of the time limit's four steps; the
+  # auto-reset's next episode (reward 2 at its first step) is not counted.
+  returns, success, frames = jax.jit(loop.make_evaluate(_Constant(1.0), Line(), 3,
+                                                        record_video=True))(None,
+                                                                            jax.random.PRNGKey(0))
+  np.testing.assert_allclose(returns, [4.0] * 3)
+  assert frames.shape == (4, 2, 2, 3) and not bool(success.any())
+  # Without a terminal the whole time limit counts; success is the episode's, at its end.
+  returns, success, _ = jax.jit(loop.make_evaluate(_Constant(0.1), Reach(), 2))(
+      None, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(returns, [0.8] * 2, atol=1e-6)
+  assert bool(success.all())
