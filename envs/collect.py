@@ -36,7 +36,8 @@ def make_policy(name, action_size):
 
 
 def collect(env, policy, num_envs, num_steps, seed=0):
-  """Runs the batch for num_steps agent steps on the device; returns numpy arrays."""
+  """Runs the batch for num_steps agent steps on the device: (numpy records, physics resets,
+  seconds stepping, seconds compiling)."""
   key_reset, key_act = jax.random.split(jax.random.PRNGKey(seed))
 
   @jax.jit
@@ -56,11 +57,12 @@ def collect(env, policy, num_envs, num_steps, seed=0):
     state, records = jax.lax.scan(body, state, inputs)
     return records, state.metrics['physics_resets']
 
-  jax.block_until_ready(run(key_reset, key_act))        # compile
   t0 = time.perf_counter()
-  records, resets = jax.block_until_ready(run(key_reset, key_act))
-  seconds = time.perf_counter() - t0
-  return jax.tree_util.tree_map(np.asarray, records), int(np.sum(resets)), seconds
+  compiled = run.lower(key_reset, key_act).compile()   # compiled once, run once
+  t1 = time.perf_counter()
+  records, resets = jax.block_until_ready(compiled(key_reset, key_act))
+  seconds = time.perf_counter() - t1
+  return jax.tree_util.tree_map(np.asarray, records), int(np.sum(resets)), seconds, t1 - t0
 
 
 def main(argv=None):
@@ -90,15 +92,15 @@ def main(argv=None):
   env = envs.make(args.env, action_repeat=args.action_repeat, image_size=args.image_size,
                   render_backend=args.render_backend)
   policy = make_policy(args.policy, env.action_size)
-  records, resets, seconds = collect(env, policy, args.num_envs, args.steps, args.seed)
+  records, resets, seconds, compile_s = collect(env, policy, args.num_envs, args.steps, args.seed)
   episode_returns = records.pop('episode_return')[records['is_last']]
   tmp = args.out + '.tmp.npz'
   np.savez_compressed(tmp, **records)
   os.replace(tmp, args.out)
   frames = args.num_envs * args.steps
-  print(f'{frames} agent steps ({frames * env.action_repeat} env frames) in {seconds:.2f} s: '
-        f'{frames / seconds:.0f} agent steps/s, {frames * env.action_repeat / seconds:.0f} env frames/s '
-        f'on {jax.devices()[0].platform}')
+  print(f'{frames} agent steps ({frames * env.action_repeat} env frames) in {seconds:.2f} s '
+        f'after {compile_s:.1f} s compiling: {frames / seconds:.0f} agent steps/s, '
+        f'{frames * env.action_repeat / seconds:.0f} env frames/s on {jax.devices()[0].platform}')
   if len(episode_returns):
     print(f'{len(episode_returns)} episodes finished: return mean {episode_returns.mean():.1f}, '
           f'min {episode_returns.min():.1f}, max {episode_returns.max():.1f}')

@@ -23,5 +23,5 @@ def walker_frames():
   import envs
   from envs import collect
   env = envs.make('walker_walk', image_size=64)
-  data, _, _ = collect.collect(env, collect.make_policy('sine', env.action_size), 4, 17, seed=3)
+  data, _, _, _ = collect.collect(env, collect.make_policy('sine', env.action_size), 4, 17, seed=3)
   return {k: np.swapaxes(v, 0, 1) for k, v in data.items() if k != 'episode_return'}

@@ -10,7 +10,7 @@ def test_collect_writes_dataset(tmp_path, capsys):
   collect.main(['--num-envs', '2', '--steps', '10', '--image-size', '8', '--action-repeat', '250',
                 '--policy', 'sine', '--out', str(out)])
   text = capsys.readouterr().out
-  assert 'agent steps/s' in text and 'episodes finished' in text
+  assert 'agent steps/s' in text and 'episodes finished' in text and 's compiling' in text
   data = np.load(out)
   assert data['image'].shape == (10, 2, 8, 8, 3) and data['image'].dtype == np.uint8
   assert data['action'].shape == (10, 2, 6)
