@@ -37,7 +37,7 @@ def render_loop(env, states, length: int):
   return jax.lax.scan(body, jnp.zeros((), jnp.int32), None, length=length)[1]
 
 
-def main():
+def _args(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--env', default='walker_walk')
   p.add_argument('--sizes', type=int, nargs='+', default=[1, 16, 256])
@@ -60,46 +60,44 @@ def main():
   p.add_argument('--hlo', default=None, metavar='DIR',
                  help="write each (size, part)'s optimised HLO to DIR/SIZE_PART.hlo.txt: what "
                       "a trace's fusion names compute")
-  args = p.parse_args()
+  return p.parse_args(argv)
 
+
+def _make_env(args):
+  """envs.make with the solver, precision and render options of the command line."""
   solver = {k: v for k, v in (('solver_iterations', args.solver_iterations),
                               ('ls_iterations', args.ls_iterations)) if v is not None}
   if args.matmul_precision is not None:
     solver['matmul_precision'] = matmul_precision_option(args.matmul_precision)
-  env = envs.make(args.env, render_backend=args.render_backend, **solver)
-  dev, rev = device_name(), commit()
-  base = dict(bench='env', env=args.env, device=dev, commit=rev,
-              date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
-              solver_iterations=int(env.mj_model.opt.iterations),
-              ls_iterations=int(env.mj_model.opt.ls_iterations),
-              matmul_precision=str(env.matmul_precision), render_backend=args.render_backend)
-  print(f'# device: {dev}  commit: {rev}  solver iterations {base["solver_iterations"]}, '
-        f'ls {base["ls_iterations"]}, matmul precision {base["matmul_precision"]}, '
-        f'render {args.render_backend}')
-  print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
+  return envs.make(args.env, render_backend=args.render_backend, **solver)
 
-  def run_render(states):
-    return render_loop(env, states, args.scan)
 
+def _parts(env, scan: int) -> dict:
+  """{part: jitted function of the batched reset states (and a key)}: `scan` renders, physics
+  steps, or whole env steps in one lax.scan."""
   def run_physics(states, key):
-    def body(carry, k):
-      data = carry
+    def body(data, k):
       a = jax.random.uniform(k, (data.qpos.shape[0], env.action_size), minval=-1, maxval=1)
       data, r = jax.vmap(env.physics_step)(data, a)
       return data, r.sum()
-    return jax.lax.scan(body, states.pipeline_state, jax.random.split(key, args.scan))
+    return jax.lax.scan(body, states.pipeline_state, jax.random.split(key, scan))
 
   def run_step(states, key):
     def body(s, k):
       a = jax.random.uniform(k, (s.reward.shape[0], env.action_size), minval=-1, maxval=1)
       s = jax.vmap(env.step)(s, a)
       return s, jnp.sum(s.obs, dtype=jnp.int32)
-    return jax.lax.scan(body, states, jax.random.split(key, args.scan))
+    return jax.lax.scan(body, states, jax.random.split(key, scan))
 
-  fns = {'render': jax.jit(run_render), 'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}
-  reset = jax.jit(jax.vmap(env.reset))
-  # Everything compiles first, then everything is timed: beside other benchmark processes
-  # (together.sh) no compile of this one then runs while any of them times.
+  return {'render': jax.jit(lambda states: render_loop(env, states, scan)),
+          'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}
+
+
+def _compiled(env, args) -> list:
+  """(size, part, compiled, call args) of every timed program, all compiled before any is
+  timed: beside other benchmark processes (together.sh) no compile of this one then runs
+  while any of them times. Writes each one's HLO with --hlo."""
+  fns, reset = _parts(env, args.scan), jax.jit(jax.vmap(env.reset))
   runs = []
   for n in args.sizes:
     states = reset(jax.random.split(jax.random.PRNGKey(n), n))
@@ -110,11 +108,27 @@ def main():
         os.makedirs(args.hlo, exist_ok=True)
         with open(os.path.join(args.hlo, f'{n}_{part}.hlo.txt'), 'w') as f:
           f.write(runs[-1][2].as_text())
+  return runs
+
+
+def main(argv=None):
+  args = _args(argv)
+  env = _make_env(args)
+  dev, rev = device_name(), commit()
+  base = dict(bench='env', env=args.env, device=dev, commit=rev,
+              date=datetime.date.today().isoformat(), action_repeat=env.action_repeat,
+              solver_iterations=int(env.mj_model.opt.iterations),
+              ls_iterations=int(env.mj_model.opt.ls_iterations),
+              matmul_precision=str(env.matmul_precision), render_backend=args.render_backend)
+  print(f'# device: {dev}  commit: {rev}  solver iterations {base["solver_iterations"]}, '
+        f'ls {base["ls_iterations"]}, matmul precision {base["matmul_precision"]}, '
+        f'render {args.render_backend}')
+  print(f'{"part":8s} {"envs":>6s} {"frames/s":>12s} {"ms/call":>9s}')
+  runs = _compiled(env, args)
   latency_n = args.latency_envs
-  latency_args = (reset(jax.random.split(jax.random.PRNGKey(0), latency_n)),
+  latency_args = (jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), latency_n)),
                   jnp.zeros((latency_n, env.action_size)))
   step = jax.jit(jax.vmap(env.step)).lower(*latency_args).compile()
-
   with timing_lock():
     for n, part, compiled, call_args in runs:
       med, times = time_fn(compiled, *call_args, repeats=args.repeats)

@@ -26,49 +26,109 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None):
+def _programs(cfg, seeds: int, iterations: int, total_steps: int):
+  """(agent, env, initial state, jitted loop call, jitted host-driven update or None) as
+  train.py builds them, vmapped over a leading seed axis where seeds > 1."""
   import jax
-  import jax.numpy as jnp
-  from benchmarks.common import device_name, device_trace, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
-  from mjx_kandreamer import config, loop
+  from mjx_kandreamer import loop
   from mjx_kandreamer.trainer import make_env
-  cfg = config.load(name, overrides)
-  t = cfg.train
   env = make_env(cfg)
   agent = agent_lib.Agent(cfg, env.action_size)
-  length, min_steps = loop.window(cfg)
-  warm_calls = math.ceil(max(length, min_steps / t.num_envs) / iterations) + 1
-  total = (warm_calls + calls) * iterations * t.num_envs
-  capacity = loop.replay_capacity(cfg, total)
-  if seeds < 1:
-    raise SystemExit(f'--seeds {seeds}: must be at least 1')
+  capacity = loop.replay_capacity(cfg, total_steps)
   batched = jax.vmap if seeds > 1 else (lambda f: f)
-  # One key per seed along the leading axis, or a plain key for one seed.
-  keys = lambda i: (jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1
-                    else jax.random.PRNGKey(i))
-  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(keys(0))
+  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(
+      _keys(0, seeds))
   fused = cfg.impl.fuse_updates
   step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iterations, fused)),
                  donate_argnums=0)
   update_step = (None if fused else
                  jax.jit(batched(loop.make_update_step(agent, cfg)), donate_argnums=0))
+  return env, state, step, update_step
+
+
+def _keys(i: int, seeds: int):
+  """One key per seed along the leading axis, or a plain key for one seed."""
+  import jax
+  return jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1 else jax.random.PRNGKey(i)
+
+
+def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int) -> float:
+  """Median seconds of `iterations` vmapped env steps alone (random actions, every pixel
+  summed so that none is skipped) in one jitted scan: the environment's share of a call."""
+  import jax
+  import jax.numpy as jnp
+  n = cfg.train.num_envs
+
+  def env_only(s, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (n, env.action_size), minval=-1, maxval=1)
+      s = jax.vmap(env.step)(s, a)
+      return s, jnp.sum(s.obs, dtype=jnp.int32)
+    return jax.lax.scan(body, s, jax.random.split(key, iterations))
+
+  env_fn = jax.jit(jax.vmap(env_only) if seeds > 1 else env_only)
+  times = []
+  for i in range(repeats + 1):
+    k = _keys(i, seeds)
+    t0 = time.perf_counter()
+    jax.block_until_ready(env_fn(env_state, k))
+    times.append(time.perf_counter() - t0)
+  return statistics.median(times[1:])
+
+
+def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates, env_s):
+  """The JSON line: FPS(Pol.), FPS(Trn.), updates/s, the env's share, per seed too."""
+  import jax
+  from benchmarks.common import device_name, peak_gib
+  t = cfg.train
+  med = statistics.median(times)
+  n_up = statistics.median(updates) * seeds           # over all seeds
+  frames = iterations * t.num_envs * cfg.env.action_repeat * seeds
+  record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
+                seeds=seeds, num_envs=t.num_envs, iterations=iterations, calls=calls,
+                fused=cfg.impl.fuse_updates, train_ratio=t.train_ratio,
+                compile_s=round(compile_s, 1), call_s=round(med, 3), updates_per_call=n_up,
+                fps_policy=round(frames / med, 1),
+                fps_policy_per_seed=round(frames / seeds / med, 1),
+                fps_train=round(n_up * t.batch_size * t.batch_length / med, 1),
+                updates_per_s=round(n_up / med, 2),
+                env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
+                ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
+  peak = peak_gib()
+  if peak is not None:
+    record['peak_gib'] = peak
+  return record
+
+
+def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None):
+  """Compiles the loop call, runs it until the replay is ready and one call has trained,
+  times `calls` calls, then the env alone; the JSON line (`_record`)."""
+  import jax
+  from benchmarks.common import device_trace, timing_lock
+  from mjx_kandreamer import config, loop
+  if seeds < 1:
+    raise SystemExit(f'--seeds {seeds}: must be at least 1')
+  cfg = config.load(name, overrides)
+  length, min_steps = loop.window(cfg)
+  warm_calls = math.ceil(max(length, min_steps / cfg.train.num_envs) / iterations) + 1
+  env, state, step, update_step = _programs(
+      cfg, seeds, iterations, (warm_calls + calls) * iterations * cfg.train.num_envs)
   first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)
+  t0 = time.perf_counter()
+  step = step.lower(state).compile()
+  compile_s = time.perf_counter() - t0
+  if hlo_out:                      # the optimised program, for trace_summary.py --hlo
+    with open(hlo_out, 'w') as f:
+      f.write(step.as_text())
 
   def call(state):
     state, sums = step(state)
-    if not fused:
+    if update_step is not None:
       for _ in range(loop.due_updates(state, cfg)):
         state, sums = update_step(state, sums)
     return state, jax.device_get(sums)
 
-  t0 = time.perf_counter()
-  compiled = step.lower(state).compile()
-  compile_s = time.perf_counter() - t0
-  step = compiled
-  if hlo_out:                      # the optimised program, for trace_summary.py --hlo
-    with open(hlo_out, 'w') as f:
-      f.write(compiled.as_text())
   with timing_lock():               # the device is shared with other benchmark processes
     for _ in range(warm_calls):
       state, sums = call(state)
@@ -83,39 +143,9 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
     if trace_dir:                  # one more call, traced
       with device_trace(trace_dir):
         state, sums = call(state)
-
-    def env_only(s, key):
-      def body(s, k):
-        a = jax.random.uniform(k, (t.num_envs, env.action_size), minval=-1, maxval=1)
-        s = jax.vmap(env.step)(s, a)
-        return s, jnp.sum(s.obs, dtype=jnp.int32)      # every pixel: none can be skipped
-      return jax.lax.scan(body, s, jax.random.split(key, iterations))
-    env_fn = jax.jit(batched(env_only))
-    env_times = []
-    for i in range(max(3, calls) + 1):
-      k = keys(i)
-      t0 = time.perf_counter()
-      jax.block_until_ready(env_fn(state.env_state, k))
-      env_times.append(time.perf_counter() - t0)
-    env_s = statistics.median(env_times[1:])
-
-  med = statistics.median(times)
-  n_up = statistics.median(updates) * seeds           # over all seeds
-  frames = iterations * t.num_envs * cfg.env.action_repeat * seeds
-  record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
-                seeds=seeds, num_envs=t.num_envs, iterations=iterations, calls=calls, fused=fused,
-                train_ratio=t.train_ratio, compile_s=round(compile_s, 1),
-                call_s=round(med, 3), updates_per_call=n_up,
-                fps_policy=round(frames / med, 1),
-                fps_policy_per_seed=round(frames / seeds / med, 1),
-                fps_train=round(n_up * t.batch_size * t.batch_length / med, 1),
-                updates_per_s=round(n_up / med, 2),
-                env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
-                ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
-  peak = peak_gib()
-  if peak is not None:
-    record['peak_gib'] = peak
-  return record
+    env_s = _env_seconds(env, cfg, state.env_state, seeds, iterations, max(3, calls))
+  return _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates,
+                 env_s)
 
 
 def main(argv=None):

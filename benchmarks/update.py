@@ -50,45 +50,73 @@ def scan_inputs(agent, cfg, seed: int = 0):
   return params, start, prev, obs, embed
 
 
-def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
+def _timed(compiled, state, batch, keys, repeats: int, queue: int):
+  """(state, last metrics, seconds of each synchronised single update, seconds per update of
+  `queue` queued ones) after 3 warm updates."""
   import jax
-  from benchmarks.common import device_name, device_trace, peak_gib, timing_lock
+  for i in range(3):
+    state, metrics, _ = compiled(state, batch, keys[i])
+  jax.block_until_ready(state)
+  times = []
+  for i in range(repeats):
+    t0 = time.perf_counter()
+    state, metrics, _ = compiled(state, batch, keys[3 + i])
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  for i in range(queue):
+    state, metrics, _ = compiled(state, batch, keys[3 + repeats + i])
+  jax.block_until_ready(state)
+  return state, metrics, times, (time.perf_counter() - t0) / queue
+
+
+def _scan_ms(agent, state, batch, queue: int) -> float:
+  """ms per update inside one jitted lax.scan over `queue` updates (the fused loop's form),
+  timed on its second call."""
+  import jax
+
+  def many(state, keys):
+    def body(s, k):
+      s, m, _ = agent.update(s, batch, k)
+      return s, m['loss/total']
+    return jax.lax.scan(body, state, keys)
+
+  keys = jax.random.split(jax.random.PRNGKey(4), queue)
+  c = jax.jit(many, donate_argnums=0).lower(state, keys).compile()
+  state, _ = c(state, keys)
+  jax.block_until_ready(state)
+  t0 = time.perf_counter()
+  state, _ = c(state, keys)
+  jax.block_until_ready(state)
+  return round(1e3 * (time.perf_counter() - t0) / queue, 2)
+
+
+def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None):
+  """Compiles one update at the config's sizes and times it (the module docstring's figures);
+  with `trace_dir` a device trace of 3 queued updates."""
+  import jax
+  from benchmarks.common import action_size, device_name, device_trace, peak_gib, timing_lock
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
   cfg = config.load(name, overrides)
-  from benchmarks.common import action_size
   agent = agent_lib.Agent(cfg, action_size(cfg))
   state = jax.jit(agent.init_state)(jax.random.PRNGKey(0))
   batch = fake_batch(cfg, jax.random.PRNGKey(1), agent.action_size)
-  update = jax.jit(agent.update, donate_argnums=0)
   t0 = time.perf_counter()
-  compiled = update.lower(state, batch, jax.random.PRNGKey(2)).compile()
+  compiled = jax.jit(agent.update, donate_argnums=0).lower(
+      state, batch, jax.random.PRNGKey(2)).compile()
   compile_s = time.perf_counter() - t0
   if hlo_out:                      # the optimised program: count kernels per step offline
     with open(hlo_out, 'w') as f:
       f.write(compiled.as_text())
   with timing_lock():                # the timed part: one process at a time on the device
     keys = jax.random.split(jax.random.PRNGKey(3), repeats + queue + 3)
-    for i in range(3):
-      state, metrics, _ = compiled(state, batch, keys[i])
-    jax.block_until_ready(state)
-    finite = bool(metrics['opt/finite'])
-    times = []
-    for i in range(repeats):
-      t0 = time.perf_counter()
-      state, metrics, _ = compiled(state, batch, keys[3 + i])
-      jax.block_until_ready(metrics)
-      times.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    for i in range(queue):
-      state, metrics, _ = compiled(state, batch, keys[3 + repeats + i])
-    jax.block_until_ready(state)
-    queued = (time.perf_counter() - t0) / queue
+    state, metrics, times, queued = _timed(compiled, state, batch, keys, repeats, queue)
     record = dict(config=name, overrides=list(overrides), device=device_name(),
                   jax=jax.__version__, compile_s=round(compile_s, 1),
                   single_ms=round(1e3 * statistics.median(times), 2),
                   single_min_ms=round(1e3 * min(times), 2), queued_ms=round(1e3 * queued, 2),
-                  repeats=repeats, queue=queue, finite=finite,
+                  repeats=repeats, queue=queue, finite=bool(metrics['opt/finite']),
                   batch=[cfg.train.batch_size, cfg.train.batch_length + cfg.train.replay_context],
                   horizon=cfg.ac.imag_horizon, dtype=cfg.impl.compute_dtype)
     if trace_dir:                    # 3 queued updates
@@ -97,20 +125,7 @@ def run_one(name, overrides, repeats, queue, scan, trace_dir=None, hlo_out=None)
           state, metrics, _ = compiled(state, batch, keys[i])
         jax.block_until_ready(state)
     if scan:
-      def many(state, keys):
-        def body(s, k):
-          s, m, _ = agent.update(s, batch, k)
-          return s, m['loss/total']
-        return jax.lax.scan(body, state, keys)
-      many = jax.jit(many, donate_argnums=0)
-      scan_keys = jax.random.split(jax.random.PRNGKey(4), queue)
-      c = many.lower(state, scan_keys).compile()
-      state, _ = c(state, scan_keys)
-      jax.block_until_ready(state)
-      t0 = time.perf_counter()
-      state, _ = c(state, scan_keys)
-      jax.block_until_ready(state)
-      record['scan_ms'] = round(1e3 * (time.perf_counter() - t0) / queue, 2)
+      record['scan_ms'] = _scan_ms(agent, state, batch, queue)
   peak = peak_gib()
   if peak is not None:
     record['peak_gib'] = peak
