@@ -17,6 +17,11 @@ import numpy as np
 FAR = 1e6
 
 
+def f32(x):
+  """A float32 device array of a scene constant (numbers, lists or NumPy arrays)."""
+  return jnp.asarray(np.asarray(x, dtype=np.float32))
+
+
 def dot(a, b):
   """Dot product over the last axis (3 wide), written out as products and sums: a reduction
   would end XLA's fusion and send each [rays, primitives] intermediate to memory."""

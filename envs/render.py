@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 
 from envs import raycast
-from envs.raycast import dot, normalize
+from envs.raycast import dot, f32, normalize
 
 FAR = raycast.FAR
 
@@ -126,18 +126,18 @@ def _camera_and_light(model: mujoco.MjModel, camera: str) -> dict:
   vis = model.vis.headlight
   return dict(
       track_body=jnp.asarray(np.int32(body)),
-      cam_offset=_f32(data.cam_xpos[cam] - data.subtree_com[body]),
-      cam_mat=_f32(data.cam_xmat[cam].reshape(3, 3)),
-      tan_half_fovy=_f32(raycast.tan_half_fovy(model, cam)),
-      light_offset=_f32(data.light_xpos[0] - data.subtree_com[model.light_bodyid[0]]),
-      light_dir=_f32(model.light_dir0[0] / np.linalg.norm(model.light_dir0[0])),
-      light_cos_cutoff=_f32(np.cos(np.deg2rad(model.light_cutoff[0]))),
-      light_exponent=_f32(model.light_exponent[0]),
-      light_diffuse=_f32(model.light_diffuse[0]),
-      light_specular=_f32(model.light_specular[0]),
-      light_ambient=_f32(model.light_ambient[0]),
-      head_ambient=_f32(vis.ambient), head_diffuse=_f32(vis.diffuse),
-      head_specular=_f32(vis.specular))
+      cam_offset=f32(data.cam_xpos[cam] - data.subtree_com[body]),
+      cam_mat=f32(data.cam_xmat[cam].reshape(3, 3)),
+      tan_half_fovy=f32(raycast.tan_half_fovy(model, cam)),
+      light_offset=f32(data.light_xpos[0] - data.subtree_com[model.light_bodyid[0]]),
+      light_dir=f32(model.light_dir0[0] / np.linalg.norm(model.light_dir0[0])),
+      light_cos_cutoff=f32(np.cos(np.deg2rad(model.light_cutoff[0]))),
+      light_exponent=f32(model.light_exponent[0]),
+      light_diffuse=f32(model.light_diffuse[0]),
+      light_specular=f32(model.light_specular[0]),
+      light_ambient=f32(model.light_ambient[0]),
+      head_ambient=f32(vis.ambient), head_diffuse=f32(vis.diffuse),
+      head_specular=f32(vis.specular))
 
 
 def _floor(model: mujoco.MjModel) -> dict:
@@ -154,12 +154,12 @@ def _floor(model: mujoco.MjModel) -> dict:
   half = np.array([model.geom_size[floor, 0], model.geom_size[floor, 1]])
   centre = model.geom_pos[floor, :2]
   return dict(
-      floor_lo=_f32(centre - half), floor_hi=_f32(centre + half),
-      checker_rgb1=_f32(checker[h // 4, w // 4] * rgb),
-      checker_rgb2=_f32(checker[h // 4, 3 * w // 4] * rgb),
-      checker_period=_f32(2.0 / model.mat_texrepeat[mat, 0]),
-      floor_specular=_f32(specular), floor_shininess=_f32(shininess),
-      floor_reflectance=_f32(reflectance))
+      floor_lo=f32(centre - half), floor_hi=f32(centre + half),
+      checker_rgb1=f32(checker[h // 4, w // 4] * rgb),
+      checker_rgb2=f32(checker[h // 4, 3 * w // 4] * rgb),
+      checker_period=f32(2.0 / model.mat_texrepeat[mat, 0]),
+      floor_specular=f32(specular), floor_shininess=f32(shininess),
+      floor_reflectance=f32(reflectance))
 
 
 def _capsules(model: mujoco.MjModel) -> dict:
@@ -168,21 +168,17 @@ def _capsules(model: mujoco.MjModel) -> dict:
   mats = [_geom_material(model, g) for g in ids]
   return dict(
       capsule_ids=jnp.asarray(np.array(ids, dtype=np.int32)),
-      capsule_radius=_f32(model.geom_size[ids, 0]),
-      capsule_half=_f32(model.geom_size[ids, 1]),
-      capsule_rgb=_f32([m[0] for m in mats]),
-      capsule_specular=_f32([m[1] for m in mats]),
-      capsule_shininess=_f32([m[2] for m in mats]))
-
-
-def _f32(x):
-  return jnp.asarray(np.asarray(x, dtype=np.float32))
+      capsule_radius=f32(model.geom_size[ids, 0]),
+      capsule_half=f32(model.geom_size[ids, 1]),
+      capsule_rgb=f32([m[0] for m in mats]),
+      capsule_specular=f32([m[1] for m in mats]),
+      capsule_shininess=f32([m[2] for m in mats]))
 
 
 def make_scene(model: mujoco.MjModel, options: RenderOptions) -> Scene:
   """Reads every constant the ray caster needs from `model`."""
   return Scene(**_capsules(model), **_camera_and_light(model, options.camera), **_floor(model),
-               sky_table=_f32(_sky_table(model)))
+               sky_table=f32(_sky_table(model)))
 
 
 def _capsule_hits(origin, rd, a, b, radius, t_min):

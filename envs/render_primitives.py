@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from envs import raycast
+from envs.raycast import f32
 
 FAR = raycast.FAR
 BOX, CYLINDER, SPHERE, CAPSULE, ELLIPSOID = 0, 1, 2, 3, 4
@@ -113,13 +114,15 @@ def _drawn(group, alpha) -> bool:
   return group <= 2 and alpha > 0
 
 
-def _geom_row(model, g: int, mesh_fit: str, rgb_overrides):
+def _geom_colour(model, g: int):
+  """(rgb, specular, shininess) of geom g."""
+  return raycast.material(model, model.geom_rgba[g], model.geom_matid[g], textured=True)[:3]
+
+
+def _geom_row(model, g: int, mesh_fit: str):
   """(kind, source 0, g, local_pos, local_mat, size, rgb, specular, shininess) of drawn geom
   g, None for a mesh too sparse to draw as a solid; ValueError for a type not drawn."""
-  rgb, spec, shin, _ = raycast.material(model, model.geom_rgba[g], model.geom_matid[g],
-                                        textured=True)
-  if rgb_overrides and g in rgb_overrides:
-    rgb = np.asarray(rgb_overrides[g], np.float64)
+  rgb, spec, shin = _geom_colour(model, g)
   gtype = int(model.geom_type[g])
   if gtype == int(mujoco.mjtGeom.mjGEOM_MESH):
     mid = model.geom_dataid[g]
@@ -144,7 +147,7 @@ def _site_row(model, s: int):
   return SPHERE, 1, s, np.zeros(3), np.eye(3), model.site_size[s], rgb, spec, shin
 
 
-def _primitives(model, data, mesh_fit: str, rgb_overrides) -> dict:
+def _primitives(model, data, mesh_fit: str) -> dict:
   """The Scene's primitive columns and floor fields: every drawn geom and site, and the one
   floor plane."""
   rows, floors = [], []
@@ -154,23 +157,20 @@ def _primitives(model, data, mesh_fit: str, rgb_overrides) -> dict:
     if int(model.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_PLANE):
       floors.append(g)
     else:
-      rows.append(_geom_row(model, g, mesh_fit, rgb_overrides))
+      rows.append(_geom_row(model, g, mesh_fit))
   rows = [r for r in rows if r is not None]
   rows += [_site_row(model, s) for s in range(model.nsite)
            if _drawn(model.site_group[s], model.site_rgba[s, 3])]
   if len(floors) != 1:
     raise ValueError(f'the scene needs one floor plane; it has {len(floors)}')
   g = floors[0]
-  rgb, spec, shin, _ = raycast.material(model, model.geom_rgba[g], model.geom_matid[g],
-                                        textured=True)
-  if rgb_overrides and g in rgb_overrides:
-    rgb = np.asarray(rgb_overrides[g], np.float64)
+  rgb, spec, shin = _geom_colour(model, g)
   col = lambda i, dt=np.float32: jnp.asarray(np.array([r[i] for r in rows]), dt)
   return dict(kind=col(0, np.int32), source=col(1, np.int32), index=col(2, np.int32),
               local_pos=col(3), local_mat=col(4), size=col(5), rgb=col(6), specular=col(7),
-              shininess=col(8), floor_centre=_f32(data.geom_xpos[g]),
-              floor_half=_f32(model.geom_size[g, :2]), floor_rgb=_f32(rgb),
-              floor_specular=_f32(spec), floor_shininess=_f32(shin))
+              shininess=col(8), floor_centre=f32(data.geom_xpos[g]),
+              floor_half=f32(model.geom_size[g, :2]), floor_rgb=f32(rgb),
+              floor_specular=f32(spec), floor_shininess=f32(shin))
 
 
 def _camera_and_lights(model, data, camera: str) -> dict:
@@ -184,30 +184,24 @@ def _camera_and_lights(model, data, camera: str) -> dict:
     raise ValueError('the ray caster draws directional lights only')
   sky = raycast.skybox(model)
   return dict(
-      sky_rgb=_f32(np.zeros(3) if sky is None
+      sky_rgb=f32(np.zeros(3) if sky is None
                    else raycast.texture_pixels(model, sky).reshape(-1, 3).mean(0)),
-      cam_pos=_f32(data.cam_xpos[cam]), cam_mat=_f32(data.cam_xmat[cam].reshape(3, 3)),
-      tan_half_fovy=_f32(raycast.tan_half_fovy(model, cam)),
-      light_dir=_f32(data.light_xdir[lights]), light_diffuse=_f32(model.light_diffuse[lights]),
-      light_specular=_f32(model.light_specular[lights]),
+      cam_pos=f32(data.cam_xpos[cam]), cam_mat=f32(data.cam_xmat[cam].reshape(3, 3)),
+      tan_half_fovy=f32(raycast.tan_half_fovy(model, cam)),
+      light_dir=f32(data.light_xdir[lights]), light_diffuse=f32(model.light_diffuse[lights]),
+      light_specular=f32(model.light_specular[lights]),
       shadow_light=jnp.asarray(np.nonzero(model.light_castshadow[lights])[0], jnp.int32),
-      ambient=_f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
-      head_diffuse=_f32(model.vis.headlight.diffuse),
-      head_specular=_f32(model.vis.headlight.specular))
+      ambient=f32(model.vis.headlight.ambient + model.light_ambient[lights].sum(0)),
+      head_diffuse=f32(model.vis.headlight.diffuse),
+      head_specular=f32(model.vis.headlight.specular))
 
 
-def _f32(x):
-  return jnp.asarray(x, jnp.float32)
-
-
-def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid',
-               rgb_overrides=None) -> Scene:
+def make_scene(model: mujoco.MjModel, camera: str, mesh_fit: str = 'ellipsoid') -> Scene:
   """Reads the scene from `model`: every drawn geom and site, the floor plane, the camera
-  `camera` (a fixed one), the lights and the sky. `rgb_overrides` maps a geom id to the rgb
-  drawn for it instead of its material's (a textured geom whose mean is not its look)."""
+  `camera` (a fixed one), the lights and the sky."""
   data = mujoco.MjData(model)
   mujoco.mj_forward(model, data)
-  return Scene(**_primitives(model, data, mesh_fit, rgb_overrides),
+  return Scene(**_primitives(model, data, mesh_fit),
                **_camera_and_lights(model, data, camera))
 
 
