@@ -1,4 +1,5 @@
-"""The benchmark helpers that run offline: the trace summary on a hand-made trace."""
+"""The benchmark helpers that run offline (the trace summary on a hand-made trace, the HLO
+counts) and the goal benchmarks at the smoke sizes on the CPU."""
 
 import gzip
 import json
@@ -214,3 +215,15 @@ def test_trace_summary_cli_with_hlo(tmp_path, capsys):
   assert trace_summary.main([str(tmp_path), '--hlo', str(hlo), '--updates', '2']) == 0
   out = capsys.readouterr().out
   assert 'region (per update)' in out and 'scope (per update' in out
+
+
+def test_the_loop_and_update_benchmarks_run_and_report_their_figures():
+  """loop.py (two vmapped seeds) and update.py at the smoke sizes on the CPU: what a GPU call
+  runs, so that a broken one fails here and not on the device."""
+  from benchmarks import loop, update
+  row = loop.run_one('smoke', [], iterations=2, calls=1, seeds=2)
+  assert row['seeds'] == 2 and row['updates_per_call'] > 0 and row['fps_policy'] > 0
+  assert 0 < row['env_share'] < 1
+  assert row['fps_policy_per_seed'] * 2 == pytest.approx(row['fps_policy'], abs=0.2)  # 0.1-rounded
+  row = update.run_one('smoke', [], repeats=2, queue=2, scan=False)
+  assert row['finite'] and row['queued_ms'] > 0 and row['single_ms'] > 0
