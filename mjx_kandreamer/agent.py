@@ -31,7 +31,7 @@ import optax
 
 from mjx_kandreamer import dists, heads, optim
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer import rssm_fused
+from mjx_kandreamer import rssm_manual
 from mjx_kandreamer import nets
 from mjx_kandreamer.config import Config
 from mjx_kandreamer.nets import make_backbone
@@ -220,10 +220,10 @@ class Agent:
   # ---------------------------------------------------------------- losses
 
   def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
-    """The posterior scan as impl.observe_impl chooses: "manual" (rssm_fused.py, the
+    """The posterior scan as impl.observe_impl chooses: "manual" (rssm_manual.py, the
     hand-written backward) or "autodiff" (rssm.observe); the same function and gradient."""
     impl = self.cfg.impl
-    scan = rssm_fused.observe_fused if impl.observe_impl == 'manual' else rssm_lib.observe
+    scan = rssm_manual.observe_manual if impl.observe_impl == 'manual' else rssm_lib.observe
     return scan(self.rssm, {'params': rssm_params}, start, prev_actions, embed, is_first, key,
                 unroll=impl.observe_unroll)
 

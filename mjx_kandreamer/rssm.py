@@ -149,7 +149,7 @@ class RSSM(nn.Module):
 
   def embed_projection(self, embed):
     """e W_e + b of the first posterior layer (its embedding rows), float32, for any leading
-    shape: rssm_fused computes it for all steps before the scan."""
+    shape: rssm_manual computes it for all steps before the scan."""
     p = self.variables['params']['post_layers_0']['linear']['dense']
     return matmul(embed, p['kernel'][self.deter:], self.dtype) + p['bias']
 

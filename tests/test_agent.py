@@ -226,7 +226,7 @@ def test_baseline_init_follows_the_official_fans():
 
 def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frames):
   # impl.observe_impl changes how the posterior scan is differentiated, not what it computes:
-  # Agent.observe with "manual" (rssm_fused.observe_fused) gives the states, logits and
+  # Agent.observe with "manual" (rssm_manual.observe_manual) gives the states, logits and
   # gradients of "autodiff" (float32 smoke sizes).
   sizes = ('train.batch_size=2', 'train.batch_length=4', 'run.video_every=0')
   out = {}

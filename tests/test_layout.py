@@ -7,7 +7,7 @@ import re
 PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'mjx_kandreamer')
 # Each module may import only modules before it. Leaves (no package imports) come first.
 ORDER = ('config', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel', 'video',
-         'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_fused', 'heads', 'agent',
+         'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_manual', 'heads', 'agent',
          'loop', 'probe', 'preflight', 'trainer')
 
 

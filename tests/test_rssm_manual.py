@@ -1,4 +1,4 @@
-"""The posterior scan with a hand-written backward (rssm_fused.py): the same values and
+"""The posterior scan with a hand-written backward (rssm_manual.py): the same values and
 gradients as autodiff of rssm.observe, resets mid-sequence and a live start state included."""
 
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mjx_kandreamer import rssm as rssm_lib
-from mjx_kandreamer import rssm_fused
+from mjx_kandreamer import rssm_manual
 
 D, H, S, C, G, A, E = 16, 8, 4, 3, 4, 2, 5
 
@@ -60,7 +60,7 @@ def test_manual_backward_equals_autodiff(model, b=3, t=6, atol=2e-5):
   net, params = model
   acts, embs, first, start = _inputs(net, b, t)
   (v_ref, out_ref), g_ref = _loss_fn(net, first, rssm_lib.observe)(params, embs, acts, start)
-  (v_new, out_new), g_new = _loss_fn(net, first, rssm_fused.observe_fused)(params, embs, acts, start)
+  (v_new, out_new), g_new = _loss_fn(net, first, rssm_manual.observe_manual)(params, embs, acts, start)
   for r, n in zip(jax.tree_util.tree_leaves(out_ref), jax.tree_util.tree_leaves(out_new)):
     np.testing.assert_allclose(n, r, rtol=1e-5, atol=atol)
   flat_ref, tree_ref = jax.tree_util.tree_flatten(g_ref)
@@ -77,8 +77,8 @@ def test_manual_backward_equals_autodiff(model, b=3, t=6, atol=2e-5):
 def test_backward_step_is_the_vjp_of_forward_step(model):
   # The hand-written chain rule of one step against jax.vjp of the step's own forward.
   net, params = model
-  dims = rssm_fused.dims_of(net)
-  w = rssm_fused.step_weights(params, dims)
+  dims = rssm_manual.dims_of(net)
+  w = rssm_manual.step_weights(params, dims)
   r = 4
   ks = jax.random.split(jax.random.PRNGKey(3), 8)
   deter = jax.random.normal(ks[0], (r, D))
@@ -91,14 +91,14 @@ def test_backward_step_is_the_vjp_of_forward_step(model):
          jax.random.normal(ks[7], (r, S, C)))
 
   def f(h, z):
-    h2, _, logits, res = rssm_fused.forward_step(w, dims, h, z, keep, a_feat, e_proj, gumbel)
+    h2, _, logits, res = rssm_manual.forward_step(w, dims, h, z, keep, a_feat, e_proj, gumbel)
     probs = dists_probs(logits)
     return h2, probs, logits        # the straight-through sample's gradient is that of probs
   dists_probs = lambda l: (1 - dims.unimix) * jax.nn.softmax(l, -1) + dims.unimix / C
   _, vjp = jax.vjp(f, deter, stoch)
   ref = vjp(cts)
-  _, _, _, res = rssm_fused.forward_step(w, dims, deter, stoch, keep, a_feat, e_proj, gumbel)
-  got = rssm_fused.backward_step(w, dims, res, *cts)
+  _, _, _, res = rssm_manual.forward_step(w, dims, deter, stoch, keep, a_feat, e_proj, gumbel)
+  got = rssm_manual.backward_step(w, dims, res, *cts)
   for n, rf in zip(got, ref):
     np.testing.assert_allclose(n, rf, rtol=1e-5, atol=1e-5)
   assert np.all(np.asarray(got[0][1]) == 0)               # the reset row passes nothing back
@@ -107,7 +107,7 @@ def test_backward_step_is_the_vjp_of_forward_step(model):
 def test_more_posterior_layers_are_named():
   deep = rssm_lib.RSSM(deter=D, hidden=H, stoch=S, classes=C, blocks=G, obs_layers=2)
   with pytest.raises(ValueError, match='model.obs_layers'):
-    rssm_fused.dims_of(deep)
+    rssm_manual.dims_of(deep)
   from mjx_kandreamer import config
   with pytest.raises(config.ConfigError, match='model.obs_layers'):
     config.load('smoke', ['impl.observe_impl=manual', 'model.obs_layers=2'])
@@ -123,7 +123,7 @@ def test_bf16_runs_on_the_cpu_when_the_scan_unrolls_whole():
                     jnp.zeros((2,), bool), jax.random.PRNGKey(1))
   acts, embs, first, start = _inputs(net, 2, 3)
   grads = []
-  for scan in (rssm_lib.observe, rssm_fused.observe_fused):
+  for scan in (rssm_lib.observe, rssm_manual.observe_manual):
     def loss(p):
       states, post, _, _ = scan(net, p, start, acts, embs, first, jax.random.PRNGKey(9), unroll=4)
       return jnp.sum(states.deter) + jnp.sum(post)
@@ -140,7 +140,7 @@ def test_manual_scan_under_vmap_equals_each_seed_alone(model):
   keys = jax.random.split(jax.random.PRNGKey(3), 2)
 
   def run(p, key):
-    loss = lambda q: jnp.sum(rssm_fused.observe_fused(net, q, start, acts, embs, first, key)[0].deter)
+    loss = lambda q: jnp.sum(rssm_manual.observe_manual(net, q, start, acts, embs, first, key)[0].deter)
     return jax.value_and_grad(loss)(p)
   stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.1 * x]), params)
   both = jax.jit(jax.vmap(run))(stacked, keys)

@@ -1,4 +1,4 @@
-"""The posterior scan with a hand-written backward recurrence (`observe_fused`).
+"""The posterior scan with a hand-written backward recurrence (`observe_manual`).
 
 Autodiff of `rssm.observe` puts a step's whole transposed graph into the backward loop, where
 XLA runs it as tens of small GPU kernels per step, forward and backward. Here the step is written
@@ -15,7 +15,7 @@ share of the posterior layer before the scan, and after the backward scan one vj
 `RSSM.post_step` over all rows, with each step's total output cotangent, for the gradients of
 the parameters, the action features and the embeddings. The backward loop so carries no
 parameter gradients. The same function and gradient as `rssm.observe`
-(tests/test_rssm_fused.py), up to rounding: the products accumulate in float32, and the first
+(tests/test_rssm_manual.py), up to rounding: the products accumulate in float32, and the first
 posterior layer adds its two halves (h' W_h + e W_e) before rounding.
 Scope: one posterior layer (model.obs_layers = 1, the paper's value).
 """
@@ -202,7 +202,7 @@ def backward_step(w: StepWeights, dims: Dims, res: Residuals, d_deter, d_stoch, 
 
 # ------------------------------------------------------------------ the scan
 
-def observe_fused(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
+def observe_manual(rssm: rssm_lib.RSSM, params, start: rssm_lib.RSSMState, prev_actions, embeds,
                   is_first, key, unroll: int = 1):
   """rssm.observe's outputs (states [B, T], posterior and prior logits [B, T, S, C], the last
   state) with the hand-written backward; the same sampling noise for the same key."""
