@@ -17,7 +17,6 @@ fields divide by K.
 
 import argparse
 import json
-import math
 import os
 import statistics
 import sys
@@ -110,8 +109,7 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
   if seeds < 1:
     raise SystemExit(f'--seeds {seeds}: must be at least 1')
   cfg = config.load(name, overrides)
-  length, min_steps = loop.window(cfg)
-  warm_calls = math.ceil(max(length, min_steps / cfg.train.num_envs) / iterations) + 1
+  warm_calls = -(-loop.iterations_before_training(cfg) // iterations) + 1
   env, state, step, update_step = _programs(
       cfg, seeds, iterations, (warm_calls + calls) * iterations * cfg.train.num_envs)
   first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)

@@ -51,6 +51,13 @@ def window(cfg) -> tuple[int, int]:
   return t.batch_length + t.replay_context, t.batch_size * t.batch_length
 
 
+def iterations_before_training(cfg) -> int:
+  """Loop iterations after which the replay feeds the first update (`replay.ready` on
+  `window`): a window of steps in every environment and B * T steps in all."""
+  length, min_steps = window(cfg)
+  return max(length, -(-min_steps // cfg.train.num_envs))
+
+
 def replay_capacity(cfg, total_agent_steps: int) -> int:
   """Steps per environment: the config's capacity, or the whole run where that is smaller
   (a FIFO that never evicts before the run ends needs no more)."""

@@ -130,11 +130,8 @@ def total_frames(cfg) -> int:
 
 
 def first_update_frames(cfg) -> int:
-  """The env frames at which the first update trains: the replay then holds a window of
-  batch_length + replay_context steps per environment and batch_size x batch_length in all."""
-  length, min_steps = loop.window(cfg)
-  iterations = max(length, -(-min_steps // cfg.train.num_envs))
-  return iterations * frames_per_iteration(cfg)
+  """The env frames at which the first update trains (loop.iterations_before_training)."""
+  return loop.iterations_before_training(cfg) * frames_per_iteration(cfg)
 
 
 def training_note(cfg) -> str | None:

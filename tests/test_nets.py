@@ -1,5 +1,7 @@
 """The backbone factory: every allowed kind builds, runs and counts as expected; bad ones fail."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,7 +110,6 @@ def test_cnn_decoder_subpixel_equals_direct():
 
 def _conv_groups(fn, *args) -> list:
   """feature_group_count of every convolution in fn's lowered program."""
-  import re
   text = jax.jit(fn).lower(*args).as_text()
   convs = text.count('stablehlo.convolution')
   groups = [int(g) for g in re.findall(r'feature_group_count = (\d+)', text)]
