@@ -77,7 +77,8 @@ def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int)
 
 
 def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates, env_s):
-  """The JSON line: FPS(Pol.), FPS(Trn.), updates/s, the env's share, per seed too."""
+  """The JSON line: FPS(Pol.), FPS(Trn.), updates/s, the env's share, per seed too, and each
+  timed call's seconds (their spread)."""
   import jax
   from benchmarks.common import device_name, peak_gib
   t = cfg.train
@@ -87,7 +88,8 @@ def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, up
   record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
                 seeds=seeds, num_envs=t.num_envs, iterations=iterations, calls=calls,
                 fused=cfg.impl.fuse_updates, train_ratio=t.train_ratio,
-                compile_s=round(compile_s, 1), call_s=round(med, 3), updates_per_call=n_up,
+                compile_s=round(compile_s, 1), call_s=round(med, 3),
+                call_s_each=[round(x, 3) for x in times], updates_per_call=n_up,
                 fps_policy=round(frames / med, 1),
                 fps_policy_per_seed=round(frames / seeds / med, 1),
                 fps_train=round(n_up * t.batch_size * t.batch_length / med, 1),
