@@ -7,6 +7,7 @@ from the table named after that file, [env.walker] or [env.metaworld_reach]
 """
 
 import contextlib
+import importlib.metadata
 import inspect
 import io
 import os
@@ -14,16 +15,26 @@ import re
 import sys
 
 CPU_FLAG = '--xla_cpu_use_fusion_emitters=false'
+FLAG_LAST_JAXLIB = (0, 10)              # jaxlib 0.11 dropped the flag, and XLA aborts on it
+
+
+def jaxlib_knows_cpu_flag(version: str) -> bool:
+  """Whether jaxlib `version` ('0.10.2') accepts CPU_FLAG: XLA ends the process at startup on
+  a flag it does not know, so the flag is set only for the versions that have it."""
+  return tuple(int(p) for p in re.findall(r'\d+', version)[:2]) <= FLAG_LAST_JAXLIB
 
 
 def _set_cpu_flag() -> bool:
-  """Adds CPU_FLAG to XLA_FLAGS unless the user's XLA_FLAGS names that flag already; returns
-  whether XLA will see it (no JAX backend started before this import). XLA:CPU's fusion
-  emitters compile MJX kinematics of a many-body tree into slow code (the Sawyer's 34 bodies:
-  316 ms a call with them, 0.88 ms without); the flag changes only the CPU backend."""
+  """Adds CPU_FLAG to XLA_FLAGS where the installed jaxlib knows it, unless the user's
+  XLA_FLAGS names that flag already; returns whether XLA will see it (no JAX backend started
+  before this import). XLA:CPU's fusion emitters compile MJX kinematics of a many-body tree
+  into slow code (the Sawyer's 34 bodies: 316 ms a call with them, 0.88 ms without); the flag
+  changes only the CPU backend."""
   flags = os.environ.get('XLA_FLAGS', '')
   if '--xla_cpu_use_fusion_emitters' in flags:
     return CPU_FLAG in flags
+  if not jaxlib_knows_cpu_flag(importlib.metadata.version('jaxlib')):
+    return False
   os.environ['XLA_FLAGS'] = f'{flags} {CPU_FLAG}'.strip()
   try:
     from jax._src import xla_bridge     # no public API says whether a backend has started

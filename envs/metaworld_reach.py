@@ -32,8 +32,9 @@ project's MuJoCo, and only its asset files are read).
 
 On the CPU, XLA's fusion emitters take ~0.3 s per MJX kinematics call for the Sawyer's 34-body
 tree; `XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` brings it under 1 ms. Importing `envs`
-sets that flag (envs.CPU_FLAG) unless XLA_FLAGS names it; the env warns on a CPU where a JAX
-backend had started before that import, so that the flag came too late.
+sets that flag (envs.CPU_FLAG) unless XLA_FLAGS names it or the installed jaxlib lacks it (0.11
+dropped it, and XLA aborts on an unknown flag); the env warns on a CPU where the flag is not in
+effect.
 """
 
 from __future__ import annotations
@@ -89,10 +90,14 @@ def asset_dir() -> str:
 
 def _warn_if_slow_on_cpu():
   import envs
-  if not envs.CPU_FLAG_SET and jax.default_backend() == 'cpu':
-    warnings.warn(f'metaworld_reach on the CPU without XLA_FLAGS={envs.CPU_FLAG} in effect (the '
-                  'flags name it otherwise, or a JAX backend started before `import envs` set '
-                  'it): its physics runs ~300x slower', stacklevel=3)
+  if envs.CPU_FLAG_SET or jax.default_backend() != 'cpu':
+    return
+  import importlib.metadata
+  version = importlib.metadata.version('jaxlib')
+  why = (f'jaxlib {version} has no such flag' if not envs.jaxlib_knows_cpu_flag(version) else
+         'the flags name it otherwise, or a JAX backend started before `import envs` set it')
+  warnings.warn(f'metaworld_reach on the CPU without XLA_FLAGS={envs.CPU_FLAG} in effect ({why}):'
+                ' its physics runs ~300x slower (measured with jaxlib 0.10)', stacklevel=3)
 
 
 def reach_reward(tcp, goal):

@@ -8,12 +8,12 @@ import pytest
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # Tests run on the CPU (CI has no GPU); keep XLA from grabbing every core for compilation.
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
-# Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution. The fusion
-# emitters' flag is the one `import envs` sets (envs.CPU_FLAG), here also for the tests that
-# start a JAX backend before they import envs.
-os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0 '
-                      '--xla_cpu_use_fusion_emitters=false')
+# Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution.
+os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0')
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# Adds the fusion emitters' flag where jaxlib knows it (envs.CPU_FLAG), before any test starts a
+# JAX backend.
+import envs  # noqa: E402,F401
 
 
 @pytest.fixture(scope='session')

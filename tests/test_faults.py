@@ -141,3 +141,14 @@ def test_importing_envs_sets_xlas_cpu_flag_and_keeps_the_users_own():
   assert flags('--xla_cpu_use_fusion_emitters=true') == '--xla_cpu_use_fusion_emitters=true False'
   late = 'import jax; jax.numpy.ones(1).block_until_ready(); import envs; print(envs.CPU_FLAG_SET)'
   assert flags(None, late) == 'False'
+  # jaxlib 0.11 dropped the flag and XLA aborts the process on an unknown one: none is added.
+  new_jaxlib = ('import importlib.metadata as m; m.version = lambda name: "0.11.2"; '
+                'import os, envs; print(os.environ["XLA_FLAGS"], envs.CPU_FLAG_SET)')
+  assert flags('--xla_backend_optimization_level=0', new_jaxlib) == (
+      '--xla_backend_optimization_level=0 False')
+
+
+def test_the_cpu_flag_is_set_only_for_the_jaxlib_versions_that_know_it():
+  import envs
+  assert [envs.jaxlib_knows_cpu_flag(v) for v in ('0.9.1', '0.10.2', '0.10.10.dev1')] == [True] * 3
+  assert [envs.jaxlib_knows_cpu_flag(v) for v in ('0.11.0', '0.11.2', '1.0.0')] == [False] * 3
