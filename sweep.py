@@ -2,13 +2,15 @@
 
   python sweep.py --configs baseline kan_vis fkan_vis kan_pred fkan_pred kan_ac fkan_ac \\
       --seeds 0 1 2 --steps 300000 --root runs/ablation
-  python sweep.py ... --together        # one program per config, its seeds vmapped (--seeds K)
-  python sweep.py ... --processes 3     # three train.py processes side by side on one GPU
+  python sweep.py ... --separate        # one program per seed, not per config
   python sweep.py ... --dry-run         # print the plan only
   python sweep.py ... --dry-run --minutes 26   # and the frames each run reaches in 26 minutes
   python report.py runs/ablation --out docs/figures
 
-Each run gets ROOT/CONFIG-seedS (with --together ROOT/CONFIG-seedsS0-K). The sweep looks at
+A config's seeds train in one program by default (train.py --seeds K, the K agents vmapped:
+more env frames per GPU-second than one run alone or K processes side by side, BENCHMARKS.md);
+with --separate each seed is its own run, as where a machine's time bounds one program. Each
+program gets ROOT/CONFIG-seedsS0-K (ROOT/CONFIG-seedS for one seed). The sweep looks at
 each logdir first. A finished run (metrics.jsonl reached --steps) is skipped. A run with
 checkpoints is resumed. Anything else starts fresh. A run that fails does not stop the
 sweep. Its outcome (finished, diverged: non-finite loss, interrupted, failed) goes to
@@ -24,12 +26,10 @@ plus --startup-min per run for building and compiling.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import json
 import os
 import subprocess
 import sys
-import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -50,10 +50,11 @@ def _last_frames(logdir: str) -> int:
   return last
 
 
-def plan(configs, seeds, steps: int, root: str, together: bool = False) -> list[dict]:
+def plan(configs, seeds, steps: int, root: str, together: bool = True) -> list[dict]:
   """One entry per program: config, seeds, logdir, action (skip | resume | start), args."""
+  together = together and len(seeds) > 1
   if together and sorted(seeds) != list(range(min(seeds), min(seeds) + len(seeds))):
-    raise ValueError(f'--together needs consecutive seeds, got {seeds}')
+    raise ValueError(f'seeds in one program must be consecutive, got {seeds} (or --separate)')
   groups = [(c, list(seeds)) for c in configs] if together else \
       [(c, [s]) for c in configs for s in seeds]
   entries = []
@@ -106,7 +107,8 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     if rate is None:
       lines.append(f'{e["logdir"]}: no measured FPS under --fps-from')
       continue
-    rate *= 1 if len(e['seeds']) == 1 else 1 / len(e['seeds'])       # vmapped seeds share it
+    # K vmapped seeds share one run's rate: a lower bound, since packing raises the total.
+    rate *= 1 / len(e['seeds'])
     guess = '' if e['config'] in fps else ' (the baseline\'s FPS: none measured for it)'
     need = startup_min + (steps - done) / rate / 60
     reach = min(steps, done + max(0.0, left - startup_min) * 60 * rate)
@@ -117,8 +119,8 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
   return lines
 
 
-def _call(cmd, env=None) -> int:
-  return subprocess.call(cmd, env=env)
+def _call(cmd) -> int:
+  return subprocess.call(cmd)
 
 
 def main(argv=None, runner=_call) -> int:
@@ -128,9 +130,8 @@ def main(argv=None, runner=_call) -> int:
   p.add_argument('--steps', type=int, required=True, help='env frames per run')
   p.add_argument('--root', default='runs/sweep')
   p.add_argument('--set', dest='overrides', action='append', default=[], metavar='KEY=VALUE')
-  p.add_argument('--together', action='store_true', help="one program per config (train.py --seeds)")
-  p.add_argument('--processes', type=int, default=1, metavar='K',
-                 help='train.py processes side by side on one GPU, each with 0.9 / K of its memory')
+  p.add_argument('--separate', action='store_true',
+                 help="one program per seed (default: one per config, train.py --seeds K)")
   p.add_argument('--dry-run', action='store_true')
   p.add_argument('--minutes', type=float, default=None,
                  help="the sweep's budget in minutes: print each run's expected frames")
@@ -140,13 +141,10 @@ def main(argv=None, runner=_call) -> int:
                  help='minutes per run before its first metric line (build and compile)')
   args = p.parse_args(argv)
   from mjx_kandreamer import config
-  if args.processes < 1:
-    print(f'sweep.py: --processes {args.processes}: must be >= 1', file=sys.stderr)
-    return 2
   try:                                       # every config and override checked before any run
     for name in args.configs:
       config.load(name, args.overrides)
-    entries = plan(args.configs, args.seeds, args.steps, args.root, args.together)
+    entries = plan(args.configs, args.seeds, args.steps, args.root, not args.separate)
   except (config.ConfigError, ValueError) as e:
     print(f'sweep.py: {e}', file=sys.stderr)
     return 2
@@ -159,42 +157,29 @@ def main(argv=None, runner=_call) -> int:
   if args.dry_run:
     return 0
   os.makedirs(args.root, exist_ok=True)
-  todo = [e for e in entries if e['action'] != 'skip']
-  env = _process_env(args.processes)
-  lock, stopped = threading.Lock(), threading.Event()
-  with concurrent.futures.ThreadPoolExecutor(args.processes) as pool:
-    codes = list(pool.map(lambda e: _run(e, args, runner, env, lock, stopped), todo))
-  return 1 if any(c not in (0, None) for c in codes) else 0
+  codes = []
+  for e in entries:
+    if e['action'] != 'skip':
+      codes.append(_run(e, args, runner))
+      if codes[-1] in (130, 143):          # the user stopped it: stop the sweep too
+        break
+  return 1 if any(c != 0 for c in codes) else 0
 
 
-def _process_env(processes: int):
-  """The environment of each train.py: with several side by side on one GPU, each gets
-  0.9 / processes of its memory (XLA_PYTHON_CLIENT_MEM_FRACTION, unless already set)."""
-  if processes == 1 or 'XLA_PYTHON_CLIENT_MEM_FRACTION' in os.environ:
-    return None
-  return dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f'{0.9 / processes:.3f}')
-
-
-def _run(e, args, runner, env, lock, stopped):
-  """Runs one entry's train.py (None where the sweep was stopped before it) and records its
-  outcome in ROOT/sweep.jsonl; a run the user stopped (130 / 143) stops the sweep."""
-  if stopped.is_set():
-    return None
+def _run(e, args, runner) -> int:
+  """Runs one entry's train.py and records its outcome in ROOT/sweep.jsonl."""
   cmd = [sys.executable, os.path.join(HERE, 'train.py'), *e['args']]
   cmd += sum((['--set', o] for o in args.overrides), [])
   print(f'\n$ {" ".join(cmd)}', flush=True)
   t0 = time.time()
-  code = runner(cmd, env)
+  code = runner(cmd)
   outcome = OUTCOMES.get(code, f'failed (exit code {code})')
-  with lock:
-    with open(os.path.join(args.root, 'sweep.jsonl'), 'a') as f:
-      f.write(json.dumps(dict(config=e['config'], seeds=e['seeds'], logdir=e['logdir'],
-                              action=e['action'], command=cmd, exit_code=code, outcome=outcome,
-                              wall_s=round(time.time() - t0, 1),
-                              frames=_last_frames(e['logdir']))) + '\n')
-    print(f'sweep.py: {e["logdir"]}: {outcome}', flush=True)
-  if code in (130, 143):                   # the user stopped it: stop the sweep too
-    stopped.set()
+  with open(os.path.join(args.root, 'sweep.jsonl'), 'a') as f:
+    f.write(json.dumps(dict(config=e['config'], seeds=e['seeds'], logdir=e['logdir'],
+                            action=e['action'], command=cmd, exit_code=code, outcome=outcome,
+                            wall_s=round(time.time() - t0, 1),
+                            frames=_last_frames(e['logdir']))) + '\n')
+  print(f'sweep.py: {e["logdir"]}: {outcome}', flush=True)
   return code
 
 

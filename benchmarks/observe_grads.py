@@ -2,8 +2,8 @@
 
 python benchmarks/observe_grads.py --configs baseline
 
-The tests check impl.observe_impl's 'manual' against autodiff in float32 at small sizes. In
-bfloat16 the implementations round in different places (the hand-written form accumulates in
+The tests check the agent's posterior scan (rssm_manual.py, the hand-written backward) against
+autodiff of rssm.observe in float32 at small sizes. In bfloat16 the two round in different places (the hand-written form accumulates in
 float32 and rounds less), so their gradients differ by more than float32's;
 this prints by how much, beside the yardstick of what bfloat16 itself does to autodiff's
 gradient (autodiff in bfloat16 against autodiff in float32). Per parameter tensor of the RSSM
@@ -20,12 +20,15 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def gradients(name, overrides, seed=0):
+def gradients(name, overrides, scan='manual', seed=0):
+  """{tensor path: gradient} of the fixed loss through the agent's scan ('manual') or through
+  autodiff of rssm.observe ('autodiff')."""
   import jax
   import jax.numpy as jnp
   from benchmarks.update import scan_inputs
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
+  from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
   from benchmarks.common import action_size
   agent = agent_lib.Agent(cfg, action_size(cfg))
@@ -38,8 +41,11 @@ def gradients(name, overrides, seed=0):
   w_post = jax.random.normal(ks[1], (b, t, m.stoch, m.classes))
   w_prior = jax.random.normal(ks[2], (b, t, m.stoch, m.classes))
 
+  observe = agent.observe if scan == 'manual' else lambda p, *a: rssm_lib.observe(
+      agent.rssm, {'params': p}, *a, unroll=cfg.impl.observe_unroll)
+
   def loss(p, e):
-    states, post, prior, _ = agent.observe(p, start, prev, e, obs['is_first'], jax.random.PRNGKey(2))
+    states, post, prior, _ = observe(p, start, prev, e, obs['is_first'], jax.random.PRNGKey(2))
     return (jnp.sum(states.deter * w_deter) + jnp.sum(post * w_post)
             + jnp.sum(jnp.tanh(prior) * w_prior)) / (b * t)
 
@@ -61,18 +67,15 @@ def main(argv=None):
   import numpy as np
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument('--configs', nargs='+', default=['baseline'])
-  p.add_argument('--impls', nargs='+', default=['manual'], choices=['manual'])
   p.add_argument('--set', dest='overrides', action='append', default=[])
   args = p.parse_args(argv)
   for name in args.configs:
-    # Every run names its dtype and impl: the config's defaults are not the yardstick.
+    # Every run names its dtype: the config's default is not the yardstick.
     dtype = {'bf16': 'impl.compute_dtype=bfloat16', 'f32': 'impl.compute_dtype=float32'}
-    run = lambda impl, dt: args.overrides + [dtype[dt], f'impl.observe_impl={impl}']
-    ref = gradients(name, run('autodiff', 'f32'))
-    runs = {f'{impl} {dt}': run(impl, dt) for impl, dt in
-            [('autodiff', 'bf16')] + [(i, d) for d in ('bf16', 'f32') for i in args.impls]}
-    for label, overrides in runs.items():
-      errs = relative_errors(gradients(name, overrides), ref)
+    ref = gradients(name, args.overrides + [dtype['f32']], 'autodiff')
+    for scan, dt in [('autodiff', 'bf16'), ('manual', 'bf16'), ('manual', 'f32')]:
+      label = f'{scan} {dt}'
+      errs = relative_errors(gradients(name, args.overrides + [dtype[dt]], scan), ref)
       vals = np.array(list(errs.values()))
       worst = max(errs, key=errs.get)
       print(json.dumps(dict(config=name, run=label, against='autodiff f32',

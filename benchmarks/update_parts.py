@@ -2,12 +2,12 @@
 
 python benchmarks/update_parts.py --configs baseline --out bench_parts.jsonl
 python benchmarks/update_parts.py --configs baseline --set impl.observe_unroll=1
-python benchmarks/update_parts.py --pieces observe --set impl.observe_impl=autodiff
+python benchmarks/update_parts.py --pieces observe --set impl.observe_unroll=4
 
 Pieces, at the config's real sizes (the batch of benchmarks/update.py):
   encoder     forward + backward of the encoder on B x T frames
   decoder     forward + backward of the decoder from B x T features
-  observe     forward + backward of the posterior scan over T steps (rssm.observe)
+  observe     forward + backward of the posterior scan over T steps (Agent.observe)
   imagine     forward of the imagination rollout from all B x T posteriors (no gradient,
               as in the loss), with the actor sampling inside the scan
   heads       forward + backward of reward, continue, critic on the imagined features and of
@@ -90,7 +90,7 @@ def run_one(name, overrides, repeats, only=PIECES):
             'heads': (heads, params), 'update': (lambda s: update(s, batch, key)[1], state)}
   record = dict(config=name, overrides=list(overrides), device=device_name(), jax=jax.__version__,
                 batch=[b, t], horizon=cfg.ac.imag_horizon, dtype=cfg.impl.compute_dtype,
-                observe_impl=cfg.impl.observe_impl, observe_unroll=cfg.impl.observe_unroll,
+                observe_unroll=cfg.impl.observe_unroll,
                 imagine_unroll=cfg.impl.imagine_unroll)
   for piece, (fn, arg) in pieces.items():
     if piece in only:

@@ -128,8 +128,7 @@ class Agent:
     self.rssm = rssm_lib.RSSM(m.deter, m.hidden, m.stoch, m.classes, m.blocks, m.img_layers,
                               m.obs_layers, m.unimix, dtype=self.dtype)
     spec = lambda name: nets.Spec(name, dtype=self.dtype, image_shape=self.image_shape,
-                                  deter=m.deter, decoder_subpixel=cfg.impl.decoder_subpixel,
-                                  seed_conv_loop=cfg.impl.seed_conv == 'loop')
+                                  deter=m.deter, decoder_subpixel=cfg.impl.decoder_subpixel)
     backbone = lambda name: (m[name].kind, m[name].width, m[name].depth)
     self.encoder = make_backbone(spec('encoder'), *backbone('encoder'),
                                  nets.options(cfg, m.encoder.kind))
@@ -220,12 +219,10 @@ class Agent:
   # ---------------------------------------------------------------- losses
 
   def observe(self, rssm_params, start, prev_actions, embed, is_first, key):
-    """The posterior scan as impl.observe_impl chooses: "manual" (rssm_manual.py, the
-    hand-written backward) or "autodiff" (rssm.observe); the same function and gradient."""
-    impl = self.cfg.impl
-    scan = rssm_manual.observe_manual if impl.observe_impl == 'manual' else rssm_lib.observe
-    return scan(self.rssm, {'params': rssm_params}, start, prev_actions, embed, is_first, key,
-                unroll=impl.observe_unroll)
+    """The posterior scan with its hand-written backward (rssm_manual.py): the function and
+    gradient of rssm.observe, faster than its autodiff (BENCHMARKS.md)."""
+    return rssm_manual.observe_manual(self.rssm, {'params': rssm_params}, start, prev_actions,
+                                      embed, is_first, key, unroll=self.cfg.impl.observe_unroll)
 
   def split_context(self, batch):
     k = self.cfg.train.replay_context

@@ -278,9 +278,10 @@ def _check_values(cfg: Config):
     raise ConfigError(f'train.replay_capacity ({cfg.train.replay_capacity}) / train.num_envs '
                       f'({cfg.train.num_envs}) must hold one window of batch_length + '
                       f'replay_context = {window} steps')
-  if cfg.impl.observe_impl == 'manual' and cfg.model.obs_layers != 1:
-    raise ConfigError(f'impl.observe_impl "manual" computes one posterior layer; '
-                      f'model.obs_layers is {cfg.model.obs_layers} (use "autodiff")')
+  if cfg.model.obs_layers != 1:
+    raise ConfigError(f'model.obs_layers: the posterior scan\'s hand-written backward '
+                      f'(rssm_manual.py) computes one posterior layer, the paper\'s value; got '
+                      f'{cfg.model.obs_layers}')
   for k in ('observe_unroll', 'imagine_unroll', 'call_iterations', 'solver_iterations',
             'ls_iterations'):
     if getattr(cfg.impl, k) < 1:

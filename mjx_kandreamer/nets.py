@@ -79,8 +79,8 @@ class Conv(nn.Module):
   """Conv kernel x kernel, stride 1, SAME, DreamerV3's init; float32 parameters ('kernel'
   [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
 
-  With `per_seed` the conv is `seed_conv`: the same function, one plain conv per seed under a
-  vmap over seeds. With `upsample` the layer is the decoder's nearest-2x upsample followed by
+  The conv is `seed_conv`: under a vmap over seeds (`--seeds`), one plain conv per seed rather
+  than JAX's grouped conv. With `upsample` the layer is the decoder's nearest-2x upsample followed by
   the conv, computed in its sub-pixel form (`_subpixel_kernel`): one conv on the
   low-resolution input with a 3x3 kernel (for k = 5) and 4x the output channels, then
   depth-to-space. The same function of the same parameters; per output pixel 9 taps instead
@@ -91,7 +91,6 @@ class Conv(nn.Module):
   kernel: int = 5
   dtype: Any = jnp.float32
   upsample: bool = False
-  per_seed: bool = False
 
   @nn.compact
   def __call__(self, x):
@@ -100,8 +99,7 @@ class Conv(nn.Module):
     b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
     if self.upsample:            # taps summed in float32, before the cast
       w = _subpixel_kernel(w)
-    conv = seed_conv if self.per_seed else _conv
-    y = conv(x.astype(self.dtype), w.astype(self.dtype))
+    y = seed_conv(x.astype(self.dtype), w.astype(self.dtype))
     if self.upsample:            # [N, H, W, (p, q, C)] -> [N, 2H, 2W, C]: phase p of row 2i + p
       n, h, wd = y.shape[:3]
       y = y.reshape(n, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * wd, cout)
@@ -126,7 +124,7 @@ def _kernel_loop(f):
   """`f(x, w, ...)` whose vmap over a batched kernel `w` (the leading seed axis of `--seeds`)
   calls `f` once per index and stacks the results. JAX's own rule turns a conv whose kernel is
   batched into one grouped conv (feature_group_count = K), for which cuDNN picks among other
-  algorithms than for the plain conv (impl.seed_conv times the two); per seed it stays the
+  algorithms than for the plain conv, and runs slower (BENCHMARKS.md); per seed it stays the
   plain conv of a single run. Where `w` is not batched, JAX's rule applies (the mapped axis
   joins the conv's batch)."""
   g = jax.custom_batching.custom_vmap(f)
@@ -211,7 +209,6 @@ class ConvEncoder(nn.Module):
   mults: Sequence[int] = (2, 3, 4, 4)
   kernel: int = 5
   dtype: Any = jnp.float32
-  per_seed: bool = False        # Conv's per_seed
 
   @nn.compact
   def __call__(self, image):
@@ -219,8 +216,7 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = Conv(self.depth * m, self.kernel, self.dtype, per_seed=self.per_seed,
-               name=f'conv{i}')(x)
+      x = Conv(self.depth * m, self.kernel, self.dtype, name=f'conv{i}')(x)
       x = _max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
@@ -244,7 +240,6 @@ class ConvDecoder(nn.Module):
   blocks: int = 8
   subpixel: bool = True
   dtype: Any = jnp.float32
-  per_seed: bool = False        # Conv's per_seed
 
   @nn.compact
   def __call__(self, feat):
@@ -278,10 +273,9 @@ class ConvDecoder(nn.Module):
     """Nearest-2x upsample, then Conv 5x5: in one sub-pixel conv (Conv's `upsample`) unless
     `subpixel` is off."""
     if self.subpixel:
-      return Conv(features, self.kernel, self.dtype, upsample=True, per_seed=self.per_seed,
-                  name=name)(x)
+      return Conv(features, self.kernel, self.dtype, upsample=True, name=name)(x)
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
-    return Conv(features, self.kernel, self.dtype, per_seed=self.per_seed, name=name)(x)
+    return Conv(features, self.kernel, self.dtype, name=name)(x)
 
 
 class KANEncoder(nn.Module):
@@ -315,8 +309,7 @@ class Spec(NamedTuple):
   """What every builder gets: the module ('reward', ..., 'decoder') and its size (width and
   depth; None for a kind that its options size), and the agent's context: the compute dtype,
   the image shape, the RSSM's deter size (the CNN decoder splits its input there), whether
-  the CNN decoder computes upsample + conv as one sub-pixel conv and whether the CNNs' convs
-  run once per seed under a vmap over seeds ([impl])."""
+  the CNN decoder computes upsample + conv as one sub-pixel conv ([impl])."""
   module: str
   width: int | None = None
   depth: int | None = None
@@ -324,7 +317,6 @@ class Spec(NamedTuple):
   image_shape: tuple = (64, 64, 3)
   deter: int | None = None
   decoder_subpixel: bool = True
-  seed_conv_loop: bool = False
 
 
 def _mlp(s: Spec):
@@ -346,8 +338,7 @@ def _kan_decoder(layer, s: Spec, **options):
 
 def _conv_encoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5, **_):
   """[model.cnn]'s decoder keys do not concern the encoder."""
-  return ConvEncoder(depth, tuple(mults), kernel, dtype=s.dtype, per_seed=s.seed_conv_loop,
-                     name=s.module)
+  return ConvEncoder(depth, tuple(mults), kernel, dtype=s.dtype, name=s.module)
 
 
 def _conv_decoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5,
@@ -356,7 +347,7 @@ def _conv_decoder(s: Spec, depth: int = 16, mults=(2, 3, 4, 4), kernel: int = 5,
     raise ValueError('decoder: the cnn kind needs deter (the deter size of its input)')
   return ConvDecoder(s.deter, tuple(s.image_shape), depth, tuple(mults), kernel,
                      decoder_stoch_units, decoder_blocks, s.decoder_subpixel, dtype=s.dtype,
-                     per_seed=s.seed_conv_loop, name=s.module)
+                     name=s.module)
 
 
 def _layers(layer):

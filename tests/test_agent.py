@@ -7,6 +7,7 @@ import pytest
 
 from mjx_kandreamer import agent as agent_lib
 from mjx_kandreamer import config, dists, heads
+from mjx_kandreamer import rssm as rssm_lib
 
 VARIANTS = ('baseline', 'kan_vis', 'fkan_vis', 'kan_pred', 'fkan_pred', 'kan_ac', 'fkan_ac')
 MODULES = ('encoder', 'decoder', 'reward', 'continue', 'actor', 'critic')
@@ -224,22 +225,20 @@ def test_baseline_init_follows_the_official_fans():
   assert sum(counts.values()) == 10_494_158, counts
 
 
-def test_observe_impl_reaches_the_agent_and_gives_the_autodiff_scan(walker_frames):
-  # impl.observe_impl changes how the posterior scan is differentiated, not what it computes:
-  # Agent.observe with "manual" (rssm_manual.observe_manual) gives the states, logits and
-  # gradients of "autodiff" (float32 smoke sizes).
-  sizes = ('train.batch_size=2', 'train.batch_length=4', 'run.video_every=0')
+def test_the_agents_posterior_scan_gives_the_autodiff_scans_values_and_gradients(walker_frames):
+  # Agent.observe (rssm_manual.observe_manual, the hand-written backward) gives the states,
+  # logits and gradients of autodiff through rssm.observe on real frames (float32 smoke sizes).
+  cfg = _smoke('baseline', 'train.batch_size=2', 'train.batch_length=4', 'run.video_every=0')
+  agent = agent_lib.Agent(cfg, 6)
+  params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
+  start, prev, obs = agent.split_context(_batch(cfg, walker_frames))
+  embed = agent.encoder.apply({'params': params['encoder']}, obs['image'])
+  scans = {'manual': agent.observe, 'autodiff': lambda p, *a: rssm_lib.observe(
+      agent.rssm, {'params': p}, *a, unroll=cfg.impl.observe_unroll)}
   out = {}
-  for impl in ('autodiff', 'manual'):
-    cfg = _smoke('baseline', *sizes, f'impl.observe_impl={impl}')
-    agent = agent_lib.Agent(cfg, 6)
-    params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
-    start, prev, obs = agent.split_context(_batch(cfg, walker_frames))
-    embed = agent.encoder.apply({'params': params['encoder']}, obs['image'])
-
-    def loss(p):
-      states, post, prior, _ = agent.observe(p, start, prev, embed, obs['is_first'],
-                                             jax.random.PRNGKey(1))
+  for impl, scan in scans.items():
+    def loss(p, scan=scan):
+      states, post, prior, _ = scan(p, start, prev, embed, obs['is_first'], jax.random.PRNGKey(1))
       return jnp.sum(states.deter ** 2) + jnp.sum(post * prior), (states, post, prior)
     out[impl] = jax.jit(jax.value_and_grad(loss, has_aux=True))(params['rssm'])
   for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['manual'])):

@@ -64,10 +64,10 @@ def test_bad_overrides_name_the_key(override, match):
 
 
 def test_overrides_take_toml_values_and_bare_words():
-  cfg = config.load('baseline', ['optim.lr=1', 'impl.observe_impl=autodiff',
+  cfg = config.load('baseline', ['optim.lr=1', 'impl.compute_dtype=float32',
                                  'model.cnn.mults=[2, 2, 2, 2]'])
   assert cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)
-  assert cfg.impl.observe_impl == 'autodiff' and cfg.model.cnn.mults == (2, 2, 2, 2)
+  assert cfg.impl.compute_dtype == 'float32' and cfg.model.cnn.mults == (2, 2, 2, 2)
 
 
 @pytest.mark.parametrize('text,match', [

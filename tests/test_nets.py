@@ -118,37 +118,35 @@ def _conv_groups(fn, *args) -> list:
 
 def test_seed_conv_under_vmap_is_per_seed_plain_convs_with_the_same_values_and_grads():
   """Vmapped over 3 seeds (kernels and images batched), the loss and gradients of an encoder +
-  decoder with per-seed convs equal those of JAX's grouped convs (float32), and its program
-  holds no grouped conv; the grouped one does."""
+  decoder equal those of each seed computed alone (float32), and the vmapped program holds no
+  grouped conv (JAX's own rule would make one with feature_group_count = 3)."""
   kw = dict(depth=4, mults=(2, 2, 2))
-  enc = {loop: nets.ConvEncoder(**kw, per_seed=loop) for loop in (False, True)}
-  dec = {loop: nets.ConvDecoder(deter=16, image_shape=(16, 16, 3), **kw, stoch_units=8,
-                                blocks=4, per_seed=loop) for loop in (False, True)}
+  enc = nets.ConvEncoder(**kw)
+  dec = nets.ConvDecoder(deter=16, image_shape=(16, 16, 3), **kw, stoch_units=8, blocks=4)
   images = jax.random.randint(jax.random.PRNGKey(0), (3, 2, 16, 16, 3), 0, 255).astype(jnp.uint8)
   feat = jax.random.normal(jax.random.PRNGKey(1), (3, 2, 24))
 
   def init(key):
     k1, k2 = jax.random.split(key)
-    return enc[False].init(k1, images[0]), dec[False].init(k2, feat[0])
+    return enc.init(k1, images[0]), dec.init(k2, feat[0])
 
   params = jax.vmap(init)(jax.random.split(jax.random.PRNGKey(2), 3))
 
-  def loss(loop, p, image, f):
-    return (enc[loop].apply(p[0], image) ** 2).mean() + (dec[loop].apply(p[1], f) ** 2).mean()
+  def loss(p, image, f):
+    return (enc.apply(p[0], image) ** 2).mean() + (dec.apply(p[1], f) ** 2).mean()
 
-  grads = {loop: jax.vmap(jax.value_and_grad(lambda *a, loop=loop: loss(loop, *a)))
-           for loop in (False, True)}
-  (v0, g0), (v1, g1) = (grads[loop](params, images, feat) for loop in (False, True))
-  np.testing.assert_allclose(v1, v0, rtol=1e-5)
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g1, g0)
-  groups = {loop: _conv_groups(grads[loop], params, images, feat) for loop in (False, True)}
-  assert set(groups[True]) == {1} and 3 in groups[False]
+  vmapped = jax.vmap(jax.value_and_grad(loss))
+  v, g = vmapped(params, images, feat)
+  for i in range(3):
+    vi, gi = jax.value_and_grad(loss)(jax.tree.map(lambda x: x[i], params), images[i], feat[i])
+    np.testing.assert_allclose(v[i], vi, rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6), g, gi)
+  assert set(_conv_groups(vmapped, params, images, feat)) == {1}
   # Unbatched kernels (a vmap over images only) keep JAX's rule: one conv per layer.
-  apply = jax.vmap(lambda image: enc[True].apply(jax.tree.map(lambda x: x[0], params[0]), image))
+  p0 = jax.tree.map(lambda x: x[0], params[0])
+  apply = jax.vmap(lambda image: enc.apply(p0, image))
   assert _conv_groups(apply, images) == [1] * len(kw['mults'])
-  np.testing.assert_allclose(apply(images), jax.vmap(
-      lambda image: enc[False].apply(jax.tree.map(lambda x: x[0], params[0]), image))(images),
-      rtol=1e-5)
+  np.testing.assert_allclose(apply(images)[1], enc.apply(p0, images[1]), rtol=1e-5)
 
 
 def test_cnn_decoder_needs_deter():

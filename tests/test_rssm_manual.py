@@ -110,8 +110,7 @@ def test_more_posterior_layers_are_named():
     rssm_manual.dims_of(deep)
   from mjx_kandreamer import config
   with pytest.raises(config.ConfigError, match='model.obs_layers'):
-    config.load('smoke', ['impl.observe_impl=manual', 'model.obs_layers=2'])
-  config.load('smoke', ['impl.observe_impl=autodiff', 'model.obs_layers=2'])
+    config.load('smoke', ['model.obs_layers=2'])
 
 
 def test_bf16_runs_on_the_cpu_when_the_scan_unrolls_whole():

@@ -21,26 +21,27 @@ def test_plan_skips_resumes_and_starts(tmp_path):
   _fake_run(os.path.join(root, 'baseline-seed0'), 1000, checkpoint=True)   # finished
   _fake_run(os.path.join(root, 'baseline-seed1'), 400, checkpoint=True)    # cut short
   _fake_run(os.path.join(root, 'fkan_pred-seed0'), 0)                      # never checkpointed
-  entries = sweep.plan(['baseline', 'fkan_pred'], [0, 1], 1000, root)
+  entries = sweep.plan(['baseline', 'fkan_pred'], [0, 1], 1000, root, together=False)
   assert [(os.path.basename(e['logdir']), e['action']) for e in entries] == [
       ('baseline-seed0', 'skip'), ('baseline-seed1', 'resume'),
       ('fkan_pred-seed0', 'start'), ('fkan_pred-seed1', 'start')]
   assert entries[1]['args'][-1] == '--resume' and '--seed' in entries[1]['args']
-  together = sweep.plan(['kan_ac'], [3, 4, 5], 1000, root, together=True)
-  assert together[0]['logdir'].endswith('kan_ac-seeds3-3')
+  together = sweep.plan(['kan_ac'], [3, 4, 5], 1000, root)       # the default: one program
+  assert len(together) == 1 and together[0]['logdir'].endswith('kan_ac-seeds3-3')
   assert together[0]['args'][-2:] == ['--seeds', '3']
+  assert sweep.plan(['kan_ac'], [4], 1000, root)[0]['logdir'].endswith('kan_ac-seed4')
   with pytest.raises(ValueError, match='consecutive'):
-    sweep.plan(['kan_ac'], [0, 2], 1000, root, together=True)
+    sweep.plan(['kan_ac'], [0, 2], 1000, root)
 
 
 def test_sweep_records_outcomes_and_goes_on_after_a_failure(tmp_path, capsys):
   calls = []
-  def runner(cmd, env=None):
+  def runner(cmd):
     calls.append(cmd)
     return {0: 3, 1: 0}[len(calls) - 1]                 # first run diverges, second finishes
   root = str(tmp_path / 'sw')
   code = sweep.main(['--configs', 'smoke', '--seeds', '0', '1', '--steps', '80', '--root', root,
-                     '--set', 'run.eval_every=0'], runner=runner)
+                     '--separate', '--set', 'run.eval_every=0'], runner=runner)
   assert code == 1 and len(calls) == 2
   assert calls[0][-2:] == ['--set', 'run.eval_every=0']
   with open(os.path.join(root, 'sweep.jsonl')) as f:
@@ -50,7 +51,7 @@ def test_sweep_records_outcomes_and_goes_on_after_a_failure(tmp_path, capsys):
 
 
 def test_bad_config_fails_before_any_run(tmp_path, capsys):
-  runner = lambda cmd, env=None: pytest.fail('nothing may run')
+  runner = lambda cmd: pytest.fail('nothing may run')
   assert sweep.main(['--configs', 'smoke', 'nonexistent', '--steps', '80', '--root',
                      str(tmp_path)], runner=runner) == 2
   assert 'nonexistent' in capsys.readouterr().err
@@ -79,23 +80,20 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
   assert not os.path.exists(root)
 
 
-def test_processes_run_side_by_side_with_a_share_of_the_memory_each(tmp_path, monkeypatch):
-  monkeypatch.delenv('XLA_PYTHON_CLIENT_MEM_FRACTION', raising=False)
-  import threading
-  barrier, seen = threading.Barrier(3, timeout=10), []
-  def runner(cmd, env=None):
-    barrier.wait()                       # all three are running at once, or this times out
-    seen.append(env['XLA_PYTHON_CLIENT_MEM_FRACTION'])
+def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp_path):
+  calls = []
+  def runner(cmd):
+    calls.append(cmd)
     return 0
   root = str(tmp_path / 'sw')
-  assert sweep.main(['--configs', 'smoke', '--seeds', '0', '1', '2', '--steps', '80', '--root',
-                     root, '--processes', '3'], runner=runner) == 0
-  assert seen == ['0.300'] * 3
+  assert sweep.main(['--configs', 'smoke', 'baseline', '--seeds', '0', '1', '2', '--steps', '80',
+                     '--root', root], runner=runner) == 0
+  assert [c[c.index('--seeds') + 1] for c in calls] == ['3', '3']
   with open(os.path.join(root, 'sweep.jsonl')) as f:
-    assert sorted(json.loads(l)['logdir'][-5:] for l in f) == ['seed0', 'seed1', 'seed2']
+    assert [json.loads(l)['seeds'] for l in f] == [[0, 1, 2]] * 2
   stops = []
-  def stopped(cmd, env=None):            # the first run is stopped by the user: no more start
+  def stopped(cmd):                      # the first run is stopped by the user: no more start
     stops.append(cmd)
     return 130
-  assert sweep.main(['--configs', 'smoke', '--seeds', '3', '4', '--steps', '80', '--root', root],
-                    runner=stopped) == 1 and len(stops) == 1
+  assert sweep.main(['--configs', 'smoke', '--seeds', '3', '4', '--steps', '80', '--root', root,
+                     '--separate'], runner=stopped) == 1 and len(stops) == 1

@@ -138,20 +138,14 @@ def test_seeds_train_independent_agents_in_one_program(full_run, tmp_path, capsy
   single = _metrics(full_run)
   seed0, seed1 = _metrics(os.path.join(logdir, 'seed0')), _metrics(os.path.join(logdir, 'seed1'))
   assert [r['seed'] for r in seed0] == [0, 0] and [r['seed'] for r in seed1] == [1, 1]
-  # Seed 0 of the vmapped program is the single-seed run; seed 1 is another agent. Batched
-  # products round differently in the last bits, which flips a few sampled latents, as in
-  # test_two_devices_match_one: the value loss moves by ~2e-3 relative (measured 1.7e-3).
+  # Seed 0 of the vmapped program is the single-seed run (its convs run once per seed,
+  # nets.seed_conv); seed 1 is another agent. Batched products round differently in the last
+  # bits, which flips a few sampled latents, as in test_two_devices_match_one: the value loss
+  # moves by ~2e-3 relative (measured 1.7e-3).
   for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
     np.testing.assert_allclose(seed0[1][key], single[1][key], rtol=5e-3, atol=1e-5, err_msg=key)
   assert abs(seed1[1]['loss/total'] - seed0[1]['loss/total']) > 1e-3 * abs(seed0[1]['loss/total'])
   assert seed0[1]['params/total'] == single[1]['params/total']       # counted once, not per seed
-  # With one plain conv per seed (impl.seed_conv = loop) seed 0 is again the single-seed run.
-  looped = str(tmp_path / 'looped')
-  assert train.main(TINY + ['--steps', '160', '--logdir', looped, '--seeds', '2',
-                            '--set', 'impl.seed_conv=loop']) == 0
-  for key in ('loss/total', 'loss/image', 'loss/reward', 'loss/value', 'ac/return'):
-    np.testing.assert_allclose(_metrics(os.path.join(looped, 'seed0'))[1][key], single[1][key],
-                               rtol=5e-3, atol=1e-5, err_msg=key)
   # A resume must keep the seed count its checkpoints hold.
   assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--resume', '--seeds', '3']) == 2
   assert 'started with --seeds 2' in capsys.readouterr().err
@@ -188,8 +182,8 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
   assert "'train.batch_sise'" in capsys.readouterr().err
   assert train.main(['--config', 'smoke', '--set', 'train.replay_capacity=10', '--dry-run']) == 2
   assert 'train.replay_capacity' in capsys.readouterr().err
-  assert train.main(['--config', 'smoke', '--set', 'impl.observe_impl=pallas', '--dry-run']) == 2
-  assert "impl.observe_impl: 'pallas' is not one of manual, autodiff" in capsys.readouterr().err
+  assert train.main(['--config', 'smoke', '--set', 'impl.compute_dtype=float16', '--dry-run']) == 2
+  assert "impl.compute_dtype: 'float16' is not one of bfloat16, float32" in capsys.readouterr().err
   assert train.main(['--config', 'smoke', '--set', 'model.reward.kind=cnn', '--dry-run']) == 2
   assert "model.reward.kind: 'cnn' is not allowed for reward" in capsys.readouterr().err
   assert train.main(['--config', 'nonexistent', '--dry-run']) == 2
