@@ -80,8 +80,8 @@ class Conv(nn.Module):
   [k, k, in, out] and 'bias', as flax's nn.Conv names and initialises them).
 
   The conv is `seed_conv`: under a vmap over seeds (`--seeds`), one plain conv per seed rather
-  than JAX's grouped conv. With `upsample` the layer is the decoder's nearest-2x upsample followed by
-  the conv, computed in its sub-pixel form (`_subpixel_kernel`): one conv on the
+  than JAX's grouped conv. With `upsample` the layer is the decoder's nearest-2x upsample
+  followed by the conv, computed in its sub-pixel form (`_subpixel_kernel`): one conv on the
   low-resolution input with a 3x3 kernel (for k = 5) and 4x the output channels, then
   depth-to-space. The same function of the same parameters; per output pixel 9 taps instead
   of 25, on a quarter of the positions, and the upsampled image is never built (0.36x the
