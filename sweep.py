@@ -110,6 +110,8 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     # K vmapped seeds share one run's rate: a lower bound, since packing raises the total.
     rate *= 1 / len(e['seeds'])
     guess = '' if e['config'] in fps else ' (the baseline\'s FPS: none measured for it)'
+    if len(e['seeds']) > 1:
+      guess += f' per seed (one run\'s / {len(e["seeds"])}: at least)'
     need = startup_min + (steps - done) / rate / 60
     reach = min(steps, done + max(0.0, left - startup_min) * 60 * rate)
     left -= min(left, need)

@@ -78,6 +78,12 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
   assert ("smoke-seed0: 100 FPS(Pol.) (the baseline's FPS: none measured for it) on H100: 12.0 min to "
           '60,000 frames; reaches 12,000 frames (short)') in out
   assert not os.path.exists(root)
+  # Three seeds in one program: each gets a third of one run's rate, a lower bound.
+  assert sweep.main(['--configs', 'baseline', '--seeds', '0', '1', '2', '--steps', '60000',
+                     '--root', root, '--dry-run', '--minutes', '16', '--fps-from',
+                     str(tmp_path / 'measured'), '--startup-min', '2']) == 0
+  assert ('baseline-seeds0-3: 33 FPS(Pol.) per seed (one run\'s / 3: at least) on H100: 32.0 min'
+          in capsys.readouterr().out)
 
 
 def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp_path):
