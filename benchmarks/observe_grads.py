@@ -4,12 +4,12 @@ python benchmarks/observe_grads.py --configs baseline
 
 The tests check the agent's posterior scan (rssm_manual.py, the hand-written backward) against
 autodiff of rssm.observe in float32 at small sizes. In bfloat16 the two round in different
-places (the hand-written form accumulates in float32 and rounds less), so their gradients
-differ by more than float32's; this prints by how much, beside the yardstick of what bfloat16 itself does to autodiff's
-gradient (autodiff in bfloat16 against autodiff in float32). Per parameter tensor of the RSSM
-and for the embeddings: the relative error ||g - g_ref|| / ||g_ref|| against the float32
-autodiff gradient, as the median and maximum over tensors. The loss is a fixed random
-projection of the states, posterior and prior logits on one batch of the update's shapes.
+places (the hand-written form accumulates in float32 and rounds less), so their gradients differ
+by more than float32's; this prints by how much, beside the yardstick of what bfloat16 itself
+does to autodiff's gradient (autodiff in bfloat16 against autodiff in float32). Per parameter
+tensor of the RSSM and for the embeddings: the relative error ||g - g_ref|| / ||g_ref|| against
+the float32 autodiff gradient, as the median and maximum over tensors. The loss is a fixed
+random projection of the states, posterior and prior logits on one batch of the update's shapes.
 """
 
 import argparse

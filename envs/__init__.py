@@ -24,6 +24,10 @@ def jaxlib_knows_cpu_flag(version: str) -> bool:
   return tuple(int(p) for p in re.findall(r'\d+', version)[:2]) <= FLAG_LAST_JAXLIB
 
 
+JAXLIB_VERSION = importlib.metadata.version('jaxlib')
+CPU_FLAG_KNOWN = jaxlib_knows_cpu_flag(JAXLIB_VERSION)
+
+
 def _set_cpu_flag() -> bool:
   """Adds CPU_FLAG to XLA_FLAGS where the installed jaxlib knows it, unless the user's
   XLA_FLAGS names that flag already; returns whether XLA will see it (no JAX backend started
@@ -33,7 +37,7 @@ def _set_cpu_flag() -> bool:
   flags = os.environ.get('XLA_FLAGS', '')
   if '--xla_cpu_use_fusion_emitters' in flags:
     return CPU_FLAG in flags
-  if not jaxlib_knows_cpu_flag(importlib.metadata.version('jaxlib')):
+  if not CPU_FLAG_KNOWN:
     return False
   os.environ['XLA_FLAGS'] = f'{flags} {CPU_FLAG}'.strip()
   try:

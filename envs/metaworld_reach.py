@@ -92,9 +92,7 @@ def _warn_if_slow_on_cpu():
   import envs
   if envs.CPU_FLAG_SET or jax.default_backend() != 'cpu':
     return
-  import importlib.metadata
-  version = importlib.metadata.version('jaxlib')
-  why = (f'jaxlib {version} has no such flag' if not envs.jaxlib_knows_cpu_flag(version) else
+  why = (f'jaxlib {envs.JAXLIB_VERSION} has no such flag' if not envs.CPU_FLAG_KNOWN else
          'the flags name it otherwise, or a JAX backend started before `import envs` set it')
   warnings.warn(f'metaworld_reach on the CPU without XLA_FLAGS={envs.CPU_FLAG} in effect ({why}):'
                 ' its physics runs ~300x slower (measured with jaxlib 0.10)', stacklevel=3)
