@@ -426,12 +426,24 @@ def measure_table(entries, keys, marks, levels, fmt, level_name, official=False)
   return _markdown(head, rows)
 
 
+MIXED_CARDS = 'cards differ: see each seed'
+
+
+def _timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
+  """A cell of a speed (FPS, minutes, hours): over several runs only where all ran on one
+  recorded card, since timings compare only on one card."""
+  cards = {runs_lib.card(r) for r in runs}
+  if len(runs) > 1 and (len(cards) > 1 or None in cards):
+    return MIXED_CARDS
+  return _cell([per_run(r) for r in runs], fmt, missing, some)
+
+
 def _speed_row(entry, name, runs, outcomes):
   cards = sorted({runs_lib.card(r) or 'card not recorded' for r in runs})
   cells = [entry.config, name,
-           _cell([runs_lib.median(r, 'perf/fps_policy') for r in runs], '{:.1f}'.format),
-           _cell([runs_lib.median(r, 'perf/fps_train') for r in runs], '{:,.0f}'.format),
-           ', '.join(cards), _cell([runs_lib.minutes_per_100k(r) for r in runs], '{:.2f}'.format),
+           _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
+           _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
+           ', '.join(cards), _timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
            _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
   if outcomes:
     cells.append(_outcome(runs[0], outcomes) if len(runs) == 1 else '-')
@@ -472,12 +484,12 @@ def _ours(entry) -> list:
   FPS(Pol.), FPS(Trn.), frames and training hours to 900 (training episodes), parameters."""
   runs = entry.runs
   return [_at_last_mark(entry),
-          _cell([runs_lib.median(r, 'perf/fps_policy') for r in runs], '{:.1f}'.format),
-          _cell([runs_lib.median(r, 'perf/fps_train') for r in runs], '{:,.0f}'.format),
+          _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
+          _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
           _cell([runs_lib.frames_to(r, 'train/return', 900) for r in runs], _k, 'not reached',
                 REACHED),
-          _cell([runs_lib.hours_to(r, 'train/return', 900) for r in runs], '{:.2f} h'.format,
-                'not reached', REACHED),
+          _timed(runs, lambda r: runs_lib.hours_to(r, 'train/return', 900), '{:.2f} h'.format,
+                 'not reached', REACHED),
           _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
 
 

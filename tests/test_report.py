@@ -200,11 +200,15 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
           '180k +- 20k | 180k (reached by 1 of 2 seeds) | 220,000 (short of 250k) |') in text
   assert ('| baseline | runs/baseline-seed0 (seed 0) | eval return (separate envs) | 500.0 | 750.0 | '
           '1000.0 | - | 120k | 160k | 180k | 220,000 (short of 250k) |') in text
-  assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | 170.0 | 45,000 | '
-          'NVIDIA H100 80GB HBM3, card not recorded | 10.00 | 10,494,158 |') in text
-  assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | 170.0 | '
-          '15.9k | 45,000 | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
-          '0.30 h (reached by 1 of 2 seeds) | 10.49M | 10,494,158 |') in text
+  # Timings of runs on different cards (one not recorded) are not pooled: each seed's stands.
+  mixed = report.MIXED_CARDS
+  assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | ' f'{mixed} | {mixed} | '
+          f'NVIDIA H100 80GB HBM3, card not recorded | {mixed} | 10,494,158 |') in text
+  assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | NVIDIA H100 80GB HBM3 | '
+          '10.00 | 10,494,158 |') in text
+  assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | '
+          f'{mixed} | 15.9k | {mixed} | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
+          f'{mixed} | 10.49M | 10,494,158 |') in text
   assert '| KAN-Vis. (kan_vis) | 940 | not run |' in text and 'ours stop at 250k' in text
   # Baseline alone draws every run: its group links the figures of every run.
   assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
@@ -212,6 +216,18 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
                                                 'return_vs_hours.png']
   assert 'No run here has a kan_functions.jsonl.' in text
   assert 'No MetaWorld Reach run here.' in text
+
+
+def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
+  for seed, card in [(0, 'NVIDIA H200'), (1, 'NVIDIA H200'), (2, 'NVIDIA H100 80GB HBM3')]:
+    _write_run(str(tmp_path / f'b{seed}'), 'baseline', seed,
+               [dict(r, **{'perf/fps_policy': 180.0 + 10 * seed, 'perf/card': card})
+                for r in _lines(20_000, train__return=lambda f: f / 200)])
+  runs = runs_lib.find_runs([str(tmp_path)])
+  fps = lambda r: runs_lib.median(r, 'perf/fps_policy')
+  assert report._timed(runs[:2], fps, '{:.1f}'.format) == '185.0 +- 5.0'
+  assert report._timed(runs, fps, '{:.1f}'.format) == report.MIXED_CARDS
+  assert report._timed(runs[2:], fps, '{:.1f}'.format) == '200.0'
 
 
 def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
