@@ -12,7 +12,9 @@ second: updates x B x T), updates per second, ms per call, and the environment's
 from a separately jitted scan of the same number of vmapped env steps (policy excluded).
 With --seeds K the state has a leading seed axis and the programs are vmapped over it, as
 train.py --seeds runs them; FPS counts all K seeds' frames and updates, and the `_per_seed`
-fields divide by K.
+fields divide by K. With --eval, `fps_policy_with_eval` counts an evaluation's time too: the
+separate program's seconds per run.eval_every frames, or, with impl.eval_in_loop, calls that
+step the evaluations in flight beside the training environments.
 """
 
 import argparse
@@ -31,19 +33,21 @@ def _programs(cfg, seeds: int, iterations: int, total_steps: int):
   import jax
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import loop
+  from mjx_kandreamer import preflight
   from mjx_kandreamer.trainer import make_env
   env = make_env(cfg)
   agent = agent_lib.Agent(cfg, env.action_size)
   capacity = loop.replay_capacity(cfg, total_steps)
   batched = jax.vmap if seeds > 1 else (lambda f: f)
-  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k)))(
+  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
+  state = jax.jit(batched(lambda k: loop.init_state(agent, env, cfg, capacity, k, slots)))(
       _keys(0, seeds))
   fused = cfg.impl.fuse_updates
   step = jax.jit(batched(loop.make_train_step(agent, env, cfg, iterations, fused)),
                  donate_argnums=0)
   update_step = (None if fused else
                  jax.jit(batched(loop.make_update_step(agent, cfg)), donate_argnums=0))
-  return env, state, step, update_step
+  return agent, env, state, step, update_step
 
 
 def _keys(i: int, seeds: int):
@@ -76,9 +80,35 @@ def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int)
   return statistics.median(times[1:])
 
 
-def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates, env_s):
+def _evaluation(agent, env, cfg, state, seeds: int) -> float:
+  """Seconds an evaluation adds outside the training calls, and the state's slots started.
+  Separate program: the median of 3 warm synchronised calls of loop.make_evaluate. With
+  impl.eval_in_loop: 0, and every slot starts playing, so that the timed calls carry them."""
+  import jax
+  from mjx_kandreamer import loop
+  params = state.agent.params
+  if state.evaluation is not None:
+    start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
+    start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds > 1 else start)
+    ev = state.evaluation
+    for s in range(ev.t.shape[-1]):
+      ev = start(ev, params, s, _keys(100 + s, seeds))
+    return state._replace(evaluation=jax.block_until_ready(ev)), 0.0
+  evaluate = loop.make_evaluate(agent, env, cfg.run.eval_episodes, record_video=True)
+  evaluate = jax.jit(jax.vmap(evaluate) if seeds > 1 else evaluate)
+  times = []
+  for i in range(4):
+    t0 = time.perf_counter()
+    jax.block_until_ready(evaluate(params, _keys(100 + i, seeds)))
+    times.append(time.perf_counter() - t0)
+  return state, statistics.median(times[1:])
+
+
+def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates, env_s,
+            eval_s=None):
   """The JSON line: FPS(Pol.), FPS(Trn.), updates/s, the env's share, per seed too, and each
-  timed call's seconds (their spread)."""
+  timed call's seconds (their spread). With `eval_s`, FPS(Pol.) over an eval interval
+  (run.eval_every frames of calls plus one evaluation's seconds outside them)."""
   import jax
   from benchmarks.common import device_name, peak_gib
   t = cfg.train
@@ -96,15 +126,21 @@ def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, up
                 updates_per_s=round(n_up / med, 2),
                 env_s_per_call=round(env_s, 3), env_share=round(env_s / med, 3),
                 ms_per_update_excl_env=round(1e3 * (med - env_s) / n_up, 2) if n_up else None)
+  if eval_s is not None:
+    interval = cfg.run.eval_every * seeds / frames      # calls per evaluation
+    record.update(eval_in_loop=cfg.impl.eval_in_loop, eval_s=round(eval_s, 3),
+                  fps_policy_with_eval=round(frames * interval / (interval * med + eval_s), 1))
   peak = peak_gib()
   if peak is not None:
     record['peak_gib'] = peak
   return record
 
 
-def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None):
+def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None,
+            with_eval=False):
   """Compiles the loop call, runs it until the replay is ready and one call has trained,
-  times `calls` calls, then the env alone; the JSON line (`_record`)."""
+  times `calls` calls, then the env alone; the JSON line (`_record`). With `with_eval`, the
+  evaluation's cost too (`_evaluation`)."""
   import jax
   from benchmarks.common import device_trace, timing_lock
   from mjx_kandreamer import config, loop
@@ -112,7 +148,7 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
     raise SystemExit(f'--seeds {seeds}: must be at least 1')
   cfg = config.load(name, overrides)
   warm_calls = -(-loop.iterations_before_training(cfg) // iterations) + 1
-  env, state, step, update_step = _programs(
+  agent, env, state, step, update_step = _programs(
       cfg, seeds, iterations, (warm_calls + calls) * iterations * cfg.train.num_envs)
   first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)
   t0 = time.perf_counter()
@@ -132,6 +168,8 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
   with timing_lock():               # the device is shared with other benchmark processes
     for _ in range(warm_calls):
       state, sums = call(state)
+    state, eval_s = (_evaluation(agent, env, cfg, state, seeds) if with_eval
+                     else (state, None))
     times, updates = [], []
     for _ in range(calls):
       t0 = time.perf_counter()
@@ -145,7 +183,7 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
         state, sums = call(state)
     env_s = _env_seconds(env, cfg, state.env_state, seeds, iterations, max(3, calls))
   return _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates,
-                 env_s)
+                 env_s, eval_s)
 
 
 def main(argv=None):
@@ -160,6 +198,9 @@ def main(argv=None):
                  help='also write a profiler trace of one more call to DIR/CONFIG')
   p.add_argument('--hlo', default=None, metavar='DIR',
                  help="also write the compiled call's optimised HLO to DIR/CONFIG.hlo.txt")
+  p.add_argument('--eval', action='store_true',
+                 help='also time the evaluation: fps_policy_with_eval (with impl.eval_in_loop, '
+                      'the timed calls carry the evaluations in flight)')
   p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.child:
@@ -169,11 +210,12 @@ def main(argv=None):
         os.makedirs(path, exist_ok=True)
     print(json.dumps(run_one(name, args.overrides, args.iterations, args.calls, args.seeds,
                              os.path.join(args.trace, name) if args.trace else None,
-                             os.path.join(args.hlo, f'{name}.hlo.txt') if args.hlo else None)))
+                             os.path.join(args.hlo, f'{name}.hlo.txt') if args.hlo else None,
+                             args.eval)))
     return
   from benchmarks.common import run_per_config
   extra = [a for flag in ('trace', 'hlo') if getattr(args, flag)
-           for a in (f'--{flag}', getattr(args, flag))]
+           for a in (f'--{flag}', getattr(args, flag))] + (['--eval'] if args.eval else [])
   run_per_config(__file__, args.configs,
                  ['--iterations', str(args.iterations), '--calls', str(args.calls),
                   '--seeds', str(args.seeds), *extra], args.out,

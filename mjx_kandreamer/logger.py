@@ -62,9 +62,11 @@ class Logger:
       seed = {} if self.seed is None else {'seed': self.seed}
       f.write(json.dumps({'env_frames': frames, **seed, **clean}) + '\n')
     if self.tb is not None:
+      # An evaluation's line (impl.eval_in_loop) is drawn at the frames of its parameters.
+      step = int(clean.pop('eval/env_frames', frames))
       for k, v in clean.items():
         if isinstance(v, float):
-          self.tb.add_scalar(k, v, frames)
+          self.tb.add_scalar(k, v, step)
       self.tb.flush()
 
   def progress(self, frames: int, values: dict, fps: float):

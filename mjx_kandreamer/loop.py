@@ -16,6 +16,12 @@ gradients far slower inside a loop body than as a top-level program (BENCHMARKS.
 CPU smoke config uses this form.
 An update whose loss or gradient is not finite is not applied; `state.nonfinite` says so and
 the host stops the run without saving it. The host receives only metric sums.
+
+Evaluation (`make_evaluate`) plays one episode per eval environment with the sampled policy
+of one parameter snapshot. With `impl.eval_in_loop` the same episodes run inside the training
+calls instead: `state.evaluation` (EvalSlots) holds S snapshots in flight, each on its own
+environments, stepped in one vmapped env step with the training environments (the step is
+latency-bound, so the extra environments cost little), and `make_eval_drain` finishes them.
 """
 
 from __future__ import annotations
@@ -38,6 +44,21 @@ class TrainState(NamedTuple):
   credit: jax.Array           # pending updates (float)
   agent_steps: jax.Array      # over all environments
   nonfinite: jax.Array        # a skipped non-finite update happened
+  evaluation: Any = None      # EvalSlots with impl.eval_in_loop, else None
+
+
+class EvalSlots(NamedTuple):
+  """S evaluations in flight, E environments each: slot s plays E episodes with the policy of
+  params[s] from the reset its key drew; `running` is False once an episode has ended."""
+  params: Any                 # agent params, leading slot axis [S, ...]
+  env_state: Any              # brax State [S, E]
+  carry: PolicyCarry          # [S, E]
+  keys: jax.Array             # [S, steps, 2] the policy's key at each step
+  t: jax.Array                # [S] steps played
+  returns: jax.Array          # [S, E]
+  success: jax.Array          # [S, E] the task's success at any step
+  running: jax.Array          # [S, E]
+  frames: jax.Array           # [S, steps + 1, H, W, 3] env 0's frames; the last is scratch
 
 
 def updates_per_iteration(cfg) -> float:
@@ -66,15 +87,36 @@ def replay_capacity(cfg, total_agent_steps: int) -> int:
   return -(-steps // t.num_envs)
 
 
-def init_state(agent: Agent, env, cfg, capacity: int, key) -> TrainState:
+def init_state(agent: Agent, env, cfg, capacity: int, key, eval_slots: int = 0) -> TrainState:
+  """The run's first state; with `eval_slots` S > 0 (impl.eval_in_loop) S idle EvalSlots of
+  cfg.run.eval_episodes environments each."""
   t, m = cfg.train, cfg.model
   k_agent, k_env, k_run = jax.random.split(key, 3)
   agent_state = agent.init_state(k_agent)
   replay = replay_lib.create(t.num_envs, capacity, cfg.env.image_size, env.action_size,
                              m.deter, m.stoch)
   env_state = jax.vmap(env.reset)(jax.random.split(k_env, t.num_envs))
+  evaluation = (idle_eval_slots(agent, env, agent_state.params, eval_slots,
+                                cfg.run.eval_episodes, k_env) if eval_slots else None)
   return TrainState(agent_state, replay, env_state, agent.initial_carry(t.num_envs), k_run,
-                    jnp.ones((), jnp.float32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+                    jnp.ones((), jnp.float32), jnp.zeros((), jnp.int32), jnp.zeros((), bool),
+                    evaluation)
+
+
+def idle_eval_slots(agent: Agent, env, params, slots: int, num_envs: int, key) -> EvalSlots:
+  """`slots` EvalSlots with nothing running (their environments reset, their parameters
+  zero)."""
+  steps = env.agent_steps_per_episode
+  env_state = jax.vmap(jax.vmap(env.reset))(
+      jax.random.split(key, slots * num_envs).reshape(slots, num_envs, -1))
+  per_slot = lambda x: jnp.broadcast_to(x, (slots,) + x.shape)
+  off = jnp.zeros((slots, num_envs), bool)
+  return EvalSlots(
+      jax.tree_util.tree_map(lambda x: jnp.zeros((slots,) + x.shape, x.dtype), params),
+      env_state, jax.tree_util.tree_map(per_slot, agent.initial_carry(num_envs)),
+      jnp.zeros((slots, steps) + key.shape, key.dtype), jnp.zeros((slots,), jnp.int32),
+      jnp.zeros((slots, num_envs), jnp.float32), off, off,
+      jnp.zeros((slots, steps + 1) + env_state.obs.shape[2:], env_state.obs.dtype))
 
 
 METRIC_KEYS = ('loss/total', 'loss/image', 'loss/reward', 'loss/continue', 'loss/dyn',
@@ -162,7 +204,8 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
         jnp.where(finished, info['episode_return'], -jnp.inf)))
     sums['episode_successes'] = sums['episode_successes'] + jnp.sum(
         (finished & info['episode_success']).astype(jnp.int32))
-    env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0))
+    env_state, evaluation = step_with_evaluation(agent, step_env, env_state,
+                                                 jnp.clip(action, -1.0, 1.0), state.evaluation)
 
     is_ready = replay_lib.ready(replay, length, min_steps)
     credit = state.credit + jnp.where(is_ready, per_iter, 0.0)
@@ -173,7 +216,7 @@ def make_train_step(agent: Agent, env, cfg, iterations: int, fused: bool = True,
           0, todo, lambda i, c: one_update(c), (agent_state, replay, k_upd, sums, nonfinite))
       credit = credit - todo.astype(jnp.float32)
     state = TrainState(agent_state, replay, env_state, policy_carry, rng, credit,
-                       state.agent_steps + t.num_envs, nonfinite)
+                       state.agent_steps + t.num_envs, nonfinite, evaluation)
     return (state, sums), None
 
   def train_step(state: TrainState):
@@ -192,6 +235,20 @@ def due_updates(state: TrainState, cfg) -> int:
   return int(state.credit) if bool(ready(state.replay)) else 0
 
 
+def _eval_reset(env, num_envs: int, key):
+  """(the first states of an evaluation's `num_envs` episodes, the key of its policy steps)."""
+  k_reset, k_run = jax.random.split(key)
+  return jax.vmap(env.reset)(jax.random.split(k_reset, num_envs)), k_run
+
+
+def _eval_record(stepped, returns, success, running):
+  """An evaluation's (returns, success, running) after one env step: an episode counts up to
+  its last step, not in the episode the auto-reset starts after it."""
+  returns = returns + jnp.where(running, stepped.reward, 0.0)
+  success = jnp.where(running, stepped.info['episode_success'], success)
+  return returns, success, running & ~stepped.info['is_last']
+
+
 def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
   """(params, key) -> (episode returns [num_envs], successes [num_envs] (bool: the task's
   success at any step; all False for a task without one), frames [steps, H, W, 3] of env 0 or
@@ -201,8 +258,7 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
   steps = env.agent_steps_per_episode
 
   def evaluate(params, key):
-    k_reset, k_run = jax.random.split(key)
-    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    env_state, k_run = _eval_reset(env, num_envs, key)
 
     def body(carry, k):
       env_state, policy_carry, returns, success, running = carry
@@ -210,9 +266,7 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
                                           env_state.info['is_first'], k)
       frame = env_state.obs[0] if record_video else None
       env_state = jax.vmap(env.step)(env_state, jnp.clip(action, -1.0, 1.0))
-      returns = returns + jnp.where(running, env_state.reward, 0.0)
-      success = jnp.where(running, env_state.info['episode_success'], success)
-      running = running & ~env_state.info['is_last']
+      returns, success, running = _eval_record(env_state, returns, success, running)
       return (env_state, policy_carry, returns, success, running), frame
 
     zeros = jnp.zeros((num_envs,), jnp.float32)
@@ -222,6 +276,82 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
     return returns, success, frames
 
   return evaluate
+
+
+def make_eval_start(agent: Agent, env, num_envs: int):
+  """(evaluation, params, slot, key) -> evaluation with slot `slot` starting the episodes that
+  make_evaluate(...)(params, key) plays: the same resets and per-step keys."""
+  steps = env.agent_steps_per_episode
+
+  def start(evaluation: EvalSlots, params, slot, key):
+    env_state, k_run = _eval_reset(env, num_envs, key)
+    put = lambda tree, new: jax.tree_util.tree_map(lambda a, b: a.at[slot].set(b), tree, new)
+    ev = evaluation
+    return ev._replace(
+        params=put(ev.params, params), env_state=put(ev.env_state, env_state),
+        carry=put(ev.carry, agent.initial_carry(num_envs)),
+        keys=ev.keys.at[slot].set(jax.random.split(k_run, steps)), t=ev.t.at[slot].set(0),
+        returns=ev.returns.at[slot].set(0.0), success=ev.success.at[slot].set(False),
+        running=ev.running.at[slot].set(True))
+
+  return start
+
+
+def _slots_act(agent: Agent, ev: EvalSlots):
+  """(actions [S, E, A], policy carries [S, E]): each slot's policy with its own parameters
+  and its key of the step it is at."""
+  steps = ev.keys.shape[1]
+  actions, carries = [], []
+  for s in range(ev.t.shape[0]):
+    at = lambda tree, s=s: jax.tree_util.tree_map(lambda x: x[s], tree)
+    env_state, key = at(ev.env_state), ev.keys[s, jnp.minimum(ev.t[s], steps - 1)]
+    action, carry = agent.policy(at(ev.params), at(ev.carry), env_state.obs,
+                                 env_state.info['is_first'], key)
+    actions.append(action)
+    carries.append(carry)
+  return jnp.stack(actions), jax.tree_util.tree_map(lambda *x: jnp.stack(x), *carries)
+
+
+def _slots_record(ev: EvalSlots, carry, stepped) -> EvalSlots:
+  """The slots after their environments' step (`stepped`, [S, E]): env 0's frame before the
+  step kept at each running slot's step (an idle slot writes the scratch frame), sums added."""
+  active = ev.running.any(1)
+  at = jnp.where(active, ev.t, ev.frames.shape[1] - 1)
+  frames = ev.frames.at[jnp.arange(ev.t.shape[0]), at].set(ev.env_state.obs[:, 0])
+  returns, success, running = _eval_record(stepped, ev.returns, ev.success, ev.running)
+  return ev._replace(env_state=stepped, carry=carry, t=ev.t + active.astype(jnp.int32),
+                     returns=returns, success=success, running=running, frames=frames)
+
+
+def step_with_evaluation(agent: Agent, step_env, env_state, action, evaluation):
+  """(env states [N], evaluation) after one step of the N training environments with `action`
+  and, where `evaluation` (EvalSlots or None) is given, its S x E environments with each
+  slot's policy, all in one call of the vmapped `step_env`."""
+  if evaluation is None:
+    return step_env(env_state, action), None
+  slot_action, carry = _slots_act(agent, evaluation)
+  n, lead = action.shape[0], slot_action.shape[:2]
+  flat = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+  both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, flat(b)]), env_state,
+                                evaluation.env_state)
+  out = step_env(both, jnp.concatenate([action, flat(jnp.clip(slot_action, -1.0, 1.0))]))
+  stepped = jax.tree_util.tree_map(lambda x: x[n:].reshape(lead + x.shape[1:]), out)
+  return (jax.tree_util.tree_map(lambda x: x[:n], out),
+          _slots_record(evaluation, carry, stepped))
+
+
+def make_eval_drain(agent: Agent, env):
+  """evaluation -> evaluation with every running slot played to its episodes' end, its
+  environments stepped alone (the run's last evaluation, after its last training call)."""
+  step_env = jax.vmap(jax.vmap(env.step))
+
+  def drain(evaluation: EvalSlots) -> EvalSlots:
+    def body(ev):
+      action, carry = _slots_act(agent, ev)
+      return _slots_record(ev, carry, step_env(ev.env_state, jnp.clip(action, -1.0, 1.0)))
+    return jax.lax.while_loop(lambda ev: ev.running.any(), body, evaluation)
+
+  return drain
 
 
 def make_openloop(agent: Agent, cfg, sequences: int = 4):

@@ -3,11 +3,11 @@
 One agent, its environments and replay split over a 1-D mesh ('data'): every leaf of the
 TrainState whose leading axis is the environment axis (replay fields, environment states,
 the policy's recurrent carry) is sharded along it, everything else (parameters, optimizer
-state, RNG, counters) is replicated. Inside the update the sampled batch is constrained to
-be split along B, so each device runs the world model and imagination on B / n sequences and
-XLA inserts the gradient all-reduce. The program's meaning does not change: the same keys
-draw the same windows as on one device, so results agree within float tolerance
-(tests/test_parallel.py). With `--seeds K` the seed axis is split instead.
+state, RNG, counters, the evaluations in flight) is replicated. Inside the update the sampled
+batch is constrained to be split along B, so each device runs the world model and imagination
+on B / n sequences and XLA inserts the gradient all-reduce. The program's meaning does not
+change: the same keys draw the same windows as on one device, so results agree within float
+tolerance (tests/test_parallel.py). With `--seeds K` the seed axis is split instead.
 
 `Seeds` runs K independent seeds in one program (vmapped over a leading seed axis) and
 `Placement` puts a run's state on one device or the mesh.
@@ -54,7 +54,8 @@ def state_shardings(state, mesh: Mesh, num_envs: int, seeds: int = 1):
   return state._replace(
       agent=jax.tree_util.tree_map(lambda _: whole, state.agent),
       replay=per_env(state.replay), env_state=per_env(state.env_state), carry=per_env(state.carry),
-      rng=whole, credit=whole, agent_steps=whole, nonfinite=whole)
+      rng=whole, credit=whole, agent_steps=whole, nonfinite=whole,
+      evaluation=jax.tree_util.tree_map(lambda _: whole, state.evaluation))
 
 
 def batch_constraint(mesh: Mesh):

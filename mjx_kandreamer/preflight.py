@@ -110,6 +110,23 @@ def log_iterations(cfg) -> int:
   return max(1, cfg.run.log_every // frames_per_iteration(cfg))
 
 
+MAX_EVAL_SLOTS = 2     # each slot costs a policy step and its environments in every iteration
+
+
+def eval_slots(cfg, agent_steps_per_episode: int) -> int:
+  """Evaluations in flight at once with impl.eval_in_loop (0 without it): an evaluation starts
+  after a metric line and needs m = ceil(episode / line) lines; starts are at least g =
+  eval_every // line frames lines apart (at least 1), so ceil(m / g) slots never run out.
+  At most MAX_EVAL_SLOTS: where more would be needed, the trainer drains the slots in flight
+  (their environments stepped alone) before it starts another."""
+  if not (cfg.impl.eval_in_loop and cfg.run.eval_every):
+    return 0
+  line = log_iterations(cfg)
+  lines = -(-agent_steps_per_episode // line)
+  gap = max(1, cfg.run.eval_every // (line * frames_per_iteration(cfg)))
+  return min(MAX_EVAL_SLOTS, -(-lines // gap))
+
+
 def call_iterations(cfg) -> int:
   """Loop iterations per jitted call: the largest divisor of a metric line's iterations not
   above impl.call_iterations, so that metric lines are whole calls."""

@@ -8,8 +8,11 @@ by SIGINT / SIGTERM (stopping.py).
 
 `train` runs the fused loop (loop.py) as jitted calls of at most `impl.call_iterations`
 iterations. Each metric line (`run.log_every` env frames) is one or more calls; after it the
-driver writes the metrics, evaluates, writes videos and checkpoints as due. With K seeds
-(`--seeds K`) the state has a leading seed axis (parallel.Seeds) and each seed logs to seedN/.
+driver writes the metrics, evaluates, writes videos and checkpoints as due. With
+`impl.eval_in_loop` an evaluation due after a line starts in a slot of the state instead
+(loop.EvalSlots), runs inside the following calls, and is written in a line of its own when
+its episodes end; the last line drains the slots. With K seeds (`--seeds K`) the state has a
+leading seed axis (parallel.Seeds) and each seed logs to seedN/.
 """
 
 from __future__ import annotations
@@ -67,6 +70,8 @@ class Programs(NamedTuple):
   probe: Callable | None       # the KAN edge functions (probe.py); None without KAN heads
   chunk: int
   fused: bool
+  eval_start: Callable | None = None   # impl.eval_in_loop: loop.make_eval_start, jitted
+  eval_drain: Callable | None = None   # and loop.make_eval_drain
 
 
 def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: int, state,
@@ -82,9 +87,16 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   update_step = (None if fused else jax.jit(
       b(loop.make_update_step(agent, cfg, placement.constrain)), donate_argnums=0,
       **placement.update_jit))
+  in_loop = state.evaluation is not None
   evaluate = (jax.jit(b(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
                                            record_video=True)))
-              if cfg.run.eval_every else None)
+              if cfg.run.eval_every and not in_loop else None)
+  eval_start = eval_drain = None
+  if in_loop:
+    start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
+    eval_start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds.n > 1 else start,
+                         donate_argnums=0)
+    eval_drain = jax.jit(b(loop.make_eval_drain(agent, env)), donate_argnums=0)
   openloop = jax.jit(b(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
   probe = (jax.jit(b(probe_lib.make_probe(cfg)))
            if cfg.run.eval_every and probe_lib.probed(cfg) else None)
@@ -105,7 +117,8 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   train_step, cached = stop.wait(compiling, 'compiling', on_stop)
   print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
         f' in {time.time() - t0:.0f} s', flush=True)
-  return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused)
+  return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused,
+                  eval_start, eval_drain)
 
 
 _CACHE_EVENTS: list = []          # (thread id, event) of JAX's compilation-cache events
@@ -230,15 +243,23 @@ def seed_metrics(run, sums: dict, dt: float, fps: float, wall_s: float, peak_byt
   return metrics
 
 
-def _write_logs(logs, frames: int, rows: list, videos, fps: float):
-  """Each seed's metric line and videos; the progress line with the seeds' means."""
+def _write_logs(logs, frames: int, rows: list, videos, fps: float, finished=()):
+  """Each seed's metric line and videos, then a line per evaluation that finished in the loop
+  (`finished`: (its env frames, per-seed rows, per-seed videos or None)); the progress line
+  with the seeds' means."""
   for i, (log, metrics) in enumerate(zip(logs, rows)):
     log.write(frames, metrics)
     if videos is not None:
       write_videos(log.logdir, frames, *videos[i])
+  for at, eval_rows, eval_videos in finished:
+    for i, (log, metrics) in enumerate(zip(logs, eval_rows)):
+      log.write(frames, metrics)
+      if eval_videos is not None:
+        write_videos(log.logdir, at, *eval_videos[i])
+  shown = [dict(m, **(finished[-1][1][i] if finished else {})) for i, m in enumerate(rows)]
   keys = ('train/return', 'eval/return', 'train/success', 'eval/success')
-  logs[0].progress(frames, {k: _mean([m.get(k) for m in rows]) for k in keys
-                            if any(k in m for m in rows)}, fps)
+  logs[0].progress(frames, {k: _mean([m.get(k) for m in shown]) for k in keys
+                            if any(k in m for m in shown)}, fps)
 
 
 def _mean(values):
@@ -264,6 +285,63 @@ def _evaluate(run, state, host: dict):
   if programs.probe is not None:
     _probe(run, state, host, seeds.fold_in(k, 2))
   return rows, videos
+
+
+def _slot(tree, seeds: Seeds, s: int):
+  """Slot `s` of EvalSlots leaves, the seed axis kept."""
+  return jax.tree_util.tree_map(lambda x: x[:, s] if seeds.n > 1 else x[s], tree)
+
+
+def _evaluate_in_loop(run, state, host: dict, frames: int, start: bool, last: bool):
+  """impl.eval_in_loop after a metric line: (state, the evaluations that finished, as
+  `_write_logs` takes them). Finished slots are read and freed; with `start` a free slot starts
+  an evaluation of the current parameters (all slots are drained first where none is free,
+  which preflight.eval_slots's count avoids); at the run's `last` line all are drained.
+  host['eval_slots'] holds each slot's (env frames, evaluation number) or None."""
+  programs, seeds = run.programs, run.seeds
+  slots = host.setdefault('eval_slots', [None] * state.evaluation.t.shape[-1])
+  drain = lambda st: st._replace(evaluation=programs.eval_drain(st.evaluation))
+  done = _finished_evals(run, state, slots)
+  if start and None not in slots:
+    state = drain(state)
+    done += _finished_evals(run, state, slots)
+  if start:
+    s, k = slots.index(None), seeds.fold_in(seeds.k_eval, host['evals'])
+    host['evals'] += 1
+    state = state._replace(evaluation=programs.eval_start(state.evaluation, state.agent.params,
+                                                          s, k))
+    slots[s] = [frames, host['evals']]
+    if programs.probe is not None:
+      _probe(run, state, host, seeds.fold_in(k, 2))
+  if last:
+    state = drain(state)
+    done += _finished_evals(run, state, slots)
+  return state, done
+
+
+def _finished_evals(run, state, slots: list) -> list:
+  """[(env frames, per-seed eval rows, per-seed videos or None)] of the held slots whose
+  episodes have all ended, oldest first; their entries in `slots` become None."""
+  ev, seeds = state.evaluation, run.seeds
+  running = np.asarray(jax.device_get(ev.running))
+  running = running.reshape((-1,) + running.shape[-2:]).any(axis=(0, 2))
+  done = []
+  for s in sorted((s for s, held in enumerate(slots) if held and not running[s]),
+                  key=lambda s: slots[s][0]):
+    at, number = slots[s]
+    rows = [{'eval/env_frames': at, 'eval/return': float(r.mean()),
+             **({'eval/success': float(x.mean())} if run.success else {})}
+            for r, x in zip(seeds.split(_slot(ev.returns, seeds, s)),
+                            seeds.split(_slot(ev.success, seeds, s)))]
+    videos = None
+    if run.programs.openloop is not None and number % run.cfg.run.video_every == 0:
+      k = seeds.fold_in(seeds.fold_in(seeds.k_eval, number - 1), 1)
+      true, model = run.programs.openloop(_slot(ev.params, seeds, s), state.replay, k)
+      episode = _slot(ev.frames, seeds, s)[..., :-1, :, :, :]
+      videos = list(zip(seeds.split(episode), seeds.split(true), seeds.split(model)))
+    done.append((at, rows, videos))
+    slots[s] = None
+  return done
 
 
 def _edges(cfg, seeds: Seeds, chosen):
@@ -343,7 +421,8 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
   seedN/. Returns the exit status (the module docstring)."""
   seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
   held = facts.get('restored_capacity_per_env', facts['replay_capacity_per_env'])
-  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg, held, k))
+  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
+  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg, held, k, slots))
   try:
     placement = Placement(cfg, seeds, init)
   except ValueError as e:
@@ -418,14 +497,17 @@ def one_log_interval(run: Run, state, host: dict):
   fps = done * frames_per_iter / dt
   peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
   # The last interval finishes the run whole (its evaluation too), even after a signal.
+  eval_now = (stop.signum is None or last) and (due(cfg.run.eval_every) or last)
   evaluated, videos = (_evaluate(run, state, host)
-                       if run.programs.evaluate is not None and (stop.signum is None or last)
-                       and (due(cfg.run.eval_every) or last) else (None, None))
+                       if run.programs.evaluate is not None and eval_now else (None, None))
+  finished = []
+  if run.programs.eval_start is not None:
+    state, finished = _evaluate_in_loop(run, state, host, frames, eval_now, last)
   rows = [seed_metrics(run, seed_sums, dt, fps, host['wall_s'], peak)
           for seed_sums in run.seeds.sums(sums)]
   for row, extra in zip(rows, evaluated or [{}] * len(rows)):
     row.update(extra)
-  _write_logs(run.logs, frames, rows, videos, fps)
+  _write_logs(run.logs, frames, rows, videos, fps, finished)
   if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
     run.ckpt.save(frames, state, host)
   if stop.signum is not None and last:

@@ -218,12 +218,17 @@ def test_trace_summary_cli_with_hlo(tmp_path, capsys):
 
 
 def test_the_loop_and_update_benchmarks_run_and_report_their_figures():
-  """loop.py (two vmapped seeds) and update.py at the smoke sizes on the CPU: what a GPU call
-  runs, so that a broken one fails here and not on the device."""
+  """loop.py (two vmapped seeds, with impl.eval_in_loop's slots) and update.py at the smoke
+  sizes on the CPU: what a GPU call runs, so that a broken one fails here and not on the
+  device."""
   from benchmarks import loop, update
-  row = loop.run_one('smoke', [], iterations=2, calls=1, seeds=2)
+  row = loop.run_one('smoke', ['impl.eval_in_loop=true'], iterations=2, calls=1, seeds=2,
+                     with_eval=True)
   assert row['seeds'] == 2 and row['updates_per_call'] > 0 and row['fps_policy'] > 0
   assert 0 < row['env_share'] < 1
   assert row['fps_policy_per_seed'] * 2 == pytest.approx(row['fps_policy'], abs=0.2)  # 0.1-rounded
+  # The timed calls carry both seeds' evaluations in flight, so none costs time outside them.
+  assert row['eval_in_loop'] and row['eval_s'] == 0.0
+  assert row['fps_policy_with_eval'] == pytest.approx(row['fps_policy'], rel=1e-3)
   row = update.run_one('smoke', [], repeats=2, queue=2, scan=False)
   assert row['finite'] and row['queued_ms'] > 0 and row['single_ms'] > 0

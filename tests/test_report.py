@@ -218,6 +218,21 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
   assert 'No MetaWorld Reach run here.' in text
 
 
+def test_an_evaluation_line_counts_at_its_parameters_frames(tmp_path):
+  # impl.eval_in_loop writes an evaluation when its episodes end, in a line of its own that
+  # names the frames of its parameters: it is read there, its hours interpolated.
+  rows = _lines(20_000, train__return=lambda f: f / 200)
+  rows.insert(3, {'env_frames': 15_000, 'eval/env_frames': 10_000, 'eval/return': 7.0})
+  rows.append({'env_frames': 20_000, 'eval/env_frames': 20_000, 'eval/return': 9.0})
+  rows.append({'env_frames': 20_000, 'eval/env_frames': 15_000, 'eval/return': 8.0})
+  _write_run(str(tmp_path / 'r'), 'baseline', 0, rows)
+  run, = runs_lib.find_runs([str(tmp_path)])
+  frames, hours, values = runs_lib.series(run, 'eval/return')
+  assert list(frames) == [10_000, 15_000, 20_000] and list(values) == [7.0, 8.0, 9.0]
+  np.testing.assert_allclose(hours, np.array([60.0, 90.0, 120.0]) / 3600)   # 6 s per 1k frames
+  assert list(runs_lib.series(run, 'train/return')[0]) == [5_000, 10_000, 15_000, 20_000]
+
+
 def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
   for seed, card in [(0, 'NVIDIA H200'), (1, 'NVIDIA H200'), (2, 'NVIDIA H100 80GB HBM3')]:
     _write_run(str(tmp_path / f'b{seed}'), 'baseline', seed,

@@ -227,7 +227,8 @@ def test_cpu_estimate_counts_the_runs_updates():
 def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, monkeypatch,
                                                           capsys):
   # The signal comes while the last call runs: the run evaluates, checkpoints and exits 0,
-  # complete; it never leaves a "complete" run without its last evaluation.
+  # complete; it never leaves a "complete" run without its last evaluation. With
+  # impl.eval_in_loop that evaluation starts after the last call and is drained: its own line.
   import signal
   from mjx_kandreamer import trainer
   calls = []
@@ -239,12 +240,16 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, mo
     return real(programs, cfg, state, iterations, stop)
   monkeypatch.setattr(trainer, 'run_calls', run_calls)
   logdir = str(tmp_path / 'run')
-  args = TINY[:4] + ['--set', 'run.eval_every=160', '--set', 'run.video_every=0'] + TINY[6:]
+  args = TINY[:4] + ['--set', 'run.eval_every=160', '--set', 'run.video_every=1',
+                     '--set', 'impl.eval_in_loop=true'] + TINY[6:]
   assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache',
                             _cache(full_run)]) == 0
   assert 'came in the last call: the run finished' in capsys.readouterr().err
   rows = _metrics(logdir)
-  assert [r['env_frames'] for r in rows] == [80, 160] and 'eval/return' in rows[-1]
+  assert [r['env_frames'] for r in rows] == [80, 160, 160] and 'eval/return' not in rows[1]
+  assert rows[2]['eval/env_frames'] == 160 and np.isfinite(rows[2]['eval/return'])
+  assert sorted(os.listdir(os.path.join(logdir, 'videos'))) == [
+      'eval_000000160.gif', 'openloop_000000160.gif']
   assert train.main(['--logdir', logdir, '--resume']) == 0
   assert 'is complete' in capsys.readouterr().out
 
