@@ -18,9 +18,11 @@ ROOT/sweep.jsonl with the command, exit code and wall time, so a report can name
 that diverged or were cut short.
 
 With --minutes, the plan also gives each run's expected minutes and the env frames it reaches
-within the sweep's budget, one run after another: each config's measured speed is the median
-FPS(Pol.) of its runs under --fps-from (the baseline's where a config has none yet, marked),
-plus --startup-min per run for building and compiling.
+within the sweep's budget, one run after another: each config's measured speed is, over its
+runs under --fps-from (the baseline's where a config has none yet, marked), the median of the
+env frames per elapsed second after the first line (evaluations and checkpoints included),
+or where the lines lack perf/elapsed_s the median FPS(Pol.) of the training calls, plus
+--startup-min per run for building and compiling.
 """
 
 from __future__ import annotations
@@ -78,7 +80,10 @@ def plan(configs, seeds, steps: int, root: str, together: bool = True) -> list[d
 
 
 def measured_fps(root: str) -> dict:
-  """{config: (median FPS(Pol.), card or None)} over the runs under `root` (none: {})."""
+  """{config: (env frames/s, card or None, whether the rate counts the run's elapsed time)}
+  over the runs under `root` (none: {}): the median over runs of `_elapsed_rate` (evaluations
+  and checkpoints included) where the lines log perf/elapsed_s, else the median FPS(Pol.) of
+  the training calls."""
   import numpy as np
   from mjx_kandreamer import runs as runs_lib
   try:
@@ -88,10 +93,26 @@ def measured_fps(root: str) -> dict:
   out = {}
   for config in sorted({r.config for r in found}):
     mine = [r for r in found if r.config == config]
+    card = next(filter(None, map(runs_lib.card, mine)), None)
+    rates = [r for r in map(_elapsed_rate, mine) if r is not None]
+    if rates:
+      out[config] = (float(np.median(rates)), card, True)
+      continue
     fps = np.concatenate([runs_lib.series(r, 'perf/fps_policy')[2][1:] for r in mine])
     if len(fps):
-      out[config] = (float(np.median(fps)), next(filter(None, map(runs_lib.card, mine)), None))
+      out[config] = (float(np.median(fps)), card, False)
   return out
+
+
+def _elapsed_rate(run):
+  """Env frames per elapsed second between a run's consecutive lines (a resumed process's
+  clock restarts, so a pair across a restart is left out); None without perf/elapsed_s."""
+  import numpy as np
+  from mjx_kandreamer import runs as runs_lib
+  frames, _, elapsed = runs_lib.series(run, 'perf/elapsed_s')
+  df, de = np.diff(frames), np.diff(elapsed)
+  keep = de > 0
+  return float(df[keep].sum() / de[keep].sum()) if keep.any() else None
 
 
 def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float) -> list[str]:
@@ -103,7 +124,7 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     if e['action'] == 'skip':
       lines.append(f'{e["logdir"]}: finished')
       continue
-    rate, card = fps.get(e['config']) or fps.get('baseline') or (None, None)
+    rate, card, elapsed = fps.get(e['config']) or fps.get('baseline') or (None, None, False)
     if rate is None:
       lines.append(f'{e["logdir"]}: no measured FPS under --fps-from')
       continue
@@ -115,7 +136,8 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     need = startup_min + (steps - done) / rate / 60
     reach = min(steps, done + max(0.0, left - startup_min) * 60 * rate)
     left -= min(left, need)
-    lines.append(f'{e["logdir"]}: {rate:.0f} FPS(Pol.){guess} on {card or "a card not recorded"}: '
+    unit = 'env frames/s of elapsed time' if elapsed else 'FPS(Pol.)'
+    lines.append(f'{e["logdir"]}: {rate:.0f} {unit}{guess} on {card or "a card not recorded"}: '
                  f'{need:.1f} min to {steps:,} frames; reaches {reach:,.0f} frames'
                  + (' (short)' if reach < steps else ''))
   return lines

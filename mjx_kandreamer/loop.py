@@ -97,7 +97,8 @@ def init_state(agent: Agent, env, cfg, capacity: int, key, eval_slots: int = 0) 
                              m.deter, m.stoch)
   env_state = jax.vmap(env.reset)(jax.random.split(k_env, t.num_envs))
   evaluation = (idle_eval_slots(agent, env, agent_state.params, eval_slots,
-                                cfg.run.eval_episodes, k_env) if eval_slots else None)
+                                cfg.run.eval_episodes, jax.random.fold_in(k_env, 1))
+                if eval_slots else None)
   return TrainState(agent_state, replay, env_state, agent.initial_carry(t.num_envs), k_run,
                     jnp.ones((), jnp.float32), jnp.zeros((), jnp.int32), jnp.zeros((), bool),
                     evaluation)

@@ -84,6 +84,15 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
                      str(tmp_path / 'measured'), '--startup-min', '2']) == 0
   assert ('baseline-seeds0-3: 33 FPS(Pol.) per seed (one run\'s / 3: at least) on H100: 32.0 min'
           in capsys.readouterr().out)
+  # Lines that log perf/elapsed_s give the rate over the run's elapsed time instead: 5k frames
+  # per 100 s, the pair across a resume (its clock restarts at 30 s) left out.
+  rows = [dict(r, **{'perf/elapsed_s': t}) for r, t in zip(rows, [60.0, 160.0, 30.0, 130.0])]
+  (measured / 'metrics.jsonl').write_text(''.join(json.dumps(r) + '\n' for r in rows))
+  assert sweep.main(['--configs', 'baseline', '--seeds', '0', '--steps', '60000', '--root', root,
+                     '--dry-run', '--minutes', '16', '--fps-from', str(tmp_path / 'measured'),
+                     '--startup-min', '2']) == 0
+  assert ('baseline-seed0: 50 env frames/s of elapsed time on H100: 22.0 min to 60,000 frames; '
+          'reaches 42,000 frames (short)') in capsys.readouterr().out
 
 
 def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp_path):
