@@ -80,10 +80,11 @@ def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int)
   return statistics.median(times[1:])
 
 
-def _evaluation(agent, env, cfg, state, seeds: int) -> float:
-  """Seconds an evaluation adds outside the training calls, and the state's slots started.
-  Separate program: the median of 3 warm synchronised calls of loop.make_evaluate. With
-  impl.eval_in_loop: 0, and every slot starts playing, so that the timed calls carry them."""
+def _evaluation(agent, env, cfg, state, seeds: int) -> tuple:
+  """(the state, its slots started where it has them; the seconds an evaluation adds outside
+  the training calls). Separate program: the median of 3 warm synchronised calls of
+  loop.make_evaluate. With impl.eval_in_loop: 0, and every slot starts playing, so that the
+  timed calls carry them."""
   import jax
   from mjx_kandreamer import loop
   params = state.agent.params
@@ -147,6 +148,8 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
   if seeds < 1:
     raise SystemExit(f'--seeds {seeds}: must be at least 1')
   cfg = config.load(name, overrides)
+  if with_eval and not cfg.run.eval_every:
+    raise SystemExit(f'--eval: {name} sets run.eval_every = 0 (no evaluation to time)')
   warm_calls = -(-loop.iterations_before_training(cfg) // iterations) + 1
   agent, env, state, step, update_step = _programs(
       cfg, seeds, iterations, (warm_calls + calls) * iterations * cfg.train.num_envs)

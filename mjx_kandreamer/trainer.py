@@ -91,12 +91,8 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   evaluate = (jax.jit(b(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
                                            record_video=True)))
               if cfg.run.eval_every and not in_loop else None)
-  eval_start = eval_drain = None
-  if in_loop:
-    start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
-    eval_start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds.n > 1 else start,
-                         donate_argnums=0)
-    eval_drain = jax.jit(b(loop.make_eval_drain(agent, env)), donate_argnums=0)
+  eval_start, eval_drain = (eval_programs(cfg, agent, env, seeds, placement) if in_loop
+                            else (None, None))
   openloop = jax.jit(b(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
   probe = (jax.jit(b(probe_lib.make_probe(cfg)))
            if cfg.run.eval_every and probe_lib.probed(cfg) else None)
@@ -119,6 +115,19 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
         f' in {time.time() - t0:.0f} s', flush=True)
   return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused,
                   eval_start, eval_drain)
+
+
+def eval_programs(cfg, agent, env, seeds: Seeds, placement: Placement):
+  """impl.eval_in_loop's (eval_start, eval_drain), jitted: loop.make_eval_start (the slot
+  index shared by all seeds) and loop.make_eval_drain, each donating the slots. On a mesh the
+  slots come back in the state's sharding, which the training call expects."""
+  kept = {} if placement.mesh is None else dict(out_shardings=placement.shardings.evaluation)
+  start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
+  eval_start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds.n > 1 else start,
+                       donate_argnums=0, **kept)
+  eval_drain = jax.jit(seeds.batched(loop.make_eval_drain(agent, env)), donate_argnums=0,
+                       **kept)
+  return eval_start, eval_drain
 
 
 _CACHE_EVENTS: list = []          # (thread id, event) of JAX's compilation-cache events
