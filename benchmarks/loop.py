@@ -86,11 +86,10 @@ def _evaluation(agent, env, cfg, state, seeds: int) -> tuple:
   loop.make_evaluate. With impl.eval_in_loop: 0, and every slot starts playing, so that the
   timed calls carry them."""
   import jax
-  from mjx_kandreamer import loop
+  from mjx_kandreamer import loop, parallel, trainer
   params = state.agent.params
   if state.evaluation is not None:
-    start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
-    start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds > 1 else start)
+    start, _ = trainer.eval_programs(cfg, agent, env, parallel.Seeds(list(range(seeds))))
     ev = state.evaluation
     for s in range(ev.t.shape[-1]):
       ev = start(ev, params, s, _keys(100 + s, seeds))

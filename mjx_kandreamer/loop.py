@@ -300,17 +300,14 @@ def make_eval_start(agent: Agent, env, num_envs: int):
 
 def _slots_act(agent: Agent, ev: EvalSlots):
   """(actions [S, E, A], policy carries [S, E]): each slot's policy with its own parameters
-  and its key of the step it is at."""
+  and its key of the step it is at, vmapped over the slots."""
   steps = ev.keys.shape[1]
-  actions, carries = [], []
-  for s in range(ev.t.shape[0]):
-    at = lambda tree, s=s: jax.tree_util.tree_map(lambda x: x[s], tree)
-    env_state, key = at(ev.env_state), ev.keys[s, jnp.minimum(ev.t[s], steps - 1)]
-    action, carry = agent.policy(at(ev.params), at(ev.carry), env_state.obs,
-                                 env_state.info['is_first'], key)
-    actions.append(action)
-    carries.append(carry)
-  return jnp.stack(actions), jax.tree_util.tree_map(lambda *x: jnp.stack(x), *carries)
+
+  def act(params, env_state, carry, keys, t):
+    return agent.policy(params, carry, env_state.obs, env_state.info['is_first'],
+                        keys[jnp.minimum(t, steps - 1)])
+
+  return jax.vmap(act)(ev.params, ev.env_state, ev.carry, ev.keys, ev.t)
 
 
 def _slots_record(ev: EvalSlots, carry, stepped) -> EvalSlots:

@@ -172,16 +172,19 @@ def series(run: Run, key: str):
   """(env frames, hours of training, values) of the rows where `key` has a finite number, in
   frame order. An evaluation's own line (impl.eval_in_loop, written when its episodes end)
   counts at its parameters' frames, `eval/env_frames`, its hours interpolated between the
-  training lines'."""
-  rows = [r for r in run.rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])
-          and not (key == 'perf/wall_s' and 'eval/env_frames' in r)]
-  rows.sort(key=lambda r: r.get('eval/env_frames', r['env_frames']))
-  frames = np.array([r.get('eval/env_frames', r['env_frames']) for r in rows], np.float64)
+  training lines' perf/wall_s."""
+  finite = lambda r, k: isinstance(r.get(k), (int, float)) and math.isfinite(r[k])
+  at = lambda r: r.get('eval/env_frames', r['env_frames'])
+  rows = sorted((r for r in run.rows if finite(r, key)), key=at)
+  frames = np.array([at(r) for r in rows], np.float64)
   hours = np.array([r.get('perf/wall_s', np.nan) for r in rows], np.float64) / 3600.0
   late = np.array(['eval/env_frames' in r for r in rows], bool)
-  if late.any():                      # hours_at reads the training lines alone
-    interpolated = hours_at(run, frames[late])
-    hours[late] = np.nan if interpolated is None else interpolated
+  lines = [r for r in run.rows if 'eval/env_frames' not in r and finite(r, 'perf/wall_s')]
+  if late.any() and lines:
+    hours[late] = np.interp(frames[late], [r['env_frames'] for r in lines],
+                            [r['perf/wall_s'] / 3600.0 for r in lines])
+  elif late.any():
+    hours[late] = np.nan
   return frames, hours, np.array([r[key] for r in rows], np.float64)
 
 

@@ -91,7 +91,8 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   evaluate = (jax.jit(b(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
                                            record_video=True)))
               if cfg.run.eval_every and not in_loop else None)
-  eval_start, eval_drain = (eval_programs(cfg, agent, env, seeds, placement) if in_loop
+  slots_sharding = None if placement.mesh is None else placement.shardings.evaluation
+  eval_start, eval_drain = (eval_programs(cfg, agent, env, seeds, slots_sharding) if in_loop
                             else (None, None))
   openloop = jax.jit(b(loop.make_openloop(agent, cfg))) if cfg.run.video_every else None
   probe = (jax.jit(b(probe_lib.make_probe(cfg)))
@@ -117,11 +118,12 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
                   eval_start, eval_drain)
 
 
-def eval_programs(cfg, agent, env, seeds: Seeds, placement: Placement):
+def eval_programs(cfg, agent, env, seeds: Seeds, shardings=None):
   """impl.eval_in_loop's (eval_start, eval_drain), jitted: loop.make_eval_start (the slot
-  index shared by all seeds) and loop.make_eval_drain, each donating the slots. On a mesh the
-  slots come back in the state's sharding, which the training call expects."""
-  kept = {} if placement.mesh is None else dict(out_shardings=placement.shardings.evaluation)
+  index shared by all seeds) and loop.make_eval_drain, each donating the slots. On a mesh
+  `shardings` (the state's, of its slots) is theirs on the way out, as the training call
+  expects."""
+  kept = {} if shardings is None else dict(out_shardings=shardings)
   start = loop.make_eval_start(agent, env, cfg.run.eval_episodes)
   eval_start = jax.jit(jax.vmap(start, in_axes=(0, 0, None, 0)) if seeds.n > 1 else start,
                        donate_argnums=0, **kept)
@@ -290,12 +292,18 @@ def _evaluate(run, state, host: dict):
   if programs.openloop is not None and host['evals'] % cfg.run.video_every == 0:
     true, model = programs.openloop(state.agent.params, state.replay, seeds.fold_in(k, 1))
     videos = list(zip(seeds.split(frames), seeds.split(true), seeds.split(model)))
-  rows = [{'eval/return': float(r.mean()),
-           **({'eval/success': float(x.mean())} if run.success else {})}
-          for r, x in zip(seeds.split(returns), seeds.split(successes))]
+  rows = _eval_rows(run, returns, successes)
   if programs.probe is not None:
     _probe(run, state, host, seeds.fold_in(k, 2))
   return rows, videos
+
+
+def _eval_rows(run, returns, successes) -> list:
+  """Per-seed eval metrics of one evaluation's episodes (returns, successes [..., E]): their
+  mean return, and success rate for a task with a success criterion."""
+  return [{'eval/return': float(r.mean()),
+           **({'eval/success': float(x.mean())} if run.success else {})}
+          for r, x in zip(run.seeds.split(returns), run.seeds.split(successes))]
 
 
 def _slot(tree, seeds: Seeds, s: int):
@@ -340,10 +348,8 @@ def _finished_evals(run, state, slots: list) -> list:
   for s in sorted((s for s, held in enumerate(slots) if held and not running[s]),
                   key=lambda s: slots[s][0]):
     at, number = slots[s]
-    rows = [{'eval/env_frames': at, 'eval/return': float(r.mean()),
-             **({'eval/success': float(x.mean())} if run.success else {})}
-            for r, x in zip(seeds.split(_slot(ev.returns, seeds, s)),
-                            seeds.split(_slot(ev.success, seeds, s)))]
+    rows = [dict(row, **{'eval/env_frames': at}) for row in _eval_rows(
+        run, _slot(ev.returns, seeds, s), _slot(ev.success, seeds, s))]
     videos = None
     if run.programs.openloop is not None and number % run.cfg.run.video_every == 0:
       k = seeds.fold_in(seeds.fold_in(seeds.k_eval, number - 1), 1)
