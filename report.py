@@ -98,7 +98,8 @@ MAX_EDGE_PANELS = 48
 
 # --- figures ---------------------------------------------------------------------------------
 
-def _colours(entries):
+def run_colours(entries):
+  """{label: colour}: one colour of matplotlib's cycle per run, in the entries' order."""
   import matplotlib.pyplot as plt
   cycle = plt.rcParams['axes.prop_cycle'].by_key()['color']
   return {e.label: cycle[i % len(cycle)] for i, e in enumerate(entries)}
@@ -196,13 +197,13 @@ def _panel(ax, entries, key, what, colours, unit, reference, xmax):
   _finish(ax, f'no {key} logged')
 
 
-def _k_ticks(value, _=None) -> str:
+def k_ticks(value, _=None) -> str:
   """Env frames as 250k, or as plain numbers below 10k (a short CPU run's ticks)."""
   return f'{value / 1000:.0f}k' if abs(value) >= 10_000 or value == 0 else f'{value:,.0f}'
 
 
 def _frames_axis(ax) -> None:
-  ax.xaxis.set_major_formatter(_k_ticks)
+  ax.xaxis.set_major_formatter(k_ticks)
   ax.set_xlabel('env frames')
 
 
@@ -296,7 +297,7 @@ def kan_figure(run, evals):
   bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), ax=axes.ravel().tolist(),
                      fraction=0.03)
   bar.set_label('env frames at the evaluation', fontsize=8)
-  bar.ax.yaxis.set_major_formatter(_k_ticks)
+  bar.ax.yaxis.set_major_formatter(k_ticks)
   return fig, axes
 
 
@@ -329,7 +330,7 @@ def _by_task(entries):
 
 def write_figures(entries, kan, out, reference):
   """Every figure into `out`: ({section: [file names]}, [every file written])."""
-  colours = _colours(entries)
+  colours = run_colours(entries)
   walker, mw = _by_task(entries)
   sections, written = {}, []
   if walker:
@@ -429,7 +430,7 @@ def measure_table(entries, keys, marks, levels, fmt, level_name, official=False)
 MIXED_CARDS = 'cards differ: see each seed'
 
 
-def _timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
+def timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
   """A cell of a speed (FPS, minutes, hours): over several runs only where all ran on one
   recorded card, since timings compare only on one card."""
   cards = {runs_lib.card(r) for r in runs}
@@ -441,9 +442,9 @@ def _timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
 def _speed_row(entry, name, runs, outcomes):
   cards = sorted({runs_lib.card(r) or 'card not recorded' for r in runs})
   cells = [entry.config, name,
-           _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
-           _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
-           ', '.join(cards), _timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
+           timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
+           timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
+           ', '.join(cards), timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
            _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
   if outcomes:
     cells.append(_outcome(runs[0], outcomes) if len(runs) == 1 else '-')
@@ -484,11 +485,11 @@ def _ours(entry) -> list:
   FPS(Pol.), FPS(Trn.), frames and training hours to 900 (training episodes), parameters."""
   runs = entry.runs
   return [_at_last_mark(entry),
-          _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
-          _timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
+          timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
+          timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
           _cell([runs_lib.frames_to(r, 'train/return', 900) for r in runs], _k, 'not reached',
                 REACHED),
-          _timed(runs, lambda r: runs_lib.hours_to(r, 'train/return', 900), '{:.2f} h'.format,
+          timed(runs, lambda r: runs_lib.hours_to(r, 'train/return', 900), '{:.2f} h'.format,
                  'not reached', REACHED),
           _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
 

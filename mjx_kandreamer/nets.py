@@ -164,7 +164,7 @@ def _seed_conv_bwd(res, g):
 seed_conv.defvjp(_seed_conv_fwd, _seed_conv_bwd)
 
 
-def _subpixel_taps(kernel: int) -> np.ndarray:
+def subpixel_taps(kernel: int) -> np.ndarray:
   """m [2, t, kernel] of 0/1: m[p, a, d] = 1 where tap d of a SAME conv `kernel` wide over a
   nearest-2x upsampled axis, at output row 2i + p, reads source row i + a - t // 2. Tap d
   reads upsampled row 2i + p + d - kernel // 2, that is source row i + (p + d - kernel // 2) // 2;
@@ -187,12 +187,12 @@ def _subpixel_kernel(w):
   of x whose output channel (p, q, o) is output phase (p, q): the taps of each phase that read
   the same source pixel summed (t = 3 for k = 5; zero padding of x matches that of the
   upsampled image, so borders agree exactly)."""
-  m = jnp.asarray(_subpixel_taps(w.shape[0]))
+  m = jnp.asarray(subpixel_taps(w.shape[0]))
   sub = jnp.einsum('pad,qbe,deio->abipqo', m, m, w)
   return sub.reshape(*sub.shape[:3], -1)
 
 
-def _max_pool2(x):
+def max_pool2(x):
   """2x2 max-pool, stride 2, as the official encoder writes it (a reshape and a max): its
   gradient is a mask (tied maxima share it), not the scatter of reduce_window's gradient."""
   n, h, w, c = x.shape
@@ -217,7 +217,7 @@ class ConvEncoder(nn.Module):
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
       x = Conv(self.depth * m, self.kernel, self.dtype, name=f'conv{i}')(x)
-      x = _max_pool2(x)
+      x = max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
 

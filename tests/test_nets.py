@@ -71,7 +71,7 @@ def test_conv_matches_flax():
   got = jax.value_and_grad(loss(conv.apply), argnums=(0, 1))(p, x)
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5), got, want)
   y = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 8, 4))
-  np.testing.assert_array_equal(nets._max_pool2(y), nn.max_pool(y, (2, 2), (2, 2)))
+  np.testing.assert_array_equal(nets.max_pool2(y), nn.max_pool(y, (2, 2), (2, 2)))
 
 
 @pytest.mark.parametrize('kernel', [5, 3, 7])
@@ -91,10 +91,10 @@ def test_subpixel_conv_is_upsample_then_conv(kernel):
   assert sub.apply(p, x).shape == (2, 12, 12, 3)
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4), got, want)
   # The taps: each of the k taps per axis and phase lands on exactly one source offset.
-  taps = nets._subpixel_taps(kernel)
+  taps = nets.subpixel_taps(kernel)
   np.testing.assert_array_equal(taps.sum(1), np.ones((2, kernel)))
   with pytest.raises(ValueError, match='odd'):
-    nets._subpixel_taps(4)
+    nets.subpixel_taps(4)
 
 
 def test_cnn_decoder_subpixel_equals_direct():

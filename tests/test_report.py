@@ -117,7 +117,7 @@ def test_two_runs_of_one_seed_in_two_folders_are_two_entries(tmp_path, monkeypat
   runs = runs_lib.find_runs(['runs'])
   entries = runs_lib.entries(runs)
   assert [e.label for e in entries] == ['runs/a/smoke-seed0', 'runs/b/smoke-seed0']
-  fig, axes = report.measure_figure(entries, report.WALKER_KEYS, report._colours(entries), False,
+  fig, axes = report.measure_figure(entries, report.WALKER_KEYS, report.run_colours(entries), False,
                                     True, 'smoke')
   assert {'runs/a/smoke-seed0', 'runs/b/smoke-seed0'} <= _legend_matches_drawing(axes[0, 1])
   assert report.main(['runs', '--out', 'figs']) == 0
@@ -138,7 +138,7 @@ def test_the_legend_lists_only_what_is_drawn(tmp_path):
   _write_run(tmp_path / 'short', 'baseline', 0, _lines(15_000, train__return=lambda f: f / 100))
   smoke, short = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'smoke'),
                                                       str(tmp_path / 'short')]))
-  colours = report._colours([smoke, short])
+  colours = report.run_colours([smoke, short])
   fig, axes = report.measure_figure([smoke], report.WALKER_KEYS, colours, False, True, 'smoke')
   assert _legend_matches_drawing(axes[0, 0]) == set()
   assert _legend_matches_drawing(axes[0, 1]) == {smoke.label}
@@ -162,7 +162,7 @@ def test_every_smoothed_line_is_the_named_centred_window_mean(tmp_path):
                 eval__return=lambda f: f / 200 + noise[-(f // 5000)])
   _write_run(tmp_path / 'r', 'baseline', 0, [{**r, **_losses(r['env_frames'])} for r in rows])
   (entry,) = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'r')]))
-  colours = report._colours([entry])
+  colours = report.run_colours([entry])
   frames, _, y = runs_lib.series(entry.runs[0], 'train/return')
   for by_time in (False, True):
     fig, axes = report.measure_figure([entry], report.WALKER_KEYS, colours, by_time, True, 't')
@@ -240,9 +240,9 @@ def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
                 for r in _lines(20_000, train__return=lambda f: f / 200)])
   runs = runs_lib.find_runs([str(tmp_path)])
   fps = lambda r: runs_lib.median(r, 'perf/fps_policy')
-  assert report._timed(runs[:2], fps, '{:.1f}'.format) == '185.0 +- 5.0'
-  assert report._timed(runs, fps, '{:.1f}'.format) == report.MIXED_CARDS
-  assert report._timed(runs[2:], fps, '{:.1f}'.format) == '200.0'
+  assert report.timed(runs[:2], fps, '{:.1f}'.format) == '185.0 +- 5.0'
+  assert report.timed(runs, fps, '{:.1f}'.format) == report.MIXED_CARDS
+  assert report.timed(runs[2:], fps, '{:.1f}'.format) == '200.0'
 
 
 def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
@@ -281,7 +281,7 @@ def test_metaworld_runs_get_their_own_section(tmp_path, monkeypatch):
         cfg={'env': {'task': 'metaworld_reach'}})
   (entry,) = runs_lib.entries(runs_lib.find_runs(['mw']))
   assert runs_lib.is_metaworld(entry.runs[0])
-  fig, axes = report.measure_figure([entry], report.MW_KEYS, report._colours([entry]), False,
+  fig, axes = report.measure_figure([entry], report.MW_KEYS, report.run_colours([entry]), False,
                                     False, 'MetaWorld Reach')
   assert axes.shape == (2, 2) and 'DreamerV3' not in _texts(fig)
   for ax in axes.flat:
@@ -386,5 +386,5 @@ def test_official_reference_holds_the_score_files_ten_seeds():
 
 
 def test_frame_ticks_read_for_short_and_long_runs():
-  assert report._k_ticks(250_000) == '250k' and report._k_ticks(0) == '0k'
-  assert report._k_ticks(320) == '320' and report._k_ticks(9_600) == '9,600'
+  assert report.k_ticks(250_000) == '250k' and report.k_ticks(0) == '0k'
+  assert report.k_ticks(320) == '320' and report.k_ticks(9_600) == '9,600'
