@@ -1,5 +1,8 @@
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -8,6 +11,10 @@ import pytest
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # Tests run on the CPU (CI has no GPU); keep XLA from grabbing every core for compilation.
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
+# Runs that name no --compile-cache fill a cache of this session, never the user's own
+# (~/.cache/mjx-kandreamer/xla or $JAX_COMPILATION_CACHE_DIR).
+os.environ['JAX_COMPILATION_CACHE_DIR'] = tempfile.mkdtemp(prefix='mjx-kandreamer-tests-xla-')
+atexit.register(shutil.rmtree, os.environ['JAX_COMPILATION_CACHE_DIR'], True)
 # Halves XLA:CPU compile time (the suite is compile bound) for ~25% slower execution.
 os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0')
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
