@@ -81,9 +81,9 @@ def plan(configs, seeds, steps: int, root: str, together: bool = True) -> list[d
 
 def measured_fps(root: str) -> dict:
   """{config: (env frames/s, card or None, whether the rate counts the run's elapsed time)}
-  over the runs under `root` (none: {}): the median over runs of `_elapsed_rate` (evaluations
-  and checkpoints included) where the lines log perf/elapsed_s, else the median FPS(Pol.) of
-  the training calls."""
+  over the runs under `root` (none: {}) on one card (`_one_card`): the median over runs of
+  `_elapsed_rate` (evaluations and checkpoints included) where the lines log perf/elapsed_s,
+  else the median FPS(Pol.) of the training calls."""
   import numpy as np
   from mjx_kandreamer import runs as runs_lib
   try:
@@ -92,8 +92,7 @@ def measured_fps(root: str) -> dict:
     return {}
   out = {}
   for config in sorted({r.config for r in found}):
-    mine = [r for r in found if r.config == config]
-    card = next(filter(None, map(runs_lib.card, mine)), None)
+    mine, card = _one_card([r for r in found if r.config == config])
     rates = [r for r in map(_elapsed_rate, mine) if r is not None]
     if rates:
       out[config] = (float(np.median(rates)), card, True)
@@ -102,6 +101,16 @@ def measured_fps(root: str) -> dict:
     if len(fps):
       out[config] = (float(np.median(fps)), card, False)
   return out
+
+
+def _one_card(runs):
+  """(the runs on the card most of them recorded, that card), so that two cards' rates never
+  pool; a tie goes to the card named first, and runs that record no card (None) count only
+  where none records one."""
+  from mjx_kandreamer import runs as runs_lib
+  cards = [runs_lib.card(r) for r in runs]
+  card = max(dict.fromkeys(cards), key=lambda c: (c is not None, cards.count(c)))
+  return [r for r, c in zip(runs, cards) if c == card], card
 
 
 def _elapsed_rate(run):

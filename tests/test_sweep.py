@@ -93,6 +93,19 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
                      '--startup-min', '2']) == 0
   assert ('baseline-seed0: 50 env frames/s of elapsed time on H100: 22.0 min to 60,000 frames; '
           'reaches 42,000 frames (short)') in capsys.readouterr().out
+  # Runs on two cards never pool: H100 and H200 two runs each, the tie to the card named first
+  # (H100: the median of 50 and 40, where all four would give 275); a run that records no card
+  # counts only where none records one.
+  for name, card, rate in (('baseline-seed1', 'H100', 40.0), ('baseline-seed2', 'H200', 500.0),
+                           ('baseline-seed3', 'H200', 600.0), ('baseline-seed4', None, 5.0)):
+    os.makedirs(tmp_path / 'measured' / name)
+    (tmp_path / 'measured' / name / 'config.json').write_text(
+        json.dumps({'name': 'baseline', 'run': {'seed': int(name[-1])}}))
+    lines = [{'env_frames': 5000 * i, 'perf/elapsed_s': 5000 * i / rate, 'perf/fps_policy': rate,
+              **({'perf/card': card} if card else {})} for i in (1, 2)]
+    (tmp_path / 'measured' / name / 'metrics.jsonl').write_text(
+        ''.join(json.dumps(r) + '\n' for r in lines))
+  assert sweep.measured_fps(str(tmp_path / 'measured'))['baseline'] == (45.0, 'H100', True)
 
 
 def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp_path):
