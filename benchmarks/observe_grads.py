@@ -28,7 +28,6 @@ def gradients(name, overrides, scan='manual', seed=0):
   from benchmarks.update import scan_inputs
   from mjx_kandreamer import agent as agent_lib
   from mjx_kandreamer import config
-  from mjx_kandreamer import rssm as rssm_lib
   cfg = config.load(name, overrides)
   from benchmarks.common import action_size
   agent = agent_lib.Agent(cfg, action_size(cfg))
@@ -41,8 +40,7 @@ def gradients(name, overrides, scan='manual', seed=0):
   w_post = jax.random.normal(ks[1], (b, t, m.stoch, m.classes))
   w_prior = jax.random.normal(ks[2], (b, t, m.stoch, m.classes))
 
-  observe = agent.observe if scan == 'manual' else lambda p, *a: rssm_lib.observe(
-      agent.rssm, {'params': p}, *a, unroll=cfg.impl.observe_unroll)
+  observe = agent.observe if scan == 'manual' else agent.observe_autodiff
 
   def loss(p, e):
     states, post, prior, _ = observe(p, start, prev, e, obs['is_first'], jax.random.PRNGKey(2))

@@ -224,6 +224,12 @@ class Agent:
     return rssm_manual.observe_manual(self.rssm, {'params': rssm_params}, start, prev_actions,
                                       embed, is_first, key, unroll=self.cfg.impl.observe_unroll)
 
+  def observe_autodiff(self, rssm_params, start, prev_actions, embed, is_first, key):
+    """`observe` through rssm.observe, differentiated by autodiff: the reference the
+    hand-written backward is checked against (tests/test_agent.py, observe_grads.py)."""
+    return rssm_lib.observe(self.rssm, {'params': rssm_params}, start, prev_actions, embed,
+                            is_first, key, unroll=self.cfg.impl.observe_unroll)
+
   def split_context(self, batch):
     k = self.cfg.train.replay_context
     rest = {key: v[:, k:] for key, v in batch.items()}

@@ -7,7 +7,6 @@ import pytest
 
 from mjx_kandreamer import agent as agent_lib
 from mjx_kandreamer import config, dists, heads
-from mjx_kandreamer import rssm as rssm_lib
 
 VARIANTS = ('baseline', 'kan_vis', 'fkan_vis', 'kan_pred', 'fkan_pred', 'kan_ac', 'fkan_ac')
 MODULES = ('encoder', 'decoder', 'reward', 'continue', 'actor', 'critic')
@@ -233,8 +232,7 @@ def test_the_agents_posterior_scan_gives_the_autodiff_scans_values_and_gradients
   params = jax.jit(agent.init_params)(jax.random.PRNGKey(0))
   start, prev, obs = agent.split_context(_batch(cfg, walker_frames))
   embed = agent.encoder.apply({'params': params['encoder']}, obs['image'])
-  scans = {'manual': agent.observe, 'autodiff': lambda p, *a: rssm_lib.observe(
-      agent.rssm, {'params': p}, *a, unroll=cfg.impl.observe_unroll)}
+  scans = {'manual': agent.observe, 'autodiff': agent.observe_autodiff}
   out = {}
   for impl, scan in scans.items():
     def loss(p, scan=scan):
