@@ -137,10 +137,11 @@ def _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, up
 
 
 def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out=None,
-            with_eval=False):
+            with_eval=False, replay_steps=0):
   """Compiles the loop call, runs it until the replay is ready and one call has trained,
   times `calls` calls, then the env alone; the JSON line (`_record`). With `with_eval`, the
-  evaluation's cost too (`_evaluation`)."""
+  evaluation's cost too (`_evaluation`). The replay holds the benchmark's own steps, or
+  `replay_steps` agent steps (all envs) where more: a whole run's replay."""
   import jax
   from benchmarks.common import device_trace, timing_lock
   from mjx_kandreamer import config, loop
@@ -150,8 +151,8 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
   if with_eval and not cfg.run.eval_every:
     raise SystemExit(f'--eval: {name} sets run.eval_every = 0 (no evaluation to time)')
   warm_calls = -(-loop.iterations_before_training(cfg) // iterations) + 1
-  agent, env, state, step, update_step = _programs(
-      cfg, seeds, iterations, (warm_calls + calls) * iterations * cfg.train.num_envs)
+  total = max(replay_steps, (warm_calls + calls) * iterations * cfg.train.num_envs)
+  agent, env, state, step, update_step = _programs(cfg, seeds, iterations, total)
   first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)
   t0 = time.perf_counter()
   step = step.lower(state).compile()
@@ -184,8 +185,8 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
       with device_trace(trace_dir):
         state, sums = call(state)
     env_s = _env_seconds(env, cfg, state.env_state, seeds, iterations, max(3, calls))
-  return _record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates,
-                 env_s, eval_s)
+  return dict(_record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates,
+                      env_s, eval_s), replay_steps_per_env=loop.replay_capacity(cfg, total))
 
 
 def main(argv=None):
@@ -195,6 +196,9 @@ def main(argv=None):
   p.add_argument('--iterations', type=int, default=32, help='loop iterations per jitted call')
   p.add_argument('--calls', type=int, default=3, help='timed calls')
   p.add_argument('--seeds', type=int, default=1, help='agents vmapped in one program')
+  p.add_argument('--replay-steps', type=int, default=0,
+                 help="agent steps (all envs) the replay holds where more than the benchmark's "
+                      "own: 125000 for a 250k-frame run's replay")
   p.add_argument('--out', default=None)
   p.add_argument('--trace', default=None, metavar='DIR',
                  help='also write a profiler trace of one more call to DIR/CONFIG')
@@ -213,14 +217,15 @@ def main(argv=None):
     print(json.dumps(run_one(name, args.overrides, args.iterations, args.calls, args.seeds,
                              os.path.join(args.trace, name) if args.trace else None,
                              os.path.join(args.hlo, f'{name}.hlo.txt') if args.hlo else None,
-                             args.eval)))
+                             args.eval, args.replay_steps)))
     return
   from benchmarks.common import run_per_config
   extra = [a for flag in ('trace', 'hlo') if getattr(args, flag)
            for a in (f'--{flag}', getattr(args, flag))] + (['--eval'] if args.eval else [])
   run_per_config(__file__, args.configs,
                  ['--iterations', str(args.iterations), '--calls', str(args.calls),
-                  '--seeds', str(args.seeds), *extra], args.out,
+                  '--seeds', str(args.seeds), '--replay-steps', str(args.replay_steps), *extra],
+                 args.out,
                  args.overrides)
 
 
