@@ -167,6 +167,22 @@ def test_gpu_hlo_written_bytes_of_one_and_several_results():
   assert gpu_hlo.written_bytes('  ROOT %c = pred[] fusion(%x), kind=kLoop, calls=%h') == 1
 
 
+def test_gpu_hlo_lists_large_copies_with_their_computation():
+  from benchmarks.profiling import gpu_hlo
+  text = '\n'.join([
+      '%region_8.1 (arg: (bf16[16,7813,2048])) -> bf16[16,7813,2048] {',
+      '  %copy.5 = bf16[16,7813,2048]{2,1,0} copy(%arg), metadata={scheduling_name="copy.5"}',
+      '  %copy.6 = f32[4,16]{1,0} copy(%x)',
+      '}',
+      'ENTRY %main.3 (p: u8[16,7813,64,64,3]) -> u8[16,7813,64,64,3] {',
+      '  ROOT %copy.7 = u8[16,7813,64,64,3]{4,3,2,1,0} copy(%p)',
+      '  %fusion.2 = bf16[16,7813,2048]{2,1,0} fusion(%q), kind=kLoop, calls=%f',
+      '}'])
+  assert gpu_hlo.large_copies(text, 64 << 20) == [
+      (16 * 7813 * 2048 * 2, 'bf16[16,7813,2048]', 'region_8.1'),
+      (16 * 7813 * 64 * 64 * 3, 'u8[16,7813,64,64,3]', 'main.3')]
+
+
 def test_gpu_hlo_parses_ptxas_reports():
   from benchmarks.profiling import gpu_hlo
   text = """ptxas info    : 0 bytes gmem

@@ -6,7 +6,7 @@ XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python benchmarks/profiling/gpu_hlo
 python benchmarks/profiling/gpu_hlo.py --render 2048      # the env's render of 2048 frames instead
 python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
 python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
-python benchmarks/profiling/gpu_hlo.py --kan-branch fastkan --rows 15360   # one KAN branch, both XLA forms
+python benchmarks/profiling/gpu_hlo.py --loop --replay-steps 125000   # train.py's training call
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -25,6 +25,11 @@ text-proto form (xla.GpuTargetConfigProto).
 With `--render N` it compiles the env's render of N frames (inside a loop, as benchmarks/env.py
 times it) and also lists each kernel of the loop body with the bytes it writes: the render is
 bound by its per-pixel intermediates, and this shows how many there are.
+
+With `--loop` it compiles train.py's training call (16 loop iterations, a replay of
+`--replay-steps` agent steps) and lists each `copy` of a buffer of 64 MB or more, with the
+computation it runs in: a loop-carried buffer that XLA cannot update in place is copied on
+every trip, which a small benchmark replay hides.
 
 With `--ptxas` XLA dumps the PTX of every kernel it compiled and the CUDA assembler (ptxas, from
 the plugin's nvidia-cuda-nvcc package) reports each kernel's registers per thread and spills:
@@ -111,6 +116,47 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   t0 = time.perf_counter()
   compiled = jax.jit(agent.update, donate_argnums=0).lower(*abstract).compile()
   return compiled.as_text(), time.perf_counter() - t0
+
+
+def compile_loop(name: str, overrides, target_config: str, replay_steps: int,
+                 iterations: int = 16) -> tuple:
+  """(optimised HLO text, compile seconds, temp bytes) of the training call train.py runs
+  (loop.make_train_step over `iterations` iterations) with a replay of `replay_steps` agent
+  steps, compiled for the described GPU: what the update alone does not show, the replay's
+  buffers carried through the loop."""
+  import jax
+  from mjx_kandreamer import agent as agent_lib
+  from mjx_kandreamer import config, loop, preflight
+  from mjx_kandreamer.trainer import make_env
+  cfg = config.load(name, ['impl.render_backend=pallas', *overrides])
+  env = make_env(cfg)
+  agent = agent_lib.Agent(cfg, env.action_size)
+  capacity = loop.replay_capacity(cfg, replay_steps)
+  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
+  shapes = jax.eval_shape(lambda k: loop.init_state(agent, env, cfg, capacity, k, slots),
+                          jax.random.PRNGKey(0))
+  on_gpu = gpu_sharding(target_config)
+  abstract = jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)
+  step = jax.jit(loop.make_train_step(agent, env, cfg, iterations, cfg.impl.fuse_updates),
+                 donate_argnums=0)
+  t0 = time.perf_counter()
+  compiled = step.lower(abstract).compile()
+  seconds = time.perf_counter() - t0
+  return compiled.as_text(), seconds, compiled.memory_analysis().temp_size_in_bytes
+
+
+def large_copies(text: str, min_bytes: int) -> list:
+  """[(bytes, shape, computation)] of every `copy` instruction writing at least `min_bytes`:
+  a buffer XLA could not update in place (a loop-carried store copied on every trip)."""
+  out, computation = [], None
+  for line in text.splitlines():
+    if line and not line[0].isspace() and line.rstrip().endswith('{'):
+      computation = line.split()[0 if not line.startswith('ENTRY') else 1].lstrip('%')
+    m = re.match(r'\s+(?:ROOT )?%[\w.\-]+ = (\w+\[[\d,]*\])\{[\d,]*\} copy\(', line)
+    if m and written_bytes(line) >= min_bytes:
+      out.append((written_bytes(line), m.group(1), computation))
+  return out
 
 
 def compile_render(envs_count: int, target_config: str, backend: str = 'xla') -> tuple:
@@ -233,6 +279,11 @@ def main(argv=None):
                  help="compile the env's render of N frames instead of the configs' updates")
   p.add_argument('--render-backend', default='xla', choices=['auto', 'xla', 'pallas'],
                  help="with --render: envs.make's render_backend")
+  p.add_argument('--loop', action='store_true',
+                 help="compile train.py's training call (16 iterations) instead of the update, and "
+                      'list the copies of buffers of at least 64 MB')
+  p.add_argument('--replay-steps', type=int, default=125_000,
+                 help="with --loop: agent steps the replay holds (125000: a 250k-frame run's)")
   p.add_argument('--ptxas', action='store_true',
                  help="report every compiled kernel's registers per thread and spills (ptxas -v)")
   p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
@@ -275,6 +326,21 @@ def main(argv=None):
     for name, written in kernels:
       print(f'{written / 1e6:>9.1f} MB  {name}')
     report_ptxas()
+    return
+  if args.loop:
+    for name in args.configs:
+      text, seconds, temp = compile_loop(name, args.overrides, target, args.replay_steps)
+      if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, f'{name}_loop.hlo.txt'), 'w') as f:
+          f.write(text)
+      copies = large_copies(text, 64 << 20)
+      print(json.dumps(dict(program='loop', config=name, overrides=args.overrides,
+                            replay_steps=args.replay_steps, compile_s=round(seconds, 1),
+                            temp_mb=round(temp / 1e6, 1), large_copies=len(copies),
+                            mb_copied=round(sum(b for b, _, _ in copies) / 1e6, 1))))
+      for written, shape, computation in copies:
+        print(f'{written / 1e6:>9.1f} MB  {shape}  in {computation}')
     return
   for name in args.configs:
     text, seconds = compile_update(name, args.overrides, target)
