@@ -25,14 +25,19 @@ class UsageError(Exception):
 def configure_compile_cache(choice):
   """Points JAX's persistent compilation cache at `choice` ("none": off; None: the
   environment's JAX_COMPILATION_CACHE_DIR, else ~/.cache/mjx-kandreamer/xla), so that a run
-  after the first on a machine loads its programs instead of compiling them."""
+  after the first on a machine loads its programs instead of compiling them. JAX opens its
+  cache once, at the first compile, so the choice also resets it: a program compiled earlier
+  in the process (a driver called twice, a test) does not keep another folder in use."""
+  from jax.experimental.compilation_cache import compilation_cache
   if choice == 'none':
     jax.config.update('jax_enable_compilation_cache', False)
+    compilation_cache.reset_cache()
     return
   path = choice or os.environ.get('JAX_COMPILATION_CACHE_DIR') or os.path.join(
       os.path.expanduser('~'), '.cache', 'mjx-kandreamer', 'xla')
   jax.config.update('jax_enable_compilation_cache', True)
   jax.config.update('jax_compilation_cache_dir', path)
+  compilation_cache.reset_cache()
 
 
 def load_config(name, overrides, steps=None, seed=None, resume_logdir=None):

@@ -254,6 +254,27 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, mo
   assert 'is complete' in capsys.readouterr().out
 
 
+def test_the_compile_cache_choice_holds_after_an_earlier_compile(tmp_path):
+  # JAX opens its cache at the first compile; the driver's choice must still take effect in a
+  # process that compiled before (a second train.main, a test after another).
+  import jax
+  import jax.numpy as jnp
+  default = jax.config.jax_persistent_cache_min_compile_time_secs
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
+  try:
+    for i, folder in enumerate(['first', 'second']):
+      preflight.configure_compile_cache(str(tmp_path / folder))
+      jax.jit(lambda x, i=i: x * (i + 2.5) + jnp.sin(x))(np.arange(7.0 + i)).block_until_ready()
+      assert os.listdir(tmp_path / folder), folder
+    written = sorted(os.listdir(tmp_path / 'second'))
+    preflight.configure_compile_cache('none')
+    jax.jit(lambda x: x - 1.25)(np.arange(5.0)).block_until_ready()
+    assert sorted(os.listdir(tmp_path / 'second')) == written
+  finally:
+    jax.config.update('jax_persistent_cache_min_compile_time_secs', default)
+    preflight.configure_compile_cache(None)
+
+
 def test_a_run_too_short_to_train_says_so():
   from mjx_kandreamer import config
   cfg = config.load('smoke', ['run.steps=100'])
