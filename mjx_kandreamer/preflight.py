@@ -29,15 +29,14 @@ def configure_compile_cache(choice):
   cache once, at the first compile, so the choice also resets it: a program compiled earlier
   in the process (a driver called twice, a test) does not keep another folder in use."""
   from jax.experimental.compilation_cache import compilation_cache
+  compilation_cache.reset_cache()
   if choice == 'none':
     jax.config.update('jax_enable_compilation_cache', False)
-    compilation_cache.reset_cache()
     return
   path = choice or os.environ.get('JAX_COMPILATION_CACHE_DIR') or os.path.join(
       os.path.expanduser('~'), '.cache', 'mjx-kandreamer', 'xla')
   jax.config.update('jax_enable_compilation_cache', True)
   jax.config.update('jax_compilation_cache_dir', path)
-  compilation_cache.reset_cache()
 
 
 def load_config(name, overrides, steps=None, seed=None, resume_logdir=None):

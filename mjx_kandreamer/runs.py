@@ -179,12 +179,9 @@ def series(run: Run, key: str):
   frames = np.array([at(r) for r in rows], np.float64)
   hours = np.array([r.get('perf/wall_s', np.nan) for r in rows], np.float64) / 3600.0
   late = np.array(['eval/env_frames' in r for r in rows], bool)
-  lines = [r for r in run.rows if 'eval/env_frames' not in r and finite(r, 'perf/wall_s')]
-  if late.any() and lines:
-    hours[late] = np.interp(frames[late], [r['env_frames'] for r in lines],
-                            [r['perf/wall_s'] / 3600.0 for r in lines])
-  elif late.any():
-    hours[late] = np.nan
+  if late.any():
+    interpolated = hours_at(run, frames[late])
+    hours[late] = np.nan if interpolated is None else interpolated
   return frames, hours, np.array([r[key] for r in rows], np.float64)
 
 
@@ -267,10 +264,15 @@ def card(run: Run):
 
 
 def hours_at(run: Run, frames):
-  """Training hours at `frames`, interpolated between the lines' perf/wall_s; None where the run
-  logged no wall time."""
-  x, hours, _ = series(run, 'perf/wall_s')
-  return np.interp(frames, x, hours) if len(x) else None
+  """Training hours at `frames`, interpolated between the training lines' perf/wall_s (an
+  evaluation's own line is left out); None where the run logged no wall time."""
+  lines = [r for r in run.rows if 'eval/env_frames' not in r
+           and isinstance(r.get('perf/wall_s'), (int, float)) and math.isfinite(r['perf/wall_s'])]
+  lines.sort(key=lambda r: r['env_frames'])
+  if not lines:
+    return None
+  return np.interp(frames, [r['env_frames'] for r in lines],
+                   [r['perf/wall_s'] / 3600.0 for r in lines])
 
 
 def seed_mean(runs, key: str):
