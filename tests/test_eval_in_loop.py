@@ -1,12 +1,13 @@
 """impl.eval_in_loop's evaluation slots (loop.EvalSlots) against loop.make_evaluate on a toy
 task: the same episodes, keys, returns, successes and frames, whether a slot is stepped with
-the training environments or drained alone, and whatever else runs beside it."""
+the training environments or drained alone, whatever else runs beside it, and across a
+checkpoint taken while both slots are in flight (a run stopped and resumed mid-evaluation)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_kandreamer import loop
+from mjx_kandreamer import checkpoint, loop
 from tests.test_env_contract import Reach
 
 
@@ -24,7 +25,19 @@ class _Noisy:
     return action, jnp.where(is_first, 0.0, carry) + 1.0
 
 
-def test_slots_play_make_evaluates_episodes_beside_training_envs_and_when_drained():
+def _saved_and_restored(tmp_path, tree, host: dict):
+  """(tree, host) after a Checkpointer round trip into a zeroed template of the same structure,
+  as train.py's resume restores the state and its host counters."""
+  ckpt = checkpoint.Checkpointer(str(tmp_path), keep=1)
+  ckpt.save(1, tree, host)
+  template = jax.tree_util.tree_map(jnp.zeros_like, tree)
+  restored, meta, step = ckpt.restore(template)
+  ckpt.close()
+  assert step == 1
+  return restored, meta
+
+
+def test_slots_play_make_evaluates_episodes_beside_training_envs_and_when_drained(tmp_path):
   agent, env, n_eval = _Noisy(), Reach(), 3
   steps = env.agent_steps_per_episode
   params = [{'w': jnp.array(0.5), 'b': jnp.array(0.08)},
@@ -49,6 +62,10 @@ def test_slots_play_make_evaluates_episodes_beside_training_envs_and_when_draine
     alone = jax.jit(step_env)(alone, jnp.full((5, 1), 0.3))
     if i == 2:
       ev = start(ev, params[1], 1, keys[1])
+    if i == steps // 2:          # stopped and resumed here, both evaluations half played
+      host = {'eval_slots': [[80, 1], [160, 2]], 'evals': 2}
+      (train_state, ev), meta = _saved_and_restored(tmp_path, (train_state, ev), host)
+      assert meta == host
     train_state, ev = one(train_state, ev)
   # Slot 0 ran its whole episode beside the training envs; slot 1 is one step short.
   assert not bool(ev.running[0].any()) and bool(ev.running[1].all())
