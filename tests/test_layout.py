@@ -1,14 +1,16 @@
-"""The package's shape: imports run one way and no module reads another's private names."""
+"""The package's shape: imports run one way, no module reads another's private names, and the
+entry scripts are thin (their work lives in the package, where tests call it)."""
 
 import ast
 import os
 import re
 
-PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'mjx_kandreamer')
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGE = os.path.join(ROOT, 'mjx_kandreamer')
 # Each module may import only modules before it. Leaves (no package imports) come first.
 ORDER = ('config', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel', 'video',
          'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_manual', 'heads', 'agent',
-         'loop', 'probe', 'preflight', 'trainer')
+         'loop', 'probe', 'preflight', 'trainer', 'report', 'sweep')
 
 
 def _modules():
@@ -45,3 +47,12 @@ def test_no_module_reads_another_modules_private_names():
       if isinstance(node, ast.ImportFrom) and (node.module or '').startswith('mjx_kandreamer'):
         private = [a.name for a in node.names if a.name.startswith('_')]
         assert not private, f'{name} imports {private} from {node.module}'
+
+
+def test_entry_scripts_are_thin():
+  """train.py, report.py and sweep.py parse or pass their arguments to the package's main."""
+  for name in ('train.py', 'report.py', 'sweep.py'):
+    tree = ast.parse(open(os.path.join(ROOT, name)).read())
+    functions = [n.name for n in tree.body if isinstance(n, ast.FunctionDef)]
+    assert set(functions) <= {'parse_args', 'main'}, (name, functions)
+    assert tree.body[-1].end_lineno < 80, name

@@ -9,7 +9,7 @@ import pytest
 from matplotlib.lines import Line2D
 from matplotlib.text import Text
 
-import report
+from mjx_kandreamer import report
 from mjx_kandreamer import runs as runs_lib
 
 matplotlib.use('Agg')

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-import sweep
+from mjx_kandreamer import sweep
 
 
 def _fake_run(logdir, frames, checkpoint=False):
