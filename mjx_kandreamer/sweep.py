@@ -148,7 +148,9 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
     unit = 'env frames/s of elapsed time' if elapsed else 'FPS(Pol.)'
     lines.append(f'{e["logdir"]}: {rate:.0f} {unit}{guess} on {card or "a card not recorded"}: '
                  f'{need:.1f} min to {steps:,} frames; reaches {reach:,.0f} frames'
-                 + (' (short)' if reach < steps else ''))
+                 + (' (short)' if reach < steps else '')
+                 + ('' if elapsed else ' (training calls only: evaluations and checkpoints '
+                    'add to it)'))
   return lines
 
 

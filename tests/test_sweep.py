@@ -74,7 +74,8 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
                      str(tmp_path / 'measured'), '--startup-min', '2']) == 0
   out = capsys.readouterr().out
   # 60k frames at 100 FPS: 10 min + 2 to start; the second run has 4 of its 12 minutes left.
-  assert 'baseline-seed0: 100 FPS(Pol.) on H100: 12.0 min to 60,000 frames; reaches 60,000 frames' in out
+  assert ('baseline-seed0: 100 FPS(Pol.) on H100: 12.0 min to 60,000 frames; reaches 60,000 '
+          'frames (training calls only: evaluations and checkpoints add to it)') in out
   assert ("smoke-seed0: 100 FPS(Pol.) (the baseline's FPS: none measured for it) on H100: 12.0 min to "
           '60,000 frames; reaches 12,000 frames (short)') in out
   assert not os.path.exists(root)
