@@ -116,12 +116,13 @@ def test_kernel_launches_scope_drops_jax_wrappers():
 
 def test_gpu_hlo_without_cuda_plugin_says_what_to_install(monkeypatch):
   """Where JAX has no CUDA compiler (CI), gpu_hlo.py stops with the pip line to fix it; a bad
-  --target-config path is refused by name before anything is built."""
+  --target-config path or --seeds is refused by name before anything is built."""
   import importlib.util
   from benchmarks.profiling import gpu_hlo
-  with pytest.raises(SystemExit) as e:
-    gpu_hlo.main(['--configs', 'smoke', '--target-config', '/nonexistent/target.txtpb'])
-  assert e.value.code == 2
+  for bad in (['--target-config', '/nonexistent/target.txtpb'], ['--seeds', '0']):
+    with pytest.raises(SystemExit) as e:
+      gpu_hlo.main(['--configs', 'smoke'] + bad)
+    assert e.value.code == 2
   if importlib.util.find_spec('jax_plugins') is not None:
     pytest.skip('the CUDA plugin is installed here: gpu_hlo.py would compile')
   with pytest.raises(SystemExit, match=r"pip install 'jax\[cuda12\]=="):

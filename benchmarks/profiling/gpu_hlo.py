@@ -7,6 +7,7 @@ python benchmarks/profiling/gpu_hlo.py --render 2048      # the env's render of 
 python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas   # its Pallas kernel
 python benchmarks/profiling/gpu_hlo.py --render 2048 --render-backend pallas --ptxas   # + registers, spills
 python benchmarks/profiling/gpu_hlo.py --loop --replay-steps 125000   # train.py's training call
+python benchmarks/profiling/gpu_hlo.py --configs baseline --seeds 3   # the update of 3 vmapped agents
 
 XLA compiles for a GPU it is described, not one it sees ("deviceless" ahead-of-time
 compilation through `jax.experimental.topologies`): the optimised HLO is the program XLA:GPU
@@ -98,9 +99,10 @@ def gpu_sharding(target_config: str):
   return NamedSharding(mesh, PartitionSpec())
 
 
-def compile_update(name: str, overrides, target_config: str) -> tuple:
+def compile_update(name: str, overrides, target_config: str, seeds: int = 1) -> tuple:
   """(optimised HLO text, compile seconds) of `agent.update` for config `name`, compiled
-  for the described GPU at the config's real sizes (benchmarks/update.py's batch)."""
+  for the described GPU at the config's real sizes (benchmarks/update.py's batch); with
+  `seeds` K > 1 vmapped over K agents and their batches, as train.py --seeds runs it."""
   import jax
   from benchmarks.update import fake_batch
   from mjx_kandreamer import agent as agent_lib
@@ -109,12 +111,14 @@ def compile_update(name: str, overrides, target_config: str) -> tuple:
   from benchmarks.common import action_size
   agent = agent_lib.Agent(cfg, action_size(cfg))
   on_gpu = gpu_sharding(target_config)
-  shapes = jax.eval_shape(lambda k: (agent.init_state(k), fake_batch(cfg, k, agent.action_size), k),
-                          jax.random.PRNGKey(0))
+  one = lambda k: (agent.init_state(k), fake_batch(cfg, k, agent.action_size), k)
+  shapes = jax.eval_shape((lambda k: jax.vmap(one)(jax.random.split(k, seeds))) if seeds > 1
+                          else one, jax.random.PRNGKey(0))
   abstract = jax.tree_util.tree_map(
       lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)
+  update = jax.vmap(agent.update) if seeds > 1 else agent.update
   t0 = time.perf_counter()
-  compiled = jax.jit(agent.update, donate_argnums=0).lower(*abstract).compile()
+  compiled = jax.jit(update, donate_argnums=0).lower(*abstract).compile()
   return compiled.as_text(), time.perf_counter() - t0
 
 
@@ -273,6 +277,8 @@ def main(argv=None):
   p.add_argument('--configs', nargs='+', default=['baseline'])
   p.add_argument('--set', dest='overrides', action='append', default=[])
   p.add_argument('--out', default=None, metavar='DIR', help='write DIR/CONFIG.hlo.txt')
+  p.add_argument('--seeds', type=int, default=1, metavar='K',
+                 help='the update vmapped over K agents (train.py --seeds K)')
   p.add_argument('--target-config', default=None, metavar='FILE',
                  help='GpuTargetConfigProto text of the device (default: an H100 80GB HBM3)')
   p.add_argument('--render', type=int, default=None, metavar='N',
@@ -289,6 +295,8 @@ def main(argv=None):
   p.add_argument('--top', type=int, default=12, help='scopes (kernels, with --ptxas) to list')
   p.add_argument('--scope-depth', type=int, default=2)
   args = p.parse_args(argv)
+  if args.seeds < 1:
+    p.error(f'--seeds {args.seeds}: must be >= 1')
   target = H100_SXM
   if args.target_config:
     try:
@@ -343,13 +351,13 @@ def main(argv=None):
         print(f'{written / 1e6:>9.1f} MB  {shape}  in {computation}')
     return
   for name in args.configs:
-    text, seconds = compile_update(name, args.overrides, target)
+    text, seconds = compile_update(name, args.overrides, target, args.seeds)
     if args.out:
       os.makedirs(args.out, exist_ok=True)
       with open(os.path.join(args.out, f'{name}.hlo.txt'), 'w') as f:
         f.write(text)
     regions, scopes = kernel_table(kernel_launches(text, args.scope_depth), args.top)
-    print(json.dumps(dict(config=name, overrides=args.overrides,
+    print(json.dumps(dict(config=name, overrides=args.overrides, seeds=args.seeds,
                           xla_flags=os.environ.get('XLA_FLAGS', ''), compile_s=round(seconds, 1),
                           launches=sum(n for _, n in regions), regions=dict(regions),
                           mb_written={k: round(v / 1e6, 1)
