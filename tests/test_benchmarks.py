@@ -119,7 +119,8 @@ def test_gpu_hlo_without_cuda_plugin_says_what_to_install(monkeypatch):
   --target-config path or --seeds is refused by name before anything is built."""
   import importlib.util
   from benchmarks.profiling import gpu_hlo
-  for bad in (['--target-config', '/nonexistent/target.txtpb'], ['--seeds', '0']):
+  for bad in (['--target-config', '/nonexistent/target.txtpb'], ['--seeds', '0'],
+              ['--seeds', '2', '--loop']):
     with pytest.raises(SystemExit) as e:
       gpu_hlo.main(['--configs', 'smoke'] + bad)
     assert e.value.code == 2

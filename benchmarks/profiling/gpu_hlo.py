@@ -297,6 +297,8 @@ def main(argv=None):
   args = p.parse_args(argv)
   if args.seeds < 1:
     p.error(f'--seeds {args.seeds}: must be >= 1')
+  if args.seeds > 1 and (args.loop or args.render is not None):
+    p.error('--seeds: compiles the update alone, not with --loop or --render')
   target = H100_SXM
   if args.target_config:
     try:
