@@ -240,7 +240,9 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, mo
     return real(programs, cfg, state, iterations, stop)
   monkeypatch.setattr(trainer, 'run_calls', run_calls)
   logdir = str(tmp_path / 'run')
-  args = TINY[:4] + ['--set', 'run.eval_every=160', '--set', 'run.video_every=1',
+  # run.eval_every past the run's end: its one evaluation is the last line's, in one slot
+  # (two would be stepped, one idle, through the 500-step drain).
+  args = TINY[:4] + ['--set', 'run.eval_every=4000', '--set', 'run.video_every=1',
                      '--set', 'impl.eval_in_loop=true'] + TINY[6:]
   assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache',
                             _cache(full_run)]) == 0
