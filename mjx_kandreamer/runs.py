@@ -168,14 +168,18 @@ def is_metaworld(run: Run) -> bool:
   return task == 'metaworld_reach' or (task is None and run.config.startswith('mw_reach'))
 
 
+def _finite(row: dict, key: str) -> bool:
+  """The row holds a finite number at `key`."""
+  return isinstance(row.get(key), (int, float)) and math.isfinite(row[key])
+
+
 def series(run: Run, key: str):
   """(env frames, hours of training, values) of the rows where `key` has a finite number, in
   frame order. An evaluation's own line (impl.eval_in_loop, written when its episodes end)
   counts at its parameters' frames, `eval/env_frames`, its hours interpolated between the
   training lines' perf/wall_s."""
-  finite = lambda r, k: isinstance(r.get(k), (int, float)) and math.isfinite(r[k])
   at = lambda r: r.get('eval/env_frames', r['env_frames'])
-  rows = sorted((r for r in run.rows if finite(r, key)), key=at)
+  rows = sorted((r for r in run.rows if _finite(r, key)), key=at)
   frames = np.array([at(r) for r in rows], np.float64)
   hours = np.array([r.get('perf/wall_s', np.nan) for r in rows], np.float64) / 3600.0
   late = np.array(['eval/env_frames' in r for r in rows], bool)
@@ -266,8 +270,7 @@ def card(run: Run):
 def hours_at(run: Run, frames):
   """Training hours at `frames`, interpolated between the training lines' perf/wall_s (an
   evaluation's own line is left out); None where the run logged no wall time."""
-  lines = [r for r in run.rows if 'eval/env_frames' not in r
-           and isinstance(r.get('perf/wall_s'), (int, float)) and math.isfinite(r['perf/wall_s'])]
+  lines = [r for r in run.rows if 'eval/env_frames' not in r and _finite(r, 'perf/wall_s')]
   lines.sort(key=lambda r: r['env_frames'])
   if not lines:
     return None

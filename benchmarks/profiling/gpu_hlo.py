@@ -91,12 +91,23 @@ def gpu_topology(target_config: str):
                      f"same version: pip install 'jax[cuda12]=={jax.__version__}'") from None
 
 
-def gpu_sharding(target_config: str):
-  """A sharding that places arrays on the described GPU (for abstract arguments)."""
+def on_gpu(shapes, target_config: str):
+  """`shapes` (a tree of shaped values) as abstract arguments placed on the described GPU."""
+  import jax
   from jax.experimental import topologies
   from jax.sharding import NamedSharding, PartitionSpec
   mesh = topologies.make_mesh(gpu_topology(target_config), (1,), ('d',))
-  return NamedSharding(mesh, PartitionSpec())
+  sharding = NamedSharding(mesh, PartitionSpec())
+  return jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
+def write_hlo(out_dir, name: str, text: str) -> None:
+  """OUT_DIR/NAME.hlo.txt, where an --out folder was given."""
+  if out_dir:
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, f'{name}.hlo.txt'), 'w') as f:
+      f.write(text)
 
 
 def compile_update(name: str, overrides, target_config: str, seeds: int = 1) -> tuple:
@@ -110,12 +121,9 @@ def compile_update(name: str, overrides, target_config: str, seeds: int = 1) -> 
   cfg = config.load(name, overrides)
   from benchmarks.common import action_size
   agent = agent_lib.Agent(cfg, action_size(cfg))
-  on_gpu = gpu_sharding(target_config)
   one = lambda k: (agent.init_state(k), fake_batch(cfg, k, agent.action_size), k)
-  shapes = jax.eval_shape((lambda k: jax.vmap(one)(jax.random.split(k, seeds))) if seeds > 1
-                          else one, jax.random.PRNGKey(0))
-  abstract = jax.tree_util.tree_map(
-      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)
+  abstract = on_gpu(jax.eval_shape((lambda k: jax.vmap(one)(jax.random.split(k, seeds)))
+                                   if seeds > 1 else one, jax.random.PRNGKey(0)), target_config)
   update = jax.vmap(agent.update) if seeds > 1 else agent.update
   t0 = time.perf_counter()
   compiled = jax.jit(update, donate_argnums=0).lower(*abstract).compile()
@@ -139,9 +147,7 @@ def compile_loop(name: str, overrides, target_config: str, replay_steps: int,
   slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
   shapes = jax.eval_shape(lambda k: loop.init_state(agent, env, cfg, capacity, k, slots),
                           jax.random.PRNGKey(0))
-  on_gpu = gpu_sharding(target_config)
-  abstract = jax.tree_util.tree_map(
-      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), shapes)
+  abstract = on_gpu(shapes, target_config)
   step = jax.jit(loop.make_train_step(agent, env, cfg, iterations, cfg.impl.fuse_updates),
                  donate_argnums=0)
   t0 = time.perf_counter()
@@ -158,8 +164,8 @@ def large_copies(text: str, min_bytes: int) -> list:
     if line and not line[0].isspace() and line.rstrip().endswith('{'):
       computation = line.split()[0 if not line.startswith('ENTRY') else 1].lstrip('%')
     m = re.match(r'\s+(?:ROOT )?%[\w.\-]+ = (\w+\[[\d,]*\])\{[\d,]*\} copy\(', line)
-    if m and written_bytes(line) >= min_bytes:
-      out.append((written_bytes(line), m.group(1), computation))
+    if m and (written := written_bytes(line)) >= min_bytes:
+      out.append((written, m.group(1), computation))
   return out
 
 
@@ -170,10 +176,8 @@ def compile_render(envs_count: int, target_config: str, backend: str = 'xla') ->
   import envs
   from benchmarks.env import render_loop
   env = envs.make('walker_walk', render_backend=backend)
-  on_gpu = gpu_sharding(target_config)
   states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), envs_count))
-  abstract = jax.tree_util.tree_map(
-      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_gpu), states)
+  abstract = on_gpu(states, target_config)
   t0 = time.perf_counter()
   compiled = jax.jit(lambda s: render_loop(env, s, 2)).lower(abstract).compile()
   return compiled.as_text(), time.perf_counter() - t0
@@ -325,10 +329,7 @@ def main(argv=None):
     if args.render < 1:
       p.error(f'--render {args.render}: must be >= 1')
     text, seconds = compile_render(args.render, target, args.render_backend)
-    if args.out:
-      os.makedirs(args.out, exist_ok=True)
-      with open(os.path.join(args.out, f'render_{args.render_backend}_{args.render}.hlo.txt'), 'w') as f:
-        f.write(text)
+    write_hlo(args.out, f'render_{args.render_backend}_{args.render}', text)
     kernels = loop_kernels(text)
     print(json.dumps(dict(program='render', backend=args.render_backend, envs=args.render, compile_s=round(seconds, 1),
                           kernels_per_frame_batch=len(kernels),
@@ -340,10 +341,7 @@ def main(argv=None):
   if args.loop:
     for name in args.configs:
       text, seconds, temp = compile_loop(name, args.overrides, target, args.replay_steps)
-      if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, f'{name}_loop.hlo.txt'), 'w') as f:
-          f.write(text)
+      write_hlo(args.out, f'{name}_loop', text)
       copies = large_copies(text, 64 << 20)
       print(json.dumps(dict(program='loop', config=name, overrides=args.overrides,
                             replay_steps=args.replay_steps, compile_s=round(seconds, 1),
@@ -354,10 +352,7 @@ def main(argv=None):
     return
   for name in args.configs:
     text, seconds = compile_update(name, args.overrides, target, args.seeds)
-    if args.out:
-      os.makedirs(args.out, exist_ok=True)
-      with open(os.path.join(args.out, f'{name}.hlo.txt'), 'w') as f:
-        f.write(text)
+    write_hlo(args.out, name, text)
     regions, scopes = kernel_table(kernel_launches(text, args.scope_depth), args.top)
     print(json.dumps(dict(config=name, overrides=args.overrides, seeds=args.seeds,
                           xla_flags=os.environ.get('XLA_FLAGS', ''), compile_s=round(seconds, 1),
