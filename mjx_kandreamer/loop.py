@@ -150,9 +150,13 @@ def _make_one_update(agent: Agent, cfg, constrain=None):
     new_state, metrics, latents = agent.update(agent_state, batch, k_update)
     ok = metrics['opt/finite']
     agent_state = jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new_state, agent_state)
-    replay = jax.lax.cond(ok, lambda r: replay_lib.write_latents(r, env_idx, idx, latents.deter,
-                                                                 latents.stoch),
-                          lambda r: r, replay)
+    # A non-finite update writes back the latents it read. A masked write, not a lax.cond over
+    # the replay: XLA copies the whole latent store through a conditional, twice per update.
+    t_lat = latents.deter.shape[1]
+    keep = lambda new, old: jnp.where(ok, new, old[:, -t_lat:].astype(new.dtype))
+    replay = replay_lib.write_latents(replay, env_idx, idx,
+                                      keep(latents.deter, batch['deter']),
+                                      keep(latents.stoch, batch['stoch']))
     sums = dict(sums)
     for k in METRIC_KEYS:
       sums[k] = sums[k] + jnp.where(ok, metrics[k], 0.0)

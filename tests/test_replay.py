@@ -60,6 +60,21 @@ def test_write_latents_updates_only_the_trained_steps():
   assert np.all(np.asarray(r2.stoch[1, 2:5]) == 2)
 
 
+def test_writing_back_the_gathered_latents_changes_nothing():
+  # A non-finite update (loop._make_one_update) writes back the latents its batch read: the
+  # store, bfloat16 as in a run, must come back bit for bit, repeated windows included.
+  r = replay_lib.create(E, C, 8, A, D, S, jnp.bfloat16)
+  for t in range(9):
+    step = _step(t)
+    step['deter'] = jax.random.normal(jax.random.PRNGKey(t), (E, D))
+    r = replay_lib.add(r, step)
+  env, idx = replay_lib.sample_indices(r, jax.random.PRNGKey(1), 16, 4)
+  batch = replay_lib.gather(r, env, idx, K)
+  r2 = replay_lib.write_latents(r, env, idx, batch['deter'][:, -3:], batch['stoch'][:, -3:])
+  np.testing.assert_array_equal(np.asarray(r2.deter, np.float32), np.asarray(r.deter, np.float32))
+  np.testing.assert_array_equal(np.asarray(r2.stoch), np.asarray(r.stoch))
+
+
 def test_memory_estimate_matches_the_arrays():
   r = replay_lib.create(E, C, 8, A, D, S, jnp.bfloat16)
   actual = sum(x.nbytes for x in jax.tree_util.tree_leaves(r)) - r.count.nbytes
