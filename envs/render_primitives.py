@@ -44,10 +44,10 @@ MIN_FILL = 0.1
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Scene:
-  """Constants of the drawn scene (a pytree). P primitives; poses come per frame from the
-  geom (`source` 0) or site (`source` 1) with index `index`, offset by `local_pos` /
-  `local_mat` (a fitted mesh's frame inside its geom)."""
-  kind: jax.Array          # [P] BOX | CYLINDER | SPHERE | CAPSULE
+  """Constants of the drawn scene (a pytree). P primitives, ordered by kind; poses come per
+  frame from the geom (`source` 0) or site (`source` 1) with index `index`, offset by
+  `local_pos` / `local_mat` (a fitted mesh's frame inside its geom)."""
+  kind: tuple = dataclasses.field(metadata=dict(static=True))  # P of BOX ... ELLIPSOID, sorted
   source: jax.Array        # [P] 0: a geom's pose, 1: a site's pose
   index: jax.Array         # [P] geom or site id
   local_pos: jax.Array     # [P, 3]
@@ -161,12 +161,13 @@ def _primitives(model, data, mesh_fit: str) -> dict:
   rows = [r for r in rows if r is not None]
   rows += [_site_row(model, s) for s in range(model.nsite)
            if _drawn(model.site_group[s], model.site_rgba[s, 3])]
+  rows.sort(key=lambda r: r[0])             # by kind: each kind's solver runs on its own run
   if len(floors) != 1:
     raise ValueError(f'the scene needs one floor plane; it has {len(floors)}')
   g = floors[0]
   rgb, spec, shin = _geom_colour(model, g)
   col = lambda i, dt=np.float32: jnp.asarray(np.array([r[i] for r in rows]), dt)
-  return dict(kind=col(0, np.int32), source=col(1, np.int32), index=col(2, np.int32),
+  return dict(kind=tuple(int(r[0]) for r in rows), source=col(1, np.int32), index=col(2, np.int32),
               local_pos=col(3), local_mat=col(4), size=col(5), rgb=col(6), specular=col(7),
               shininess=col(8), floor_centre=f32(data.geom_xpos[g]),
               floor_half=f32(model.geom_size[g, :2]), floor_rgb=f32(rgb),
@@ -281,17 +282,27 @@ def _ellipsoid(size, o, d):
   return t, (o + t * d) * inv_s * inv_s
 
 
-def _hit_local(kind, size, o, d):
-  """Entry distance and local normal of a ray (origin o, direction d, in the primitive's
-  frame) into one primitive of `kind` and MuJoCo's `size`; (FAR, any) on a miss or when the
-  ray starts inside. Every kind is solved and `kind` selects one (a select, so that it vmaps
-  over primitives of mixed kinds)."""
-  r, h = size[0], size[1]
-  hits = [_box(size, o, d), _cylinder(r, h, o, d), _sphere(r, o, d), _capsule(r, h, o, d),
-          _ellipsoid(size, o, d)]
-  ts = jnp.stack([t for t, _ in hits])
-  ns = jnp.stack([n for _, n in hits])
-  return ts[kind], ns[kind]
+# Entry distance and local normal of a ray (origin o, direction d, in the primitive's frame)
+# into one primitive of MuJoCo's `size`, per kind; (FAR, any) on a miss or when the ray starts
+# inside.
+_HITS = {BOX: _box, CYLINDER: lambda s, o, d: _cylinder(s[0], s[1], o, d),
+         SPHERE: lambda s, o, d: _sphere(s[0], o, d),
+         CAPSULE: lambda s, o, d: _capsule(s[0], s[1], o, d), ELLIPSOID: _ellipsoid}
+
+
+def _hit_all(kinds: tuple, size, o, d):
+  """(t [P], local normal [P, 3]) of a ray into every primitive: the primitives are sorted by
+  kind, so each run of one kind is vmapped through that kind's solver alone."""
+  if list(kinds) != sorted(kinds):
+    raise ValueError('Scene.kind must be sorted by kind, as make_scene orders the primitives')
+  ts, ns, start = [], [], 0
+  for kind in sorted(set(kinds)):
+    end = start + kinds.count(kind)
+    t, n = jax.vmap(_HITS[kind])(size[start:end], o[start:end], d[start:end])
+    ts.append(t)
+    ns.append(n)
+    start = end
+  return jnp.concatenate(ts), jnp.concatenate(ns)
 
 
 def intersect(scene: Scene, pos, mat, origin, direction):
@@ -299,7 +310,7 @@ def intersect(scene: Scene, pos, mat, origin, direction):
   ray; distance FAR where it hits none."""
   o = jnp.einsum('pji,pj->pi', mat, origin - pos)        # into each primitive's frame
   d = jnp.einsum('pji,j->pi', mat, direction)
-  t, n_local = jax.vmap(_hit_local)(scene.kind, scene.size, o, d)
+  t, n_local = _hit_all(scene.kind, scene.size, o, d)
   i = jnp.argmin(t)
   n = mat[i] @ n_local[i]
   return t[i], i, n / jnp.maximum(jnp.linalg.norm(n), 1e-12)

@@ -6,6 +6,7 @@ actions) with their rewards and next states, and MuJoCo's 64x64 `corner2` frames
 segmentation of 48 of the states.
 """
 
+import dataclasses
 import os
 
 import jax
@@ -143,6 +144,17 @@ def test_frames_match_mujocos_render_of_metaworld(env, ref):
   mae = np.abs(img.astype(np.float64) - ref['frames']).mean((1, 2, 3))
   assert mae.max() <= 12.0, mae.max()
   assert np.median(iou) >= 0.8 and iou.min() >= 0.75, (np.median(iou), iou.min())
+
+
+def test_each_primitive_kind_is_solved_on_its_own_run_of_the_sorted_scene(env):
+  # make_scene orders the primitives by kind, so that each kind's ray solver runs on its own
+  # primitives only; a Scene out of that order is refused, not drawn wrong.
+  kinds = env.scene.kind
+  assert list(kinds) == sorted(kinds) and {rp.BOX, rp.SPHERE, rp.ELLIPSOID} <= set(kinds)
+  shuffled = dataclasses.replace(env.scene, kind=tuple(reversed(kinds)))
+  with pytest.raises(ValueError, match='sorted by kind'):
+    rp.intersect(shuffled, jnp.zeros((len(kinds), 3)), jnp.tile(jnp.eye(3), (len(kinds), 1, 1)),
+                 jnp.zeros(3), jnp.array([0.0, 0.0, -1.0]))
 
 
 def test_episode_contract_and_auto_reset(env):
