@@ -314,6 +314,7 @@ def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
   except (OSError, ValueError) as e:
     raise ConfigError(f'{path}: cannot read the run\'s config: {e}') from None
   name = raw.pop('name', None)
+  raw.pop('code', None)                      # the run's commits (trainer), not a config key
   if not isinstance(name, str):
     raise ConfigError(f'{path}: no "name" in the run\'s config')
   try:
@@ -348,5 +349,7 @@ def to_dict(cfg: Config) -> dict:
           for k, v in cfg.items()}
 
 
-def to_json(cfg: Config) -> str:
-  return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
+def to_json(cfg: Config, **extra) -> str:
+  """config.json's text: the config's tables, `name`, and `extra` top-level keys (a run's
+  `code`, which load_run leaves out)."""
+  return json.dumps({**to_dict(cfg), **extra}, indent=2, sort_keys=True)

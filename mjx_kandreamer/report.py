@@ -441,10 +441,12 @@ def timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
 
 def _speed_row(entry, name, runs, outcomes):
   cards = sorted({runs_lib.card(r) or 'card not recorded' for r in runs})
+  code = sorted({runs_lib.commits(r) or 'not recorded' for r in runs})
   cells = [entry.config, name,
            timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
            timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
-           ', '.join(cards), timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
+           ', '.join(cards), '; '.join(code),
+           timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
            _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
   if outcomes:
     cells.append(_outcome(runs[0], outcomes) if len(runs) == 1 else '-')
@@ -452,9 +454,10 @@ def _speed_row(entry, name, runs, outcomes):
 
 
 def speed_table(entries, outcomes=None) -> str:
-  """Per entry and seed: median FPS(Pol.) and FPS(Trn.), the card, training minutes per 100k
-  env frames, parameters; with `outcomes` ({abs logdir: outcome}) sweep.py's outcome."""
-  head = ['config', 'runs', 'FPS(Pol.), median', 'FPS(Trn.), median', 'card',
+  """Per entry and seed: median FPS(Pol.) and FPS(Trn.), the card, the code's commit,
+  training minutes per 100k env frames, parameters; with `outcomes` ({abs logdir: outcome})
+  sweep.py's outcome."""
+  head = ['config', 'runs', 'FPS(Pol.), median', 'FPS(Trn.), median', 'card', 'commit',
           'training minutes per 100k env frames', 'parameters']
   if outcomes:
     head.append('sweep outcome')

@@ -267,6 +267,20 @@ def card(run: Run):
   return None
 
 
+def commits(run: Run):
+  """The code the run trained with, from config.json's `code` (provenance.segments): short
+  commits, a later stretch with the frames it starts at ('605b065, then 1a2b3c4 from 120,000'),
+  '+edits' where the checkout's program differed from its commit; None where not recorded."""
+  code = run.settings.get('code')
+  if not isinstance(code, list) or not code:
+    return None
+  names = []
+  for i, part in enumerate(code):
+    name = (part.get('commit') or 'unknown')[:7] + ('+edits' if part.get('dirty') else '')
+    names.append(name if i == 0 else f'{name} from {int(part.get("from_env_frames", 0)):,}')
+  return ', then '.join(names)
+
+
 def hours_at(run: Run, frames):
   """Training hours at `frames`, interpolated between the training lines' perf/wall_s (an
   evaluation's own line is left out); None where the run logged no wall time."""

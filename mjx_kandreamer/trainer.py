@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 import envs
-from mjx_kandreamer import checkpoint, config, logger, loop, nets, preflight, video
+from mjx_kandreamer import checkpoint, config, logger, loop, nets, preflight, provenance, video
 from mjx_kandreamer import probe as probe_lib
 from mjx_kandreamer import replay as replay_lib
 from mjx_kandreamer.agent import Agent
@@ -432,6 +432,19 @@ def _grow_replay(state, seeds: Seeds, placement: Placement, held: int, facts: di
   return state
 
 
+def _write_config(cfg, logdir: str, resume: bool, env_frames: int):
+  """config.json: the config, and under `code` the commit of each stretch of the run
+  (provenance.segments; a resume keeps the stretches before it)."""
+  path = os.path.join(logdir, 'config.json')
+  previous = None
+  if resume:
+    with open(path) as f:
+      previous = json.load(f).get('code')
+  code = provenance.segments(previous, provenance.code_version(), env_frames)
+  with open(path, 'w') as f:
+    f.write(config.to_json(cfg, code=code))
+
+
 def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -> int:
   """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
   program: with several, the state gets a leading seed axis (vmap) and each seed logs to
@@ -468,8 +481,7 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
     if held != facts['replay_capacity_per_env']:
       state = _grow_replay(state, seeds, placement, held, facts, logdir)
   # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
-  with open(os.path.join(logdir, 'config.json'), 'w') as f:
-    f.write(config.to_json(cfg))
+  _write_config(cfg, logdir, resume, host['iterations'] * preflight.frames_per_iteration(cfg))
   counts = agent.param_counts(seeds.first(state.agent.params))
   logs = [logger.Logger(d, preflight.total_frames(cfg), seed=s)
           for d, s in zip(log_dirs, seeds.ids)]

@@ -181,8 +181,10 @@ def _baseline_seeds(root):
   _write_run(f'{root}/baseline-seed0', 'baseline', 0, _lines(
       220_000, train__return=lambda f: f / 250, eval__return=lambda f: f / 200))
   rows = _lines(220_000, train__return=lambda f: f / 200)
+  code = [{'commit': 'a' * 40, 'dirty': False, 'from_env_frames': 0},
+          {'commit': 'b' * 40, 'dirty': True, 'from_env_frames': 150_000}]
   _write_run(f'{root}/baseline-seed1', 'baseline', 1,
-             [dict(r, **{'perf/card': 'NVIDIA H100 80GB HBM3'}) for r in rows])
+             [dict(r, **{'perf/card': 'NVIDIA H100 80GB HBM3'}) for r in rows], {'code': code})
 
 
 def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
@@ -202,10 +204,13 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
           '1000.0 | - | 120k | 160k | 180k | 220,000 (short of 250k) |') in text
   # Timings of runs on different cards (one not recorded) are not pooled: each seed's stands.
   mixed = report.MIXED_CARDS
+  # Each run names its code (config.json's `code`): a resume on other code from its frames.
+  seed1_code = 'aaaaaaa, then bbbbbbb+edits from 150,000'
   assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | ' f'{mixed} | {mixed} | '
-          f'NVIDIA H100 80GB HBM3, card not recorded | {mixed} | 10,494,158 |') in text
+          'NVIDIA H100 80GB HBM3, card not recorded | '
+          f'{seed1_code}; not recorded | {mixed} | 10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | NVIDIA H100 80GB HBM3 | '
-          '10.00 | 10,494,158 |') in text
+          f'{seed1_code} | 10.00 | 10,494,158 |') in text
   assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | '
           f'{mixed} | 15.9k | {mixed} | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
           f'{mixed} | 10.49M | 10,494,158 |') in text
@@ -345,7 +350,7 @@ def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
   assert report.main(['runs', '--out', 'figs']) == 0
   table = open('figs/table.md').read()
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | card not recorded | '
-          '10.00 | 10,494,158 | diverged (non-finite loss) |') in table
+          'not recorded | 10.00 | 10,494,158 | diverged (non-finite loss) |') in table
   assert '| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 |' in table
   assert 'finished |' in table
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import train
-from mjx_kandreamer import preflight
+from mjx_kandreamer import preflight, provenance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -52,7 +52,9 @@ def test_metrics_config_and_checkpoints(full_run):
               'ac/policy_entropy', 'perf/fps_policy', 'perf/fps_train', 'params/total'):
     assert key in rows[-1], key
   with open(os.path.join(full_run, 'config.json')) as f:
-    assert json.load(f)['run']['log_every'] == 80
+    written = json.load(f)
+  assert written['run']['log_every'] == 80
+  assert written['code'] == [dict(provenance.code_version(), from_env_frames=0)]   # its commit
   assert sorted(os.listdir(os.path.join(full_run, 'checkpoints'))) == ['160', '240']  # keep 2
 
 
@@ -127,6 +129,8 @@ def test_a_run_ends_at_its_steps_and_a_longer_resume_grows_the_replay(full_run, 
   out = capsys.readouterr()
   assert 'the replay grows from 20 to 40 steps per environment' in out.out
   assert state() == {'replay_capacity_per_env': 40, 'seeds': 1}
+  code = json.load(open(os.path.join(logdir, 'config.json')))['code']
+  assert len(code) == 1 and code[0]['from_env_frames'] == 0     # the same code all along
   assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160, 240, 320]
   assert all(r['perf/card'] == 'CPU' for r in _metrics(logdir))
 
