@@ -35,14 +35,14 @@ def device_name() -> str:
 
 def commit() -> str:
   """BENCH_COMMIT when set (the device machine's copy of the tree may carry a stale .git),
-  else the checkout's HEAD."""
+  else the code's commit as a run records it (provenance.code_version), short."""
   if os.environ.get('BENCH_COMMIT'):
     return os.environ['BENCH_COMMIT']
-  try:
-    return subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True,
-                          text=True, check=True, cwd=os.path.dirname(__file__)).stdout.strip()
-  except Exception:  # not a checkout
+  from mjx_kandreamer import provenance
+  version = provenance.code_version()
+  if version['commit'] is None:
     return 'unknown'
+  return version['commit'][:7] + ('+edits' if version['dirty'] else '')
 
 
 def time_fn(fn, *args, warmup=2, repeats=10):
