@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 import sys
+import time
 
 import jax
 import orbax.checkpoint as ocp
@@ -73,11 +74,13 @@ class Checkpointer:
     self.directory = os.path.abspath(directory)
     self.options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
     self.manager = ocp.CheckpointManager(self.directory, options=self.options)
+    self.seconds = 0.0              # wall seconds this process has spent in save()
 
   def steps(self) -> list[int]:
     return sorted(self.manager.all_steps())
 
   def save(self, step: int, state, meta: dict):
+    t0 = time.time()
     payload, leaves = _payload(state)
     meta = dict(meta, _leaves=len(leaves), _structure=structure_digest(state))
     self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(payload),
@@ -89,6 +92,7 @@ class Checkpointer:
       with open(tmp, 'w') as f:
         json.dump(files, f)
       os.replace(tmp, os.path.join(folder, MANIFEST))
+    self.seconds += time.time() - t0
 
   def _folder(self, step: int) -> str:
     return os.path.join(self.directory, str(step))

@@ -247,6 +247,7 @@ def seed_metrics(run, sums: dict, dt: float, fps: float, wall_s: float, peak_byt
       'perf/updates_per_s': n_up / dt, 'perf/updates': n_up, 'perf/wall_s': wall_s,
       # Seconds since this process's logs opened: compiling, evaluations, checkpoints too.
       'perf/elapsed_s': time.time() - run.logs[0].start,
+      'perf/checkpoint_s': run.ckpt.seconds,      # of it, saving checkpoints (this process)
       'perf/card': run.card,
       'params/total': sum(run.counts.values()),
       **{f'params/{k}': v for k, v in run.counts.items()},

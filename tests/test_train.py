@@ -51,6 +51,9 @@ def test_metrics_config_and_checkpoints(full_run):
   for key in ('loss/image', 'loss/policy', 'loss/value', 'loss/repval', 'ac/retnorm_scale',
               'ac/policy_entropy', 'perf/fps_policy', 'perf/fps_train', 'params/total'):
     assert key in rows[-1], key
+  # A line counts the seconds saving checkpoints took before it (a checkpoint every 80 frames).
+  saving = [r['perf/checkpoint_s'] for r in rows]
+  assert saving[0] == 0 and 0 < saving[1] <= saving[2] < rows[2]['perf/elapsed_s']
   with open(os.path.join(full_run, 'config.json')) as f:
     written = json.load(f)
   assert written['run']['log_every'] == 80
