@@ -34,15 +34,12 @@ def device_name() -> str:
 
 
 def commit() -> str:
-  """BENCH_COMMIT when set (the device machine's copy of the tree may carry a stale .git),
-  else the code's commit as a run records it (provenance.code_version), short."""
+  """BENCH_COMMIT when set (a tree that differs from any commit, named by hand: 'a434111+masked'),
+  else the code's commit as a run records it, short (provenance.short)."""
   if os.environ.get('BENCH_COMMIT'):
     return os.environ['BENCH_COMMIT']
   from mjx_kandreamer import provenance
-  version = provenance.code_version()
-  if version['commit'] is None:
-    return 'unknown'
-  return version['commit'][:7] + ('+edits' if version['dirty'] else '')
+  return provenance.short(provenance.code_version())
 
 
 def time_fn(fn, *args, warmup=2, repeats=10):

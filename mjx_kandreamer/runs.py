@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mjx_kandreamer import provenance
 
 # The official DreamerV3's walker_walk-from-pixels training-episode returns, ten seeds, as 20k-frame
 # window means every 10k env frames (written by docs/dreamerv3_reference.py from its score file).
@@ -269,15 +270,14 @@ def card(run: Run):
 
 def commits(run: Run):
   """The code the run trained with, from config.json's `code` (provenance.segments): short
-  commits, a later stretch with the frames it starts at ('605b065, then 1a2b3c4 from 120,000'),
-  '+edits' where the checkout's program differed from its commit; None where not recorded."""
+  commits (provenance.short), a later stretch with the frames it starts at ('605b065, then
+  1a2b3c4 from 120,000'); None where not recorded."""
   code = run.settings.get('code')
   if not isinstance(code, list) or not code:
     return None
-  names = []
-  for i, part in enumerate(code):
-    name = (part.get('commit') or 'unknown')[:7] + ('+edits' if part.get('dirty') else '')
-    names.append(name if i == 0 else f'{name} from {int(part.get("from_env_frames", 0)):,}')
+  names = [provenance.short(part) if i == 0 else
+           f'{provenance.short(part)} from {int(part.get("from_env_frames", 0)):,}'
+           for i, part in enumerate(code)]
   return ', then '.join(names)
 
 

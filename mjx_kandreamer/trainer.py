@@ -481,7 +481,8 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
     state, host = restore(ckpt, state, logdir, placement, log_dirs)
     if held != facts['replay_capacity_per_env']:
       state = _grow_replay(state, seeds, placement, held, facts, logdir)
-  # Written once the state is known to fit: a resume that fails leaves the run's config as it was.
+  # Written once the state is known to fit: a resume refused before it leaves the run's config
+  # as it was (one that fails later leaves a code stretch, which the next resume replaces).
   _write_config(cfg, logdir, resume, host['iterations'] * preflight.frames_per_iteration(cfg))
   counts = agent.param_counts(seeds.first(state.agent.params))
   logs = [logger.Logger(d, preflight.total_frames(cfg), seed=s)

@@ -8,9 +8,9 @@ import re
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = os.path.join(ROOT, 'mjx_kandreamer')
 # Each module may import only modules before it. Leaves (no package imports) come first.
-ORDER = ('config', 'provenance', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel', 'video',
-         'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_manual', 'heads', 'agent',
-         'loop', 'probe', 'preflight', 'trainer', 'report', 'sweep')
+ORDER = ('config', 'provenance', 'dists', 'optim', 'replay', 'checkpoint', 'logger', 'parallel',
+         'video', 'runs', 'stopping', 'layers', 'kan', 'nets', 'rssm', 'rssm_manual', 'heads',
+         'agent', 'loop', 'probe', 'preflight', 'trainer', 'report', 'sweep')
 
 
 def _modules():
