@@ -38,6 +38,15 @@ class ConfigError(ValueError):
   """A config file, name or override is wrong; the message names the key."""
 
 
+class MissingKeys(ConfigError):
+  """A config lacks keys the schema declares (`keys`, dotted)."""
+
+  def __init__(self, keys: list):
+    self.keys = list(keys)
+    super().__init__(f'missing config key {keys[0]}'
+                     + (f' (and {len(keys) - 1} more)' if len(keys) > 1 else ''))
+
+
 class Config(Mapping):
   """One table of a loaded config, read-only; keys read as attributes too (a key that is a
   Python keyword with a trailing underscore: `continue_`)."""
@@ -230,8 +239,7 @@ def _build(raw: dict, name: str) -> Config:
       raise ConfigError(f'{key}: {flat[key]!r} is not one of {", ".join(keys[key].choices)}')
   missing = [k for k in keys if k not in flat]
   if missing:
-    raise ConfigError(f'missing config key {missing[0]}'
-                      + (f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''))
+    raise MissingKeys(missing)
   tree = {'name': name}
   for key, value in flat.items():
     *path, last = key.split('.')
@@ -319,6 +327,14 @@ def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
     raise ConfigError(f'{path}: no "name" in the run\'s config')
   try:
     return _resolve(raw, name, overrides)
+  except MissingKeys as e:
+    # A run older than a key: the key's value is what the run trained with, which only the
+    # user can say; the schema's value is shown as a hint, never taken silently.
+    schema = _flatten(_read(SCHEMA))
+    given = ' '.join(f'--set {k}={json.dumps(schema.get(k))}' for k in e.keys)
+    raise ConfigError(f"{path}: the run's config predates {', '.join(e.keys)}: resume with "
+                      f'the value{"s" if len(e.keys) > 1 else ""} it trained with, e.g. {given} '
+                      f"({SCHEMA}.toml's today)") from None
   except ConfigError as e:
     raise ConfigError(f'{path}: {e}') from None
 

@@ -99,3 +99,17 @@ def test_a_runs_config_json_loads_back_the_same(tmp_path):
   path.write_text(json.dumps(raw))
   with pytest.raises(config.ConfigError, match=f"{os.path.basename(path)}.*batch_sise"):
     config.load_run(str(path))
+
+
+def test_a_run_older_than_a_key_resumes_only_with_its_value_given(tmp_path):
+  # A key added after the run started: its value is what the run trained with, which the
+  # error asks for (showing today's default), and an override supplies.
+  cfg = config.load('baseline')
+  raw = json.loads(config.to_json(cfg))
+  del raw['impl']['eval_in_loop']
+  path = tmp_path / 'config.json'
+  path.write_text(json.dumps(raw))
+  with pytest.raises(config.ConfigError, match=r"predates impl.eval_in_loop: resume with the "
+                     r"value it trained with, e.g. --set impl.eval_in_loop=true"):
+    config.load_run(str(path))
+  assert config.load_run(str(path), ['impl.eval_in_loop=false']).impl.eval_in_loop is False
