@@ -26,6 +26,34 @@ def test_bspline_basis_matches_scipy(grid_size, order):
   np.testing.assert_allclose(ours.sum(-1), 1.0, atol=1e-5)   # partition of unity inside
 
 
+@pytest.mark.parametrize('grid_size,order', [(8, 3), (5, 2), (4, 1), (3, 0)])
+def test_bspline_basis_gradient_matches_scipy(grid_size, order):
+  """The basis' gradient against scipy's derivative of each basis element, for float32 and
+  bf16 inputs, and zero where the input is clamped (the clamp's edges themselves, where the
+  derivative is one-sided, are left out)."""
+  lo, hi = -5.0, 5.0
+  x = np.random.default_rng(2).uniform(lo - 1, hi + 1, 400).astype(np.float32)
+  w = np.random.default_rng(3).normal(size=grid_size + order).astype(np.float32)
+  h = (hi - lo) / grid_size
+  knots = lo + h * np.arange(-order, grid_size + order + 1)
+  for dtype in (jnp.float32, jnp.bfloat16):
+    xd = jnp.asarray(x, dtype)
+    grad = jax.grad(lambda v: jnp.sum(kan.bspline_basis(v, lo, hi, grid_size, order) @ w))(xd)
+    assert grad.dtype == dtype
+    xs = np.asarray(xd.astype(jnp.float32), np.float64)
+    ref = np.zeros_like(xs)
+    if order > 0:
+      for j in range(grid_size + order):
+        element = BSpline.basis_element(knots[j:j + order + 2], extrapolate=False)
+        ref += w[j] * np.nan_to_num(element.derivative()(xs))
+    ref = np.where((xs > lo) & (xs < hi), ref, 0.0)
+    scale = np.abs(ref).max() if order > 0 else 1.0
+    tol = 1e-5 if dtype == jnp.float32 else 1e-2
+    off_edges = (xs != lo) & (xs != hi)
+    np.testing.assert_allclose(np.asarray(grad, np.float64)[off_edges], ref[off_edges],
+                               atol=tol * scale)
+
+
 def test_bspline_basis_is_clamped_and_float32():
   lo, hi = -5.0, 5.0
   inside = kan.bspline_basis(jnp.array([lo, hi]), lo, hi, 8, 3)
