@@ -74,6 +74,21 @@ def test_rbf_basis_matches_formula():
   np.testing.assert_allclose(ours, ref, atol=1e-6)
 
 
+def test_rbf_basis_gradient_matches_formula():
+  """d/dx sum_k w_k exp(-z_k^2) = sum_k w_k (-2 z_k / h) exp(-z_k^2), z_k = (x - mu_k)/h,
+  checked in float64 numpy for float32 and bf16 inputs."""
+  x = np.random.default_rng(4).uniform(-3, 3, 300).astype(np.float32)
+  w = np.random.default_rng(5).normal(size=8).astype(np.float32)
+  mu, h = np.linspace(-2, 2, 8), 4.0 / 7.0
+  for dtype, tol in ((jnp.float32, 1e-5), (jnp.bfloat16, 1e-2)):
+    xd = jnp.asarray(x, dtype)
+    grad = jax.grad(lambda v: jnp.sum(kan.rbf_basis(v, -2.0, 2.0, 8) @ w))(xd)
+    assert grad.dtype == dtype
+    z = (np.asarray(xd.astype(jnp.float32), np.float64)[:, None] - mu) / h
+    ref = (w * (-2 * z / h) * np.exp(-z * z)).sum(-1)
+    np.testing.assert_allclose(np.asarray(grad, np.float64), ref, atol=tol * np.abs(ref).max())
+
+
 def _count(params):
   return sum(int(np.prod(p.shape)) for p in jax.tree_util.tree_leaves(params))
 
