@@ -54,6 +54,15 @@ def test_bspline_basis_gradient_matches_scipy(grid_size, order):
                                atol=tol * scale)
 
 
+def test_bspline_basis_of_order_zero_opens_each_interval_at_its_knot():
+  """Order 0 is the indicator of [t_j, t_j+1): at a knot the interval to its right, at hi the
+  last one (including knots whose float32 value rounds, like -0.6)."""
+  lo, hi, g = -1.0, 1.0, 5
+  knots = np.asarray(lo + (hi - lo) / g * np.arange(g + 1), np.float32)
+  basis = np.asarray(kan.bspline_basis(knots, lo, hi, g, 0))
+  np.testing.assert_array_equal(basis, np.eye(g, dtype=np.float32)[list(range(g)) + [g - 1]])
+
+
 def test_bspline_basis_is_clamped_and_float32():
   lo, hi = -5.0, 5.0
   inside = kan.bspline_basis(jnp.array([lo, hi]), lo, hi, 8, 3)
