@@ -240,4 +240,4 @@ def test_the_agents_posterior_scan_gives_the_autodiff_scans_values_and_gradients
       return jnp.sum(states.deter ** 2) + jnp.sum(post * prior), (states, post, prior)
     out[impl] = jax.jit(jax.value_and_grad(loss, has_aux=True))(params['rssm'])
   for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['manual'])):
-    np.testing.assert_allclose(n, r, rtol=1e-4, atol=2e-5)
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
