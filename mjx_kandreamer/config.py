@@ -84,10 +84,12 @@ class Config(Mapping):
 
 
 class Key(typing.NamedTuple):
-  """A key of the schema: its type, its comment and its allowed values (empty: any)."""
+  """A key of the schema: its type, its comment, its allowed values (empty: any) and its value
+  in the schema's file."""
   type: Any
   comment: str
   choices: tuple
+  value: Any
 
 
 _CHOICES = re.compile(r'^([\w.\-]+(?: \| [\w.\-]+)+)(?::|$)')
@@ -119,7 +121,8 @@ def schema() -> dict[str, Key]:
   for key, value in values.items():
     comment = comments.get(key, '')
     m = _CHOICES.match(comment)
-    out[key] = Key(_type_of(key, value), comment, tuple(m.group(1).split(' | ')) if m else ())
+    out[key] = Key(_type_of(key, value), comment, tuple(m.group(1).split(' | ')) if m else (),
+                   value)
   return out
 
 
@@ -330,8 +333,7 @@ def load_run(path: str, overrides: typing.Sequence[str] = ()) -> Config:
   except MissingKeys as e:
     # A run older than a key: the key's value is what the run trained with, which only the
     # user can say; the schema's value is shown as a hint, never taken silently.
-    schema = _flatten(_read(SCHEMA))
-    given = ' '.join(f'--set {k}={json.dumps(schema.get(k))}' for k in e.keys)
+    given = ' '.join(f'--set {k}={json.dumps(schema()[k].value)}' for k in e.keys)
     raise ConfigError(f"{path}: the run's config predates {', '.join(e.keys)}: resume with "
                       f'the value{"s" if len(e.keys) > 1 else ""} it trained with, e.g. {given} '
                       f"({SCHEMA}.toml's today)") from None
