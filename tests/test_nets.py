@@ -215,7 +215,7 @@ def test_a_new_kind_is_a_class_and_one_line_in_the_table(monkeypatch):
   monkeypatch.setitem(nets.BACKBONES, 'linear', {'vector': linear})
   assert nets.allowed_kinds('reward') == ('mlp', 'kan', 'fastkan', 'linear')
   assert 'linear' not in nets.allowed_kinds('encoder')
-  schema = dict(config.schema(), **{'model.linear.bias': config.Key(bool, 'a bias term', ())})
+  schema = dict(config.schema(), **{'model.linear.bias': config.Key(bool, 'a bias term', (), True)})
   monkeypatch.setattr(config, 'schema', lambda: schema)
   table = 'model.linear={bias = false}'
   cfg = config.load('smoke', ['model.reward.kind=linear', 'model.reward.width=5', table])
