@@ -250,3 +250,20 @@ def test_the_loop_and_update_benchmarks_run_and_report_their_figures():
   assert row['fps_policy_with_eval'] == pytest.approx(row['fps_policy'], rel=1e-3)
   row = update.run_one('smoke', [], repeats=2, queue=2, scan=False)
   assert row['finite'] and row['queued_ms'] > 0 and row['single_ms'] > 0
+
+
+def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
+  """solver_trips.py: one count per world and physics substep, within the solver's cap, and
+  jax.lax.while_loop restored after it."""
+  import jax
+  import envs
+  from benchmarks import solver_trips
+  env = envs.make('walker_walk', image_size=8)
+  while_loop = jax.lax.while_loop
+  counts = solver_trips.trips(env, 'random', num_envs=2, num_steps=2)
+  assert jax.lax.while_loop is while_loop
+  assert counts.shape == (2 * env.action_repeat * env.n_substeps, 2)
+  assert counts.min() >= 1 and counts.max() <= env.mj_model.opt.iterations
+  row = solver_trips.summary(counts, int(env.mj_model.opt.iterations))
+  assert row['batch_trips_mean'] == pytest.approx(counts.max(axis=1).mean(), abs=0.005)
+  assert sum(row['batch_trips_histogram']) == counts.shape[0]

@@ -1,0 +1,89 @@
+"""Trips of MJX's constraint solver per physics step, under a few action policies.
+
+python benchmarks/solver_trips.py                       # walker_walk, 16 envs x 200 agent steps
+python benchmarks/solver_trips.py --envs 4 --steps 20   # a quick look
+
+MJX's solver is a while loop that stops when the improvement or the gradient falls below the
+tolerance, or at `opt.iterations` (10 here). Under vmap the loop runs until the slowest world
+stops, so a batch's physics costs as many trips as its slowest world needs: the cost of a step
+depends on the states the policy visits. This counts, for each physics substep, every world's
+trips (the solver's `solver_niter` when its loop ends, read through a host callback placed
+after each `jax.lax.while_loop` whose carry holds one) and reports the batch's trips (the
+maximum over its worlds) and the worlds' mean, with a histogram of the batch's trips.
+"""
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import envs  # noqa: E402
+from envs import collect  # noqa: E402
+
+_RECORDED: list = []
+_WHILE_LOOP = jax.lax.while_loop
+
+
+def _counting_while_loop(cond, body, init):
+  """jax.lax.while_loop, plus a host callback with the solver's trip count where the carry
+  is the solver's (it has `solver_niter`). Under vmap the callback runs once per world, in
+  the batch's order."""
+  out = _WHILE_LOOP(cond, body, init)
+  if hasattr(out, 'solver_niter'):
+    jax.debug.callback(lambda n: _RECORDED.append(int(n)), out.solver_niter)
+  return out
+
+
+def trips(env, policy_name: str, num_envs: int, num_steps: int, seed: int = 0) -> np.ndarray:
+  """int [physics steps, num_envs]: each world's solver trips at every physics substep of
+  `num_steps` agent steps (the env's physics alone, from its reset states: no episode ends,
+  no pixels) under the named envs.collect policy."""
+  policy = collect.make_policy(policy_name, env.action_size)
+  jax.lax.while_loop = _counting_while_loop        # traced into the jitted step below
+  try:
+    step = jax.jit(jax.vmap(lambda d, a: env.physics_step(d, a)[0]))
+    data = jax.jit(jax.vmap(env.reset_data))(jax.random.split(jax.random.PRNGKey(seed), num_envs))
+    _RECORDED.clear()
+    key = jax.random.PRNGKey(seed + 1)
+    for t in range(num_steps):
+      key, k = jax.random.split(key)
+      data = step(data, policy(k, t, num_envs))
+    jax.block_until_ready(data)
+    jax.effects_barrier()
+  finally:
+    jax.lax.while_loop = _WHILE_LOOP
+  return np.asarray(_RECORDED).reshape(-1, num_envs)
+
+
+def summary(counts: np.ndarray, cap: int) -> dict:
+  """The batch's trips (max over worlds) per physics step: mean and histogram 0..cap; the
+  worlds' own mean."""
+  batch = counts.max(axis=1)
+  return {'physics_steps': int(counts.shape[0]), 'batch_trips_mean': round(float(batch.mean()), 2),
+          'world_trips_mean': round(float(counts.mean()), 2),
+          'batch_trips_histogram': np.bincount(batch, minlength=cap + 1).tolist()}
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument('--env', default='walker_walk')
+  p.add_argument('--envs', type=int, default=16, help='worlds stepped together (train.num_envs)')
+  p.add_argument('--steps', type=int, default=200, help='agent steps per policy')
+  p.add_argument('--policies', nargs='+', default=['random', 'sine', 'zero'],
+                 choices=collect.POLICIES)
+  args = p.parse_args(argv)
+  env = envs.make(args.env)
+  cap = int(env.mj_model.opt.iterations)
+  for name in args.policies:
+    row = summary(trips(env, name, args.envs, args.steps), cap)
+    print(json.dumps({'env': args.env, 'policy': name, 'envs': args.envs, 'agent_steps': args.steps,
+                      'solver_iterations': cap, **row}), flush=True)
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
