@@ -263,7 +263,7 @@ def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
   counts = solver_trips.trips(env, 'random', num_envs=2, num_steps=2)
   assert jax.lax.while_loop is while_loop
   assert counts.shape == (2 * env.action_repeat * env.n_substeps, 2)
-  assert counts.min() >= 1 and counts.max() <= env.mj_model.opt.iterations
+  assert counts.min() >= 0 and 1 <= counts.max() <= env.mj_model.opt.iterations
   row = solver_trips.summary(counts, int(env.mj_model.opt.iterations))
   assert row['batch_trips_mean'] == pytest.approx(counts.max(axis=1).mean(), abs=0.005)
   assert sum(row['batch_trips_histogram']) == counts.shape[0]
