@@ -30,11 +30,11 @@ _WHILE_LOOP = jax.lax.while_loop
 
 def _counting_while_loop(cond, body, init):
   """jax.lax.while_loop, plus a host callback with the solver's trip count where the carry
-  is the solver's (it has `solver_niter`). Under vmap the callback runs once per world, in
-  the batch's order."""
+  is the solver's (it has `solver_niter`). Under vmap the callback runs once per world; being
+  ordered, the calls come in program order: the batch's worlds, step after step."""
   out = _WHILE_LOOP(cond, body, init)
   if hasattr(out, 'solver_niter'):
-    jax.debug.callback(lambda n: _RECORDED.append(int(n)), out.solver_niter)
+    jax.debug.callback(lambda n: _RECORDED.append(int(n)), out.solver_niter, ordered=True)
   return out
 
 
@@ -47,6 +47,8 @@ def trips(env, policy_name: str, num_envs: int, num_steps: int, seed: int = 0) -
   try:
     step = jax.jit(jax.vmap(lambda d, a: env.physics_step(d, a)[0]))
     data = jax.jit(jax.vmap(env.reset_data))(jax.random.split(jax.random.PRNGKey(seed), num_envs))
+    jax.block_until_ready(data)
+    jax.effects_barrier()                          # the reset's own solves are not counted
     _RECORDED.clear()
     key = jax.random.PRNGKey(seed + 1)
     for t in range(num_steps):
@@ -56,6 +58,11 @@ def trips(env, policy_name: str, num_envs: int, num_steps: int, seed: int = 0) -
     jax.effects_barrier()
   finally:
     jax.lax.while_loop = _WHILE_LOOP
+  control_steps = num_steps * env.action_repeat * num_envs
+  if not _RECORDED or len(_RECORDED) % control_steps:
+    raise RuntimeError(f'solver_trips: {len(_RECORDED)} solver counts for {control_steps} control '
+                       'steps of the worlds, not a whole number per step: this MJX solves '
+                       'otherwise than counted here')
   return np.asarray(_RECORDED).reshape(-1, num_envs)
 
 

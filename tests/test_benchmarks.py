@@ -4,6 +4,7 @@ counts) and the goal benchmarks at the smoke sizes on the CPU."""
 import gzip
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks.profiling import trace_summary
@@ -253,8 +254,9 @@ def test_the_loop_and_update_benchmarks_run_and_report_their_figures():
 
 
 def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
-  """solver_trips.py: one count per world and physics substep, within the solver's cap, and
-  jax.lax.while_loop restored after it."""
+  """solver_trips.py: one count per world and physics substep, within the solver's cap; the
+  summary's batch is the slowest world of each step; jax.lax.while_loop is restored, also
+  when the env fails."""
   import jax
   import envs
   from benchmarks import solver_trips
@@ -263,7 +265,16 @@ def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
   counts = solver_trips.trips(env, 'random', num_envs=2, num_steps=2)
   assert jax.lax.while_loop is while_loop
   assert counts.shape == (2 * env.action_repeat * env.n_substeps, 2)
-  assert counts.min() >= 0 and 1 <= counts.max() <= env.mj_model.opt.iterations
-  row = solver_trips.summary(counts, int(env.mj_model.opt.iterations))
-  assert row['batch_trips_mean'] == pytest.approx(counts.max(axis=1).mean(), abs=0.005)
-  assert sum(row['batch_trips_histogram']) == counts.shape[0]
+  assert 1 <= counts.max() <= env.mj_model.opt.iterations
+  assert solver_trips.summary(np.array([[1, 3], [2, 2]]), 4) == {
+      'physics_steps': 2, 'batch_trips_mean': 2.5, 'world_trips_mean': 2.0,
+      'batch_trips_histogram': [0, 0, 1, 1, 0]}
+
+  class Broken:
+    action_size, action_repeat = 1, 1
+
+    def reset_data(self, key):
+      raise RuntimeError('no physics')
+  with pytest.raises(RuntimeError, match='no physics'):
+    solver_trips.trips(Broken(), 'zero', num_envs=1, num_steps=1)
+  assert jax.lax.while_loop is while_loop
