@@ -18,52 +18,56 @@ import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs  # noqa: E402
 from envs import collect  # noqa: E402
 
-_RECORDED: list = []
 _WHILE_LOOP = jax.lax.while_loop
 
 
-def _counting_while_loop(cond, body, init):
-  """jax.lax.while_loop, plus a host callback with the solver's trip count where the carry
-  is the solver's (it has `solver_niter`). Under vmap the callback runs once per world; being
-  ordered, the calls come in program order: the batch's worlds, step after step."""
-  out = _WHILE_LOOP(cond, body, init)
-  if hasattr(out, 'solver_niter'):
-    jax.debug.callback(lambda n: _RECORDED.append(int(n)), out.solver_niter, ordered=True)
-  return out
+def _counting(recorded: list):
+  """jax.lax.while_loop, plus a host callback appending the solver's trip count to `recorded`
+  where the carry is the solver's (it has `solver_niter`). Under vmap the callback runs once
+  per world; being ordered, the calls come in program order: the batch's worlds, step after
+  step."""
+  def while_loop(cond, body, init):
+    out = _WHILE_LOOP(cond, body, init)
+    if hasattr(out, 'solver_niter'):
+      jax.debug.callback(lambda n: recorded.append(int(n)), out.solver_niter, ordered=True)
+    return out
+  return while_loop
 
 
 def trips(env, policy_name: str, num_envs: int, num_steps: int, seed: int = 0) -> np.ndarray:
   """int [physics steps, num_envs]: each world's solver trips at every physics substep of
   `num_steps` agent steps (the env's physics alone, from its reset states: no episode ends,
-  no pixels) under the named envs.collect policy."""
+  no pixels) under the named envs.collect policy, in one jitted scan."""
   policy = collect.make_policy(policy_name, env.action_size)
-  jax.lax.while_loop = _counting_while_loop        # traced into the jitted step below
+  data = jax.jit(jax.vmap(env.reset_data))(jax.random.split(jax.random.PRNGKey(seed), num_envs))
+  physics = jax.vmap(lambda d, a: env.physics_step(d, a)[0])
+
+  def body(d, inputs):
+    t, key = inputs
+    return physics(d, policy(key, t, num_envs)), None
+
+  keys = jax.random.split(jax.random.PRNGKey(seed + 1), num_steps)
+  recorded = []
+  jax.lax.while_loop = _counting(recorded)       # traced into the scan below
   try:
-    step = jax.jit(jax.vmap(lambda d, a: env.physics_step(d, a)[0]))
-    data = jax.jit(jax.vmap(env.reset_data))(jax.random.split(jax.random.PRNGKey(seed), num_envs))
-    jax.block_until_ready(data)
-    jax.effects_barrier()                          # the reset's own solves are not counted
-    _RECORDED.clear()
-    key = jax.random.PRNGKey(seed + 1)
-    for t in range(num_steps):
-      key, k = jax.random.split(key)
-      data = step(data, policy(k, t, num_envs))
-    jax.block_until_ready(data)
+    out, _ = jax.jit(lambda d: jax.lax.scan(body, d, (jnp.arange(num_steps), keys)))(data)
+    jax.block_until_ready(out)
     jax.effects_barrier()
   finally:
     jax.lax.while_loop = _WHILE_LOOP
   control_steps = num_steps * env.action_repeat * num_envs
-  if not _RECORDED or len(_RECORDED) % control_steps:
-    raise RuntimeError(f'solver_trips: {len(_RECORDED)} solver counts for {control_steps} control '
+  if not recorded or len(recorded) % control_steps:
+    raise RuntimeError(f'solver_trips: {len(recorded)} solver counts for {control_steps} control '
                        'steps of the worlds, not a whole number per step: this MJX solves '
                        'otherwise than counted here')
-  return np.asarray(_RECORDED).reshape(-1, num_envs)
+  return np.asarray(recorded).reshape(-1, num_envs)
 
 
 def summary(counts: np.ndarray, cap: int) -> dict:

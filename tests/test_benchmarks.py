@@ -274,6 +274,9 @@ def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
     action_size, action_repeat = 1, 1
 
     def reset_data(self, key):
+      return key
+
+    def physics_step(self, data, action):
       raise RuntimeError('no physics')
   with pytest.raises(RuntimeError, match='no physics'):
     solver_trips.trips(Broken(), 'zero', num_envs=1, num_steps=1)
