@@ -105,11 +105,13 @@ def measured_fps(root: str) -> dict:
 
 def _one_card(runs):
   """(the runs on the card most of them recorded, that card), so that two cards' rates never
-  pool; a tie goes to the card named first, and runs that record no card (None) count only
-  where none records one."""
+  pool; a tie goes to a card with a run that logs perf/elapsed_s (its rate counts evaluations
+  and checkpoints), then to the card named first, and runs that record no card (None) count
+  only where none records one."""
   from mjx_kandreamer import runs as runs_lib
   cards = [runs_lib.card(r) for r in runs]
-  card = max(dict.fromkeys(cards), key=lambda c: (c is not None, cards.count(c)))
+  timed = {c for r, c in zip(runs, cards) if _elapsed_rate(r) is not None}
+  card = max(dict.fromkeys(cards), key=lambda c: (c is not None, cards.count(c), c in timed))
   return [r for r, c in zip(runs, cards) if c == card], card
 
 

@@ -107,6 +107,18 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
     (tmp_path / 'measured' / name / 'metrics.jsonl').write_text(
         ''.join(json.dumps(r) + '\n' for r in lines))
   assert sweep.measured_fps(str(tmp_path / 'measured'))['baseline'] == (45.0, 'H100', True)
+  # A tie of one run per card goes to the card whose run logs elapsed time, though named second.
+  tie = tmp_path / 'tie'
+  for name, card, rows in (('baseline-seed0', 'H200', [{'perf/fps_policy': 90.0}] * 3),
+                           ('baseline-seed1', 'H100', [{'perf/elapsed_s': 100.0 * i}
+                                                       for i in (1, 2, 3)])):
+    os.makedirs(tie / name)
+    (tie / name / 'config.json').write_text(json.dumps({'name': 'baseline',
+                                                        'run': {'seed': int(name[-1])}}))
+    (tie / name / 'metrics.jsonl').write_text(''.join(
+        json.dumps({'env_frames': 5000 * i, 'perf/card': card, **r}) + '\n'
+        for i, r in enumerate(rows, 1)))
+  assert sweep.measured_fps(str(tie))['baseline'] == (50.0, 'H100', True)
 
 
 def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp_path):
