@@ -192,7 +192,7 @@ def _panel(ax, entries, key, what, colours, unit, reference, xmax):
     ax.set_xlim(0, xmax)          # the axis spans our runs; the reference is clipped to them
     _frames_axis(ax)
   else:
-    ax.set_xlabel(f'training {unit[0]} (evaluation excluded)')
+    ax.set_xlabel(f'training {unit[0]} (time in the training calls)')
   ax.set_ylabel(f'{what}\n{WINDOW}', fontsize=8)
   _finish(ax, f'no {key} logged')
 

@@ -246,7 +246,9 @@ def median(run: Run, key: str):
 
 def minutes_per_100k(run: Run):
   """Training minutes per 100k env frames at the last line with a wall time:
-  100k * perf/wall_s / env_frames / 60 (wall time counts training calls, evaluation excluded)."""
+  100k * perf/wall_s / env_frames / 60. The wall time counts the training calls only: the
+  steps of impl.eval_in_loop's evaluations are inside them, a separate evaluation program's
+  time is not."""
   frames, hours, _ = series(run, 'perf/wall_s')
   if not len(frames) or frames[-1] <= 0:
     return None

@@ -149,7 +149,7 @@ def test_the_legend_lists_only_what_is_drawn(tmp_path):
       short.label, 'DreamerV3 official, training episodes: 10-seed mean +- 1 sd',
       'DreamerV3 official: lowest / highest seed'}
   fig, axes = report.measure_figure([smoke], report.WALKER_KEYS, colours, True, True, 'smoke')
-  assert axes[0, 1].get_xlabel() == 'training minutes (evaluation excluded)'
+  assert axes[0, 1].get_xlabel() == 'training minutes (time in the training calls)'
   np.testing.assert_allclose(axes[0, 1].lines[0].get_xdata(), [1200 * 6.0 / 1000 / 60])
   _legend_matches_drawing(axes[0, 1])
 
