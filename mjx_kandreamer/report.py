@@ -446,6 +446,7 @@ def _speed_row(entry, name, runs, outcomes):
            timed(runs, lambda r: runs_lib.median(r, 'perf/fps_policy'), '{:.1f}'.format),
            timed(runs, lambda r: runs_lib.median(r, 'perf/fps_train'), '{:,.0f}'.format),
            ', '.join(cards), '; '.join(code),
+           ', '.join(sorted({runs_lib.evaluations(r) for r in runs})),
            timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
            _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
   if outcomes:
@@ -454,11 +455,11 @@ def _speed_row(entry, name, runs, outcomes):
 
 
 def speed_table(entries, outcomes=None) -> str:
-  """Per entry and seed: median FPS(Pol.) and FPS(Trn.), the card, the code's commit,
-  training minutes per 100k env frames, parameters; with `outcomes` ({abs logdir: outcome})
-  sweep.py's outcome."""
+  """Per entry and seed: median FPS(Pol.) and FPS(Trn.), the card, the code's commit, where
+  its evaluations ran (runs_lib.evaluations), training minutes per 100k env frames,
+  parameters; with `outcomes` ({abs logdir: outcome}) sweep.py's outcome."""
   head = ['config', 'runs', 'FPS(Pol.), median', 'FPS(Trn.), median', 'card', 'commit',
-          'training minutes per 100k env frames', 'parameters']
+          'evaluations', 'training minutes per 100k env frames', 'parameters']
   if outcomes:
     head.append('sweep outcome')
   rows = []

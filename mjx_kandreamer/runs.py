@@ -270,6 +270,16 @@ def card(run: Run):
   return None
 
 
+def evaluations(run: Run) -> str:
+  """Where the run's evaluations ran, from config.json's impl.eval_in_loop: 'in the calls'
+  (their steps counted in FPS(Pol.) and the training time), 'separate program' (not counted;
+  also a config.json from before the key, when that was the only kind), or 'none'
+  (run.eval_every = 0)."""
+  if not run.settings.get('run', {}).get('eval_every', 1):
+    return 'none'
+  return 'in the calls' if run.settings.get('impl', {}).get('eval_in_loop') else 'separate program'
+
+
 def commits(run: Run):
   """The code the run trained with, from config.json's `code` (provenance.segments): short
   commits (provenance.short), a later stretch with the frames it starts at ('605b065, then

@@ -177,14 +177,15 @@ def test_every_smoothed_line_is_the_named_centred_window_mean(tmp_path):
 
 def _baseline_seeds(root):
   """Seed 0: train/return frames / 250, eval frames / 200, to 220k. Seed 1: train frames / 200,
-  its metric lines naming its card."""
+  its metric lines naming its card, its evaluations in the training calls."""
   _write_run(f'{root}/baseline-seed0', 'baseline', 0, _lines(
       220_000, train__return=lambda f: f / 250, eval__return=lambda f: f / 200))
   rows = _lines(220_000, train__return=lambda f: f / 200)
   code = [{'commit': 'a' * 40, 'dirty': False, 'from_env_frames': 0},
           {'commit': 'b' * 40, 'dirty': True, 'from_env_frames': 150_000}]
   _write_run(f'{root}/baseline-seed1', 'baseline', 1,
-             [dict(r, **{'perf/card': 'NVIDIA H100 80GB HBM3'}) for r in rows], {'code': code})
+             [dict(r, **{'perf/card': 'NVIDIA H100 80GB HBM3'}) for r in rows],
+             {'code': code, 'impl': {'eval_in_loop': True}})
 
 
 def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
@@ -206,11 +207,16 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
   mixed = report.MIXED_CARDS
   # Each run names its code (config.json's `code`): a resume on other code from its frames.
   seed1_code = 'aaaaaaa, then bbbbbbb+edits from 150,000'
+  # Each names where its evaluations ran: inside the training calls (counted in its FPS and
+  # training time) or as a separate program (a config.json from before impl.eval_in_loop).
   assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | ' f'{mixed} | {mixed} | '
           'NVIDIA H100 80GB HBM3, card not recorded | '
-          f'{seed1_code}; not recorded | {mixed} | 10,494,158 |') in text
+          f'{seed1_code}; not recorded | in the calls, separate program | {mixed} | '
+          '10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | NVIDIA H100 80GB HBM3 | '
-          f'{seed1_code} | 10.00 | 10,494,158 |') in text
+          f'{seed1_code} | in the calls | 10.00 | 10,494,158 |') in text
+  assert ('| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 | card not recorded | '
+          'not recorded | separate program | 10.00 | 10,494,158 |') in text
   assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | '
           f'{mixed} | 15.9k | {mixed} | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
           f'{mixed} | 10.49M | 10,494,158 |') in text
@@ -350,7 +356,8 @@ def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
   assert report.main(['runs', '--out', 'figs']) == 0
   table = open('figs/table.md').read()
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | card not recorded | '
-          'not recorded | 10.00 | 10,494,158 | diverged (non-finite loss) |') in table
+          'not recorded | separate program | 10.00 | 10,494,158 | diverged (non-finite loss) |'
+          ) in table
   assert '| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 |' in table
   assert 'finished |' in table
 
@@ -393,3 +400,12 @@ def test_official_reference_holds_the_score_files_ten_seeds():
 def test_frame_ticks_read_for_short_and_long_runs():
   assert report.k_ticks(250_000) == '250k' and report.k_ticks(0) == '0k'
   assert report.k_ticks(320) == '320' and report.k_ticks(9_600) == '9,600'
+
+
+def test_a_runs_evaluations_are_named_where_they_ran():
+  run = lambda settings: runs_lib.Run('r', 'r', 'baseline', 0, [], settings)
+  assert runs_lib.evaluations(run({'impl': {'eval_in_loop': True}})) == 'in the calls'
+  assert runs_lib.evaluations(run({'impl': {'eval_in_loop': False}})) == 'separate program'
+  assert runs_lib.evaluations(run({})) == 'separate program'       # before impl.eval_in_loop
+  assert runs_lib.evaluations(run({'run': {'eval_every': 0},
+                                   'impl': {'eval_in_loop': True}})) == 'none'
