@@ -5,11 +5,13 @@
   python train.py --config smoke --set train.batch_size=8 --logdir runs/smoke
   python train.py --logdir runs/smoke --resume     # continue a run with its own config
   python train.py --config kan_ac --dry-run        # build, print parameter counts, exit
+  python train.py --config kan_ac --minutes 110    # within a 2-hour job: stop cleanly, resume later
 
 --dry-run ends with one JSON line {"config": NAME, "total": N, "modules": {...}}.
 Exit status: 0 trained (or the run was already complete), 2 a bad argument, config or logdir
-(one line names it; nothing is changed), 3 a non-finite loss or gradient, 130 / 143 stopped
-by SIGINT / SIGTERM. A first signal stops the run after the jitted call in flight and saves a
+(one line names it; nothing is changed), 3 a non-finite loss or gradient, 4 stopped at the
+--minutes budget (evaluated and checkpointed; --resume continues it), 130 / 143 stopped by
+SIGINT / SIGTERM. A first signal stops the run after the jitted call in flight and saves a
 checkpoint; a second one quits at once, keeping the last checkpoint.
 """
 
@@ -39,6 +41,9 @@ def parse_args(argv=None):
                       '"none": off)')
   p.add_argument('--allow-cpu', action='store_true',
                  help='train on a CPU-only machine even when the estimate runs to hours')
+  p.add_argument('--minutes', type=float, default=None, metavar='M',
+                 help='stop within about M minutes of the start (a job\'s time limit): the last '
+                      'line that fits evaluates and checkpoints; exit 4, --resume continues it')
   p.add_argument('--dry-run', action='store_true', help='build the agent, print parameter counts')
   return p.parse_args(argv)
 
@@ -51,7 +56,7 @@ def main(argv=None) -> int:
   from mjx_kandreamer import trainer     # after parsing: --help needs no JAX
   return trainer.main(args.config, args.overrides, args.logdir, args.steps, args.seed,
                       args.resume, args.seeds, args.compile_cache, args.allow_cpu, args.dry_run,
-                      stop)
+                      stop, args.minutes)
 
 
 if __name__ == '__main__':

@@ -13,9 +13,9 @@ with --separate each seed is its own run, as where a machine's time bounds one p
 program gets ROOT/CONFIG-seedsS0-K (ROOT/CONFIG-seedS for one seed). The sweep looks at
 each logdir first. A finished run (metrics.jsonl reached --steps) is skipped. A run with
 checkpoints is resumed. Anything else starts fresh. A run that fails does not stop the
-sweep. Its outcome (finished, diverged: non-finite loss, interrupted, failed) goes to
-ROOT/sweep.jsonl with the command, exit code and wall time, so a report can name the runs
-that diverged or were cut short.
+sweep. Its outcome (finished, diverged: non-finite loss, stopped at its time budget,
+interrupted, failed) goes to ROOT/sweep.jsonl with the command, exit code and wall time, so a
+report can name the runs that diverged or were cut short.
 
 With --minutes, the plan also gives each run's expected minutes and the env frames it reaches
 within the sweep's budget, one run after another: each config's measured speed is, over its
@@ -35,7 +35,8 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the checkout: train.py, docs/
-OUTCOMES = {0: 'finished', 3: 'diverged (non-finite loss)', 130: 'interrupted', 143: 'interrupted'}
+OUTCOMES = {0: 'finished', 3: 'diverged (non-finite loss)', 4: 'stopped at its time budget',
+            130: 'interrupted', 143: 'interrupted'}
 
 
 def _last_frames(logdir: str) -> int:

@@ -3,8 +3,9 @@
 `main(...)` is train.py's whole job after parsing: it loads the config, runs the preflight
 checks (preflight.py), builds the environment and agent, and calls `train`, returning the
 exit status: 0 trained (or the run was already complete), 2 a bad argument, config or logdir
-(one line names it; nothing is changed), 3 a non-finite loss or gradient, 130 / 143 stopped
-by SIGINT / SIGTERM (stopping.py).
+(one line names it; nothing is changed), 3 a non-finite loss or gradient, 4 stopped at its
+time budget (`minutes`: its last line evaluated and checkpointed as a run's end is; --resume
+continues it), 130 / 143 stopped by SIGINT / SIGTERM (stopping.py).
 
 `train` runs the fused loop (loop.py) as jitted calls of at most `impl.call_iterations`
 iterations. Each metric line (`run.log_every` env frames) is one or more calls; after it the
@@ -453,10 +454,12 @@ def _write_config(cfg, logdir: str, resume: bool, env_frames: int):
     f.write(config.to_json(cfg, code=code))
 
 
-def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -> int:
+def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop,
+          deadline: float | None = None) -> int:
   """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
   program: with several, the state gets a leading seed axis (vmap) and each seed logs to
-  seedN/. Returns the exit status (the module docstring)."""
+  seedN/; stops at `deadline` (time.time(), or None) as `train_lines` says. Returns the exit
+  status (the module docstring)."""
   seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
   held = facts.get('restored_capacity_per_env', facts['replay_capacity_per_env'])
   slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
@@ -500,20 +503,40 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop) -
                               preflight.call_iterations(cfg), state, stop, on_stop)
     run = Run(cfg, seeds, programs, logs, ckpt, counts, stop, preflight.log_iterations(cfg),
               env.has_success, _card())
-    while host['iterations'] < preflight.total_iterations(cfg) and status == 0:
-      state, status = one_log_interval(run, state, host)
+    status = train_lines(run, state, host, deadline)
   finally:
     for log in logs:
       log.close()
     ckpt.close()
-  if status == 0:
-    _report_done(cfg, logdir, host, logs[0])
+  if status in (0, BUDGET):
+    _report_done(cfg, logdir, host, logs[0], status == BUDGET)
   return status
 
 
-def one_log_interval(run: Run, state, host: dict):
-  """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due.
-  Returns (state, the exit status so far: 0 to go on)."""
+BUDGET = 4          # the exit status of a run stopped at its time budget
+
+
+def train_lines(run: Run, state, host: dict, deadline: float | None) -> int:
+  """Metric lines until the run's end, a stop or `deadline`: a line that would leave less than
+  one more line's time (the line before's, evaluation and checkpoint included) before it is
+  the last (the first line, once the deadline has passed), and ends as the run's last line
+  does (its evaluation drained, a checkpoint). Returns the exit status: BUDGET where the
+  deadline ended a run short of its frames."""
+  status, line_s = 0, 0.0
+  while host['iterations'] < preflight.total_iterations(cfg := run.cfg) and status == 0:
+    t0 = time.time()
+    final = deadline is not None and t0 + 2 * line_s > deadline
+    state, status = one_log_interval(run, state, host, final)
+    line_s = time.time() - t0
+    if final and status == 0 and host['iterations'] < preflight.total_iterations(cfg):
+      return BUDGET
+  return status
+
+
+def one_log_interval(run: Run, state, host: dict, final: bool = False):
+  """Trains up to one metric line's iterations, then logs, evaluates and checkpoints as due;
+  the run's last line, or a `final` one, also evaluates, drains the evaluations in flight and
+  checkpoints. Returns (state, the exit status so far: 0 to go on)."""
   cfg, stop = run.cfg, run.stop
   frames_per_iter = preflight.frames_per_iteration(cfg)
   todo = min(run.iters_per_log, preflight.total_iterations(cfg) - host['iterations'])
@@ -530,7 +553,7 @@ def one_log_interval(run: Run, state, host: dict):
   host['iterations'] += done
   host['wall_s'] += dt
   frames = host['iterations'] * frames_per_iter
-  last = host['iterations'] >= preflight.total_iterations(cfg)
+  last = host['iterations'] >= preflight.total_iterations(cfg) or final
   due = lambda every: every and frames // every > (frames - done * frames_per_iter) // every
   fps = done * frames_per_iter / dt
   peak = (jax.devices()[0].memory_stats() or {}).get('peak_bytes_in_use')
@@ -563,25 +586,31 @@ def _card() -> str:
   return 'CPU' if d.platform == 'cpu' else d.device_kind
 
 
-def _report_done(cfg, logdir: str, host: dict, log):
+def _report_done(cfg, logdir: str, host: dict, log, budget: bool = False):
   frames = host['iterations'] * preflight.frames_per_iteration(cfg)
   ret = log.last_eval
-  print(f'train.py: done: {frames:,} env frames in {host["wall_s"] / 60:.1f} min of training'
-        + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}',
-        flush=True)
+  what = (f'stopped at the time budget (--minutes): {frames:,} of {preflight.total_frames(cfg):,}'
+          if budget else f'done: {frames:,}')
+  print(f'train.py: {what} env frames in {host["wall_s"] / 60:.1f} min of training'
+        + (f'; last eval return {ret:.1f}' if ret is not None else '') + f'; logs in {logdir}'
+        + ('; --resume continues it' if budget else ''), flush=True)
 
 
 # ---------------------------------------------------------------------- entry
 
 def main(config_name=None, overrides=(), logdir=None, steps=None, seed=None, resume=False,
          seeds=None, compile_cache=None, allow_cpu=False, dry_run=False,
-         stop: Stop | None = None) -> int:
+         stop: Stop | None = None, minutes: float | None = None) -> int:
   """train.py's options in, the exit status out (the module docstring). The signal handlers
-  (`stop`, or a new stopping.Stop) stay installed for the run's length."""
+  (`stop`, or a new stopping.Stop) stay installed for the run's length. With `minutes` the
+  run stops within about that many minutes of this call (train_lines)."""
   stop = stop or Stop()
+  deadline = None if minutes is None else time.time() + 60.0 * minutes
   try:
+    if minutes is not None and not minutes > 0:
+      raise UsageError(f'--minutes {minutes}: must be > 0')
     return _main(config_name, list(overrides), logdir, steps, seed, resume, seeds,
-                 compile_cache, allow_cpu, dry_run, stop)
+                 compile_cache, allow_cpu, dry_run, stop, deadline)
   except UsageError as e:
     print(f'train.py: {e}', file=sys.stderr)
     return 2
@@ -591,7 +620,7 @@ def main(config_name=None, overrides=(), logdir=None, steps=None, seed=None, res
 
 
 def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_cache,
-          allow_cpu, dry_run, stop: Stop) -> int:
+          allow_cpu, dry_run, stop: Stop, deadline: float | None) -> int:
   if seeds is not None and seeds < 1:
     raise UsageError(f'--seeds {seeds}: must be >= 1')
   try:
@@ -626,4 +655,4 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
     if note:
       print(f'train.py: {note}', flush=True)
   preflight.configure_compile_cache(compile_cache)
-  return train(cfg, env, agent, logdir, resume, facts, stop)
+  return train(cfg, env, agent, logdir, resume, facts, stop, deadline)

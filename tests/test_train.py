@@ -263,6 +263,25 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, mo
   assert 'is complete' in capsys.readouterr().out
 
 
+@pytest.mark.xdist_group('full_run')
+def test_a_time_budget_ends_the_run_as_its_last_line_would(full_run, tmp_path, capsys):
+  # --minutes spent before the first line: that line is the last (a run trains at least one),
+  # checkpointed as a run's last line is (its evaluations too: the last-call test above), and
+  # the run exits 4 short of --steps (the full run's programs, from the cache). A budget that
+  # is not positive is refused before anything is made.
+  logdir = str(tmp_path / 'run')
+  assert train.main(TINY + ['--steps', '320', '--minutes', '0.001', '--logdir', logdir,
+                            '--compile-cache', _cache(full_run)]) == 4
+  out = capsys.readouterr().out
+  assert ('stopped at the time budget (--minutes): 80 of 320 env frames' in out
+          and '--resume continues it' in out)
+  assert [r['env_frames'] for r in _metrics(logdir)] == [80]
+  assert preflight.checkpoint_steps(logdir) == [80]
+  other = str(tmp_path / 'other')
+  assert train.main(TINY + ['--minutes', '0', '--logdir', other]) == 2
+  assert '--minutes 0.0: must be > 0' in capsys.readouterr().err and not os.path.exists(other)
+
+
 def test_the_compile_cache_choice_holds_after_an_earlier_compile(tmp_path):
   # JAX opens its cache at the first compile; the driver's choice must still take effect in a
   # process that compiled before (a second train.main, a test after another).
