@@ -522,13 +522,13 @@ def train_lines(run: Run, state, host: dict, deadline: float | None) -> int:
   the last (the first line, once the deadline has passed), and ends as the run's last line
   does (its evaluation drained, a checkpoint). Returns the exit status: BUDGET where the
   deadline ended a run short of its frames."""
-  status, line_s = 0, 0.0
-  while host['iterations'] < preflight.total_iterations(cfg := run.cfg) and status == 0:
+  status, line_s, total = 0, 0.0, preflight.total_iterations(run.cfg)
+  while host['iterations'] < total and status == 0:
     t0 = time.time()
     final = deadline is not None and t0 + 2 * line_s > deadline
     state, status = one_log_interval(run, state, host, final)
     line_s = time.time() - t0
-    if final and status == 0 and host['iterations'] < preflight.total_iterations(cfg):
+    if final and status == 0 and host['iterations'] < total:
       return BUDGET
   return status
 
