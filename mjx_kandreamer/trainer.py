@@ -78,9 +78,8 @@ class Programs(NamedTuple):
 def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: int, state,
                    stop: Stop, on_stop) -> Programs:
   """Jits the run's programs and compiles them in background threads, so that a signal stops
-  the run while it compiles: waits for the training call; on one device evaluation (the
-  separate program, or the in-loop start and drain), the open-loop video and the probe finish
-  compiling while the first training calls run."""
+  the run while it compiles: waits for the training call; on one device evaluation and the
+  open-loop video finish compiling while the first training calls run."""
   b, fused = seeds.batched, cfg.impl.fuse_updates
   train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, chunk, fused,
                                               placement.constrain)),
@@ -101,19 +100,15 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
            if cfg.run.eval_every and probe_lib.probed(cfg) else None)
   if placement.mesh is None:
     key = seeds.fold_in(seeds.k_eval, 0)
-    # Each starts once the training program is compiled, so that its tracing (which holds the
-    # GIL) does not delay the training program's.
-    later = lambda jitted, *args: _run_compiled(jitted, _compile_in_background(
-        jitted, *args, after=compiling))
     if evaluate is not None:
-      evaluate = later(evaluate, state.agent.params, key)
+      evaluate = _run_compiled(evaluate, _compile_in_background(
+          evaluate, state.agent.params, key))
     if openloop is not None:
-      openloop = later(openloop, state.agent.params, state.replay, key)
+      openloop = _run_compiled(openloop, _compile_in_background(
+          openloop, state.agent.params, state.replay, key))
     if probe is not None:
-      probe = later(probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None))
-    if in_loop:
-      eval_start = later(eval_start, state.evaluation, state.agent.params, np.int32(0), key)
-      eval_drain = later(eval_drain, state.evaluation)
+      probe = _run_compiled(probe, _compile_in_background(
+          probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None)))
   print('train.py: compiling the training program (a later run of the same shapes on this '
         'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
@@ -149,25 +144,23 @@ def _note_cache_event(event: str, **_):
 jax.monitoring.register_event_listener(_note_cache_event)
 
 
-def _compile(jitted, specs, after=None):
-  """(jitted compiled for `specs` once the future `after` (if any) is done, whether JAX's
-  persistent cache held it: a cache hit and no miss in this thread while compiling)."""
-  if after is not None:
-    concurrent.futures.wait([after])
+def _compile(jitted, specs):
+  """(jitted compiled for `specs`, whether JAX's persistent cache held it: a cache hit and no
+  miss in this thread while compiling)."""
   me, start = threading.get_ident(), len(_CACHE_EVENTS)
   compiled = jitted.lower(*specs).compile()
   mine = [e for tid, e in _CACHE_EVENTS[start:] if tid == me]
   return compiled, bool(mine) and all(e.endswith('cache_hits') for e in mine)
 
 
-def _compile_in_background(jitted, *example_args, after=None):
+def _compile_in_background(jitted, *example_args):
   """A future of (`jitted` compiled ahead of time for arguments shaped like `example_args`,
   loaded from the cache or not), in a background thread (XLA releases the GIL while it
-  compiles), begun once the future `after` (if any) is done."""
+  compiles)."""
   specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(
       x, 'sharding', None)), example_args)
   pool = concurrent.futures.ThreadPoolExecutor(1)
-  future = pool.submit(_compile, jitted, specs, after)
+  future = pool.submit(_compile, jitted, specs)
   pool.shutdown(wait=False)
   return future
 
@@ -337,7 +330,7 @@ def _evaluate_in_loop(run, state, host: dict, frames: int, start: bool, last: bo
     s, k = slots.index(None), seeds.fold_in(seeds.k_eval, host['evals'])
     host['evals'] += 1
     state = state._replace(evaluation=programs.eval_start(state.evaluation, state.agent.params,
-                                                          np.int32(s), k))
+                                                          s, k))
     slots[s] = [frames, host['evals']]
     if programs.probe is not None:
       _probe(run, state, host, seeds.fold_in(k, 2))
