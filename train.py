@@ -48,10 +48,10 @@ def parse_args(argv=None):
   return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
+def main(argv=None, stop=None) -> int:
   args = parse_args(argv)
   from mjx_kandreamer import stopping
-  stop = stopping.Stop()                  # before the imports: a signal in them is heard too
+  stop = stop or stopping.Stop()          # before the imports: a signal in them is heard too
   import envs  # noqa: F401  (first: it sets XLA's CPU flag before JAX starts a backend)
   from mjx_kandreamer import trainer     # after parsing: --help needs no JAX
   return trainer.main(args.config, args.overrides, args.logdir, args.steps, args.seed,
@@ -60,4 +60,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == '__main__':
-  sys.exit(main())
+  from mjx_kandreamer import stopping
+  stop = stopping.Stop()
+  stopping.exit_process(main(stop=stop), stop)

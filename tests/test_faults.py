@@ -95,6 +95,26 @@ def test_a_second_signal_quits_at_once(tmp_path):
   assert time.time() - t0 < 5 or 'checkpoint saved at' in err
 
 
+def test_a_stopped_run_exits_without_the_teardown_where_a_signal_would_kill_it(tmp_path):
+  # The interpreter's teardown puts the default SIGINT action back; after a stop the process
+  # ends before it (no atexit hook runs), with the stop's status, and a run that was not
+  # stopped ends as usual.
+  mark = tmp_path / 'teardown_ran'
+  child = ('import atexit, os, signal, sys\n'
+           'from mjx_kandreamer import stopping\n'
+           f'atexit.register(lambda: open({str(mark)!r}, "w").close())\n'
+           'stop = stopping.Stop()\n'
+           'if sys.argv[1] == "stop": os.kill(os.getpid(), signal.SIGINT)\n'
+           'stopping.exit_process(stop.status if stop.signum else 0, stop)\n')
+  for arg, status, teardown in (('stop', 130, False), ('run', 0, True)):
+    out = subprocess.run([sys.executable, '-c', child, arg], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=ROOT), timeout=60)
+    assert out.returncode == status, out.stderr
+    assert mark.exists() == teardown, arg
+    if arg == 'stop':
+      assert 'signal 2: stopping after the current call' in out.stderr
+
+
 def test_the_cpu_guard_asks_for_a_flag_before_allocating(tmp_path, capsys):
   logdir = str(tmp_path / 'base')
   assert train.main(['--config', 'baseline', '--logdir', logdir]) == 2
