@@ -2,6 +2,10 @@
 
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -138,3 +142,29 @@ def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp
     return 130
   assert sweep.main(['--configs', 'smoke', '--seeds', '3', '4', '--steps', '80', '--root', root,
                      '--separate'], runner=stopped) == 1 and len(stops) == 1
+
+
+def test_ctrl_c_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tmp_path):
+  # A Ctrl-C at the terminal signals the whole foreground process group. The run must get it
+  # exactly once (a second one quits it at once, without its checkpoint) and the sweep must
+  # wait for the run's own exit instead of killing it.
+  got, ready = tmp_path / 'got', tmp_path / 'ready'
+  run = ('import os, signal, sys, time\n'
+         'n = []\n'
+         f'signal.signal(signal.SIGINT, lambda *_: (n.append(1), open({str(got)!r}, "a").write("int\\n")))\n'
+         f'open({str(ready)!r}, "w").close()\n'
+         'while not n: time.sleep(0.01)\n'
+         'time.sleep(1.0)                  # the call in flight and the checkpoint\n'
+         'sys.exit(130)\n')
+  parent = ('import sys\n'
+            'from mjx_kandreamer import sweep\n'
+            f'sys.exit(sweep.call_train([sys.executable, "-c", {run!r}]))\n')
+  proc = subprocess.Popen([sys.executable, '-c', parent], start_new_session=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=sweep.ROOT), stderr=subprocess.PIPE)
+  end = time.time() + 60
+  while not ready.exists() and time.time() < end:
+    time.sleep(0.05)
+  os.killpg(proc.pid, signal.SIGINT)          # the terminal's Ctrl-C: the whole group
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode == 130, err
+  assert got.read_text() == 'int\n' and 'Traceback' not in err
