@@ -15,9 +15,10 @@ each logdir first. A finished run (metrics.jsonl reached --steps) is skipped. A 
 checkpoints is resumed. Anything else starts fresh. A run that fails does not stop the
 sweep. Its outcome (finished, diverged: non-finite loss, stopped at its time budget,
 interrupted, failed) goes to ROOT/sweep.jsonl with the command, exit code and wall time, so a
-report can name the runs that diverged or were cut short. A Ctrl-C (or SIGTERM) stops the run in
-progress as it stops train.py (after the call in flight, with a checkpoint; a second one at
-once), then the sweep, which a rerun of the same command resumes.
+report can name the runs that diverged or were cut short. A Ctrl-C (or SIGTERM, or the
+terminal closing) stops the run in progress as it stops train.py (after the call in flight,
+with a checkpoint; a second one at once), then the sweep, which a rerun of the same command
+resumes.
 
 With --minutes, the plan also gives each run's expected minutes and the env frames it reaches
 within the sweep's budget, one run after another: each config's measured speed is, over its
@@ -163,12 +164,14 @@ def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float)
 def call_train(cmd) -> int:
   """Runs one train.py command to its end; its exit status. The run has its own session, so a
   Ctrl-C at the terminal (a SIGINT to the foreground group) reaches the sweep only, which
-  passes each SIGINT / SIGTERM on to the run once: the run then stops after its call in flight
-  with a checkpoint (a second signal quits it at once), and the sweep waits for it instead of
-  killing it."""
+  passes each SIGINT / SIGTERM on to the run once, and a SIGHUP (the terminal closed) as a
+  SIGTERM: the run then stops after its call in flight with a checkpoint (a second signal
+  quits it at once), and the sweep waits for it instead of killing it."""
   proc = subprocess.Popen(cmd, start_new_session=True)
-  sigs = (signal.SIGINT, signal.SIGTERM)
-  old = {s: signal.signal(s, lambda signum, _: proc.send_signal(signum)) for s in sigs}
+  passed_as = {signal.SIGINT: signal.SIGINT, signal.SIGTERM: signal.SIGTERM,
+               signal.SIGHUP: signal.SIGTERM}
+  old = {s: signal.signal(s, lambda signum, _: proc.send_signal(passed_as[signum]))
+         for s in passed_as}
   try:
     return proc.wait()
   finally:

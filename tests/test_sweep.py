@@ -144,18 +144,24 @@ def test_a_configs_seeds_train_in_one_program_and_a_user_stop_ends_the_sweep(tmp
                      '--separate'], runner=stopped) == 1 and len(stops) == 1
 
 
-def test_ctrl_c_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tmp_path):
-  # A Ctrl-C at the terminal signals the whole foreground process group. The run must get it
-  # exactly once (a second one quits it at once, without its checkpoint) and the sweep must
+# The terminal's Ctrl-C (SIGINT to the whole foreground group), a kill of the sweep (SIGTERM),
+# and the terminal closing (SIGHUP to the group): the run gets SIGINT / SIGTERM once.
+@pytest.mark.parametrize('sig, to_run, status', [
+    (signal.SIGINT, signal.SIGINT, 130), (signal.SIGTERM, signal.SIGTERM, 143),
+    (signal.SIGHUP, signal.SIGTERM, 143)])
+def test_a_signal_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tmp_path, sig,
+                                                                            to_run, status):
+  # A second signal would quit the run at once, without its checkpoint, and the sweep must
   # wait for the run's own exit instead of killing it.
   got, ready = tmp_path / 'got', tmp_path / 'ready'
-  run = ('import os, signal, sys, time\n'
+  run = ('import signal, sys, time\n'
          'n = []\n'
-         f'signal.signal(signal.SIGINT, lambda *_: (n.append(1), open({str(got)!r}, "a").write("int\\n")))\n'
+         f'note = lambda s, _: (n.append(s), open({str(got)!r}, "a").write(f"{{s}}\\n"))\n'
+         'for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP): signal.signal(s, note)\n'
          f'open({str(ready)!r}, "w").close()\n'
          'while not n: time.sleep(0.01)\n'
          'time.sleep(1.0)                  # the call in flight and the checkpoint\n'
-         'sys.exit(130)\n')
+         'sys.exit(130 if n[0] == signal.SIGINT else 143)\n')
   parent = ('import sys\n'
             'from mjx_kandreamer import sweep\n'
             f'sys.exit(sweep.call_train([sys.executable, "-c", {run!r}]))\n')
@@ -164,7 +170,7 @@ def test_ctrl_c_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tmp_
   end = time.time() + 60
   while not ready.exists() and time.time() < end:
     time.sleep(0.05)
-  os.killpg(proc.pid, signal.SIGINT)          # the terminal's Ctrl-C: the whole group
+  (os.kill if sig == signal.SIGTERM else os.killpg)(proc.pid, sig)
   _, err = proc.communicate(timeout=60)
-  assert proc.returncode == 130, err
-  assert got.read_text() == 'int\n' and 'Traceback' not in err
+  assert proc.returncode == status, err
+  assert got.read_text() == f'{int(to_run)}\n' and 'Traceback' not in err
