@@ -60,19 +60,23 @@ class Stop:
 
 def exit_process(status: int, stop: Stop):
   """Ends the process with `status`. After a signal it skips the interpreter's teardown
-  (os._exit, stdout and stderr flushed): the teardown puts SIGINT / SIGTERM back to their
-  default action, so a second signal there would kill the process and lose its exit status,
-  and once the stopped run has returned, its logs and checkpoints are closed."""
+  (`quit_now`'s exit): the teardown puts SIGINT / SIGTERM back to their default action, so a
+  second signal there would kill the process and lose its exit status, and once the stopped
+  run has returned, its logs and checkpoints are closed."""
   if stop.signum is None:
     sys.exit(status)
-  sys.stdout.flush()
-  sys.stderr.flush()
-  os._exit(status)
+  _exit_now(status)
 
 
 def quit_now(status: int, message: str):
   """Ends the process at once with `status` after one line on stderr: no interpreter teardown,
   which would wait for (or crash in) a compilation still running in a background thread."""
-  print(f'\n{PROGRAM}: {message}', file=sys.stderr, flush=True)
+  print(f'\n{PROGRAM}: {message}', file=sys.stderr)
+  _exit_now(status)
+
+
+def _exit_now(status: int):
+  """os._exit(status) once stdout and stderr are flushed."""
   sys.stdout.flush()
+  sys.stderr.flush()
   os._exit(status)
