@@ -64,6 +64,11 @@ def load_config(name, overrides, steps=None, seed=None, resume_logdir=None):
   return cfg
 
 
+def default_logdir(cfg) -> str:
+  """Where a run goes without --logdir: runs/CONFIG-seedN."""
+  return os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
+
+
 def checkpoint_steps(logdir: str) -> list[int]:
   """The env frames of the checkpoints in logdir (folder names), without opening them."""
   folder = os.path.join(logdir, 'checkpoints')

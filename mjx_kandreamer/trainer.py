@@ -617,8 +617,10 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   if seeds is not None and seeds < 1:
     raise UsageError(f'--seeds {seeds}: must be >= 1')
   try:
-    cfg = preflight.load_config(config_name, overrides, steps, seed,
-                                logdir if resume and logdir else None)
+    if resume and not logdir:   # the run --config and --seed started: its own config.json rules
+      logdir = preflight.default_logdir(preflight.load_config(config_name, overrides, steps, seed))
+      config_name = None
+    cfg = preflight.load_config(config_name, overrides, steps, seed, logdir if resume else None)
     nets.check_config(cfg)
     task_table(cfg)
   except config.ConfigError as e:
@@ -626,7 +628,7 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   if dry_run:
     preflight.dry_run(cfg, make_env(cfg).action_size)
     return 0
-  logdir = logdir or os.path.join('runs', f'{cfg.name}-seed{cfg.run.seed}')
+  logdir = logdir or preflight.default_logdir(cfg)
   preflight.check_logdir(logdir, resume)
   newest = preflight.checkpoint_steps(logdir)[-1:]
   if (resume and newest[0] >= preflight.total_frames(cfg)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import train
-from mjx_kandreamer import preflight, provenance
+from mjx_kandreamer import config, preflight, provenance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -205,6 +205,24 @@ def test_bad_input_fails_before_building(tmp_path, capsys):
   assert train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'none'), '--resume']) == 2
   assert 'no config.json' in capsys.readouterr().err
   assert not os.path.exists(tmp_path / 'none')                     # nothing was created
+
+
+def test_resume_without_logdir_takes_the_default_logdirs_own_config(tmp_path, monkeypatch,
+                                                                   capsys):
+  """`--config C --seed N --resume` continues runs/C-seedN with the config.json that run wrote
+  (here a wider reward head than smoke.toml's), not with C's TOML."""
+  monkeypatch.chdir(tmp_path)
+  assert train.main(['--config', 'smoke', '--dry-run']) == 0
+  toml_total = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['total']
+  run = tmp_path / 'runs' / 'smoke-seed3'
+  run.mkdir(parents=True)
+  (run / 'config.json').write_text(config.to_json(config.load('smoke', ['model.reward.width=48',
+                                                                       'run.seed=3'])))
+  assert train.main(['--config', 'smoke', '--seed', '3', '--resume', '--dry-run']) == 0
+  total = json.loads(capsys.readouterr().out.strip().splitlines()[-1])['total']
+  assert total > toml_total
+  assert train.main(['--config', 'smoke', '--resume', '--dry-run']) == 2     # runs/smoke-seed0
+  assert 'no config.json in runs/smoke-seed0' in capsys.readouterr().err
 
 
 @pytest.mark.xdist_group('full_run')
