@@ -275,15 +275,23 @@ def _check_values(cfg: Config):
   if cfg.model.deter % cfg.model.blocks:
     raise ConfigError(f'model.deter ({cfg.model.deter}) must be divisible by model.blocks '
                       f'({cfg.model.blocks})')
+  _check_model(cfg.model)
   if cfg.impl.decoder_subpixel and cfg.model.cnn.kernel % 2 == 0:
     raise ConfigError(f'model.cnn.kernel: must be odd with impl.decoder_subpixel = true, '
                       f'got {cfg.model.cnn.kernel}')
   if cfg.env.image_size % 2 ** len(cfg.model.cnn.mults):
     raise ConfigError(f'env.image_size ({cfg.env.image_size}) must be divisible by '
                       f'2^len(model.cnn.mults)')
+  for k in ('action_repeat', 'image_size'):
+    if getattr(cfg.env, k) < 1:
+      raise ConfigError(f'env.{k}: must be >= 1')
   for k in ('batch_size', 'batch_length', 'num_envs', 'replay_capacity'):
     if getattr(cfg.train, k) < 1:
       raise ConfigError(f'train.{k}: must be >= 1')
+  if cfg.train.replay_context < 0:
+    raise ConfigError('train.replay_context: must be >= 0')
+  if cfg.ac.imag_horizon < 1:
+    raise ConfigError('ac.imag_horizon: must be >= 1')
   window = cfg.train.batch_length + cfg.train.replay_context
   if cfg.train.replay_capacity // cfg.train.num_envs < window:
     raise ConfigError(f'train.replay_capacity ({cfg.train.replay_capacity}) / train.num_envs '
@@ -306,6 +314,33 @@ def _check_values(cfg: Config):
   if cfg.run.video_every and not 0 < cfg.run.openloop_context < cfg.train.batch_length:
     raise ConfigError(f'run.openloop_context ({cfg.run.openloop_context}) must be in '
                       f'1..train.batch_length - 1 ({cfg.train.batch_length - 1})')
+
+
+def _check_model(m: Config):
+  """The model's ranges that its layers would otherwise reject only while building."""
+  if not 0 <= m.unimix < 1:
+    raise ConfigError(f'model.unimix: must be in [0, 1), got {m.unimix}')
+  if m.twohot_bins < 2:
+    raise ConfigError(f'model.twohot_bins: must be >= 2, got {m.twohot_bins}')
+  c = m.cnn
+  if not c.mults or min(c.mults) < 1:
+    raise ConfigError(f'model.cnn.mults: must be a non-empty list of integers >= 1, got {c.mults}')
+  for k in ('depth', 'kernel', 'decoder_stoch_units', 'decoder_blocks'):
+    if getattr(c, k) < 1:
+      raise ConfigError(f'model.cnn.{k}: must be >= 1')
+  if m.deter % c.decoder_blocks or c.depth * c.mults[-1] % c.decoder_blocks:
+    raise ConfigError(f'model.cnn.decoder_blocks ({c.decoder_blocks}) must divide model.deter '
+                      f'({m.deter}) and the decoder\'s first channels, model.cnn.depth x '
+                      f'mults[-1] ({c.depth * c.mults[-1]})')
+  for table, least in (('kan', 1), ('fastkan', 2)):
+    t = m[table]
+    if t.grid_size < least:
+      raise ConfigError(f'model.{table}.grid_size: must be >= {least}, got {t.grid_size}')
+    if len(t.grid_range) != 2 or not t.grid_range[0] < t.grid_range[1]:
+      raise ConfigError(f'model.{table}.grid_range: must be [low, high] with low < high, '
+                        f'got {list(t.grid_range)}')
+  if m.kan.order < 0:
+    raise ConfigError(f'model.kan.order: must be >= 0, got {m.kan.order}')
 
 
 def load(name: str, overrides: typing.Sequence[str] = ()) -> Config:

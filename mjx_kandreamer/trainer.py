@@ -643,7 +643,7 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
     facts = preflight.run_facts(cfg, logdir, resume, seeds)
     preflight.check_cpu_time(cfg, agent, facts['seeds'], allow_cpu)
     preflight.check_device_memory(cfg, env.action_size, facts, jax.device_count())
-  except UsageError:
+  except BaseException:           # whatever stops the start leaves no empty logdir behind
     preflight.unprepare_logdir(logdir, created)
     raise
   for note in (preflight.steps_note(cfg), preflight.training_note(cfg)):

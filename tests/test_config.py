@@ -63,6 +63,28 @@ def test_bad_overrides_name_the_key(override, match):
     config.load('baseline', [override])
 
 
+@pytest.mark.parametrize('override,match', [
+    ('model.cnn.decoder_blocks=3', r'model.cnn.decoder_blocks \(3\) must divide model.deter'),
+    ('model.cnn.mults=[]', 'model.cnn.mults: must be a non-empty list'),
+    ('model.cnn.depth=0', 'model.cnn.depth: must be >= 1'),
+    ('model.kan.grid_range=[1.0]', r'model.kan.grid_range: must be \[low, high\]'),
+    ('model.fastkan.grid_range=[2.0, -2.0]', 'model.fastkan.grid_range: must be'),
+    ('model.kan.grid_size=0', 'model.kan.grid_size: must be >= 1'),
+    ('model.fastkan.grid_size=1', 'model.fastkan.grid_size: must be >= 2'),
+    ('model.kan.order=-1', 'model.kan.order: must be >= 0'),
+    ('model.unimix=1.0', r'model.unimix: must be in \[0, 1\)'),
+    ('model.twohot_bins=1', 'model.twohot_bins: must be >= 2'),
+    ('env.action_repeat=0', 'env.action_repeat: must be >= 1'),
+    ('env.image_size=0', 'env.image_size: must be >= 1'),
+    ('train.replay_context=-1', 'train.replay_context: must be >= 0'),
+    ('ac.imag_horizon=0', 'ac.imag_horizon: must be >= 1'),
+])
+def test_values_the_layers_would_reject_are_config_errors(override, match):
+  """Caught at load, with the key named, rather than as a traceback while the model builds."""
+  with pytest.raises(config.ConfigError, match=match):
+    config.load('baseline', [override])
+
+
 def test_overrides_take_toml_values_and_bare_words():
   cfg = config.load('baseline', ['optim.lr=1', 'impl.compute_dtype=float32',
                                  'model.cnn.mults=[2, 2, 2, 2]'])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import train
-from mjx_kandreamer import config, preflight, provenance
+from mjx_kandreamer import config, preflight, provenance, trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -223,6 +223,15 @@ def test_resume_without_logdir_takes_the_default_logdirs_own_config(tmp_path, mo
   assert total > toml_total
   assert train.main(['--config', 'smoke', '--resume', '--dry-run']) == 2     # runs/smoke-seed0
   assert 'no config.json in runs/smoke-seed0' in capsys.readouterr().err
+
+
+def test_a_start_that_fails_while_building_leaves_no_logdir(tmp_path, monkeypatch):
+  def broken(*args, **kwargs):
+    raise RuntimeError('the model failed to build')
+  monkeypatch.setattr(trainer, 'Agent', broken)
+  with pytest.raises(RuntimeError, match='failed to build'):
+    train.main(['--config', 'smoke', '--logdir', str(tmp_path / 'run')])
+  assert not os.path.exists(tmp_path / 'run')
 
 
 @pytest.mark.xdist_group('full_run')
