@@ -178,6 +178,18 @@ def steps_note(cfg) -> str | None:
           f'trains {total_frames(cfg):,} env frames')
 
 
+def call_note(cfg) -> str | None:
+  """One line where a metric line's iterations split into calls of a quarter of
+  impl.call_iterations or less (its iteration count has no divisor near it): each call costs
+  the host a launch and a sync, so such a run is slower per frame."""
+  n, k, most = log_iterations(cfg), call_iterations(cfg), cfg.impl.call_iterations
+  if 4 * k > min(n, most):
+    return None
+  return (f'a metric line of {n} iterations (run.log_every / (train.num_envs x '
+          f'env.action_repeat)) runs in calls of only {k} iterations (impl.call_iterations = '
+          f'{most}): a run.log_every whose iteration count has a divisor near {most} is faster')
+
+
 def run_facts(cfg, logdir: str, resume: bool, seeds) -> dict:
   """The run's fixed facts: the replay's capacity per env (train.replay_capacity, or the run's
   length where that is less) and the seed count. On a resume, those the run wrote to

@@ -646,7 +646,8 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
   except BaseException:           # whatever stops the start leaves no empty logdir behind
     preflight.unprepare_logdir(logdir, created)
     raise
-  for note in (preflight.steps_note(cfg), preflight.training_note(cfg)):
+  notes = preflight.steps_note(cfg), preflight.training_note(cfg), preflight.call_note(cfg)
+  for note in notes:
     if note:
       print(f'train.py: {note}', flush=True)
   preflight.configure_compile_cache(compile_cache)

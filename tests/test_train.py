@@ -338,3 +338,14 @@ def test_a_run_too_short_to_train_says_so():
       'the run ends at 120 env frames, before the replay can feed its first update (at 136): it '
       'collects and trains nothing; raise run.steps')
   assert preflight.training_note(config.load('smoke')) is None
+
+
+def test_calls_cut_small_by_the_metric_line_say_so():
+  assert preflight.call_note(config.load('baseline')) is None      # 156 iterations: calls of 13
+  cfg = config.load('baseline', ['run.log_every=5024'])           # 157, a prime: calls of 1
+  assert preflight.call_iterations(cfg) == 1
+  assert preflight.call_note(cfg) == (
+      'a metric line of 157 iterations (run.log_every / (train.num_envs x env.action_repeat)) '
+      'runs in calls of only 1 iterations (impl.call_iterations = 16): a run.log_every whose '
+      'iteration count has a divisor near 16 is faster')
+  assert preflight.call_note(config.load('smoke')) is None         # 25: calls of 5
