@@ -4,7 +4,7 @@
 # several programs are measured in about one compile time.
 #
 #   bash benchmarks/together.sh LOGDIR 'python benchmarks/update.py --configs baseline' \
-#       'python benchmarks/update.py --configs baseline --set impl.observe_impl=autodiff'
+#       'python benchmarks/update.py --configs baseline --set impl.observe_unroll=8'
 #
 # Timing starts only when every command has compiled (BENCH_BARRIER, common.compile_barrier):
 # compiles running beside a timed command load the host and bias launch-bound timings.
