@@ -7,7 +7,7 @@ For each (iterations, ls_iterations): a random-action rollout of 8 envs x 26 ste
 the same action, and max |qpos difference| is recorded. Prints the distribution. A faster
 solver setting is only acceptable with its distribution written down (envs/walker.py).
 
-On a machine without dm_control (the GPU machine), record there and compare here:
+On a machine without dm_control (a GPU host, say), record there and compare where it is:
 
 python benchmarks/solver_parity.py --settings 10,4 --matmul-precision default --record gpu.npz
 python benchmarks/solver_parity.py --compare gpu.npz
