@@ -31,7 +31,8 @@ def parse_args(argv=None):
   p.add_argument('--logdir', default=None, help='default: runs/CONFIG-seedSEED')
   p.add_argument('--steps', type=int, default=None, help='env frames (overrides run.steps)')
   p.add_argument('--seed', type=int, default=None, help='overrides run.seed')
-  p.add_argument('--resume', action='store_true', help='continue the run in --logdir (default: the one --config and --seed name)')
+  p.add_argument('--resume', action='store_true',
+                 help='continue the run in --logdir (default: the one --config and --seed name)')
   p.add_argument('--seeds', type=int, default=None, metavar='K',
                  help='train K independent agents (seeds run.seed .. run.seed + K - 1) in one '
                       'program; each logs to LOGDIR/seedN')
