@@ -317,7 +317,8 @@ def _check_values(cfg: Config):
 
 
 def _check_model(m: Config):
-  """The model's ranges that its layers would otherwise reject only while building."""
+  """The model's ranges that its layers would otherwise reject only while building (the
+  decoder's block map, a relation of the decoder's own, is nets.check_config's)."""
   if not 0 <= m.unimix < 1:
     raise ConfigError(f'model.unimix: must be in [0, 1), got {m.unimix}')
   if m.twohot_bins < 2:
@@ -328,10 +329,6 @@ def _check_model(m: Config):
   for k in ('depth', 'kernel', 'decoder_stoch_units', 'decoder_blocks'):
     if getattr(c, k) < 1:
       raise ConfigError(f'model.cnn.{k}: must be >= 1')
-  if m.deter % c.decoder_blocks or c.depth * c.mults[-1] % c.decoder_blocks:
-    raise ConfigError(f'model.cnn.decoder_blocks ({c.decoder_blocks}) must divide model.deter '
-                      f'({m.deter}) and the decoder\'s first channels, model.cnn.depth x '
-                      f'mults[-1] ({c.depth * c.mults[-1]})')
   for table, least in (('kan', 1), ('fastkan', 2)):
     t = m[table]
     if t.grid_size < least:

@@ -250,7 +250,7 @@ class ConvDecoder(nn.Module):
     side = self.image_shape[0] // 2 ** stages
     chans = [self.depth * m for m in reversed(self.mults)]
     g = self.blocks
-    if self.deter % g or chans[0] % g:
+    if not decoder_blocks_fit(self.deter, self.depth, self.mults, g):
       raise ValueError(f'decoder: deter ({self.deter}) and channels ({chans[0]}) must be '
                        f'divisible by blocks ({g})')
     x0 = BlockLinear(side * side * chans[0] // g, self.dtype, name='deter_proj')(
@@ -414,9 +414,16 @@ def make_backbone(spec: Spec | str, kind: str, width: int | None = None,
   return BACKBONES[kind][_role(spec.module)](spec, **(options or {}))
 
 
+def decoder_blocks_fit(deter: int, depth: int, mults: Sequence[int], blocks: int) -> bool:
+  """Whether the CNN decoder's block-linear map of deter fits: `blocks` divides deter and the
+  channels of its first stage, depth x mults[-1]."""
+  return deter % blocks == 0 and depth * mults[-1] % blocks == 0
+
+
 def check_config(cfg):
   """ConfigError naming the key where a module's kind, width or depth does not fit the
-  backbone table; the driver calls it once, right after loading the config."""
+  backbone table, or model.cnn.decoder_blocks the decoder's block map (decoder_blocks_fit);
+  the driver calls it once, right after loading the config."""
   for name in VECTOR_MODULES + IMAGE_MODULES:
     mod = cfg.model[name]
     allowed = allowed_kinds(name)
@@ -426,6 +433,11 @@ def check_config(cfg):
     error = _size_error(name, mod.kind, mod.width, mod.depth)
     if error:
       raise ConfigError(f'model.{error}')
+  m, c = cfg.model, cfg.model.cnn
+  if not decoder_blocks_fit(m.deter, c.depth, c.mults, c.decoder_blocks):
+    raise ConfigError(f'model.cnn.decoder_blocks ({c.decoder_blocks}) must divide model.deter '
+                      f'({m.deter}) and the decoder\'s first channels, model.cnn.depth x '
+                      f'mults[-1] ({c.depth * c.mults[-1]})')
 
 
 def options(cfg, kind: str) -> dict:

@@ -80,9 +80,10 @@ def test_bad_overrides_name_the_key(override, match):
     ('ac.imag_horizon=0', 'ac.imag_horizon: must be >= 1'),
 ])
 def test_values_the_layers_would_reject_are_config_errors(override, match):
-  """Caught at load, with the key named, rather than as a traceback while the model builds."""
+  """Caught before the model builds (at load; the decoder's block map by nets.check_config),
+  with the key named, rather than as a traceback while it builds."""
   with pytest.raises(config.ConfigError, match=match):
-    config.load('baseline', [override])
+    nets.check_config(config.load('baseline', [override]))
 
 
 def test_overrides_take_toml_values_and_bare_words():
