@@ -475,13 +475,15 @@ def _outcome(run, outcomes) -> str:
 
 
 def _at_last_mark(entry) -> str:
-  """The entry's training-episode return at the last of MARKS some seed reached, and where."""
+  """The entry's training-episode return at the last of MARKS some seed reached, and where;
+  where no seed reached the first mark, the frames its runs stopped at."""
   at = [runs_lib.at_marks(r, 'train/return', MARKS) for r in entry.runs]
   for i in reversed(range(len(MARKS))):
     values = [a[i] for a in at]
     if any(v is not None for v in values):
       return f'{_cell(values, "{:.1f}".format)} at {_k(MARKS[i])}'
-  return '-'
+  last = max(runs_lib.last_frames(r) for r in entry.runs)
+  return f'no mark reached (its last line at {last:,} frames)'
 
 
 def _ours(entry) -> list:

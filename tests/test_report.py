@@ -409,3 +409,24 @@ def test_a_runs_evaluations_are_named_where_they_ran():
   assert runs_lib.evaluations(run({})) == 'separate program'       # before impl.eval_in_loop
   assert runs_lib.evaluations(run({'run': {'eval_every': 0},
                                    'impl': {'eval_in_loop': True}})) == 'none'
+
+
+def test_a_run_stopped_before_the_first_mark_says_where_it_stopped(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  _baseline_seeds('runs')
+  _write_run('runs/fkan_vis-seed0', 'fkan_vis', 0,
+             _lines(95_000, train__return=lambda f: f / 400, eval__return=lambda f: f / 500))
+  assert report.main(['runs', '--out', 'figs', '--results', 'RESULTS.md']) == 0
+  text = open('RESULTS.md').read()
+  assert ('| fkan_vis | runs/fkan_vis-seed0 (seed 0) | training-episode return (sampled actions) '
+          '| - | - | - | - | not reached | not reached | not reached | 95,000 (short of 250k) |'
+          ) in text
+  assert ('| FKAN-Vis. (runs/fkan_vis-seed0) | 950 | no mark reached (its last line at 95,000 '
+          'frames) | 89 | 170.0 |') in text
+  # Baseline and vision: the vision group draws every run, so it links the every-run files,
+  # and the baseline group gets files of its own.
+  assert '![vision: return_vs_frames.png](figs/return_vs_frames.png)' in text
+  assert '![baseline: baseline_return_vs_frames.png](figs/baseline_return_vs_frames.png)' in text
+  assert sorted(os.listdir('figs')) == sorted(
+      f'{group}{name}.png' for group in ('', 'baseline_')
+      for name in ('return_vs_frames', 'return_vs_hours', 'losses'))
