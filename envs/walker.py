@@ -81,14 +81,6 @@ def walker_reward(torso_height, torso_upright, horizontal_velocity, move_speed):
   return stand_reward * (5.0 * move_reward + 1.0) / 6.0
 
 
-def _subtree_linvel(data: mjx.Data) -> jax.Array:
-  """The `subtreelinvel` sensor's value per body, as filled in by mjx.subtree_vel.
-
-  MJX keeps it among the JAX backend's own fields; this is the one place that reads them.
-  """
-  return data._impl.subtree_linvel  # pylint: disable=protected-access
-
-
 class Walker(PixelEnv):
   """One walker world. Observation: uint8 image [size, size, 3]."""
 
@@ -127,6 +119,9 @@ class Walker(PixelEnv):
 
     m = self.mj_model
     self._torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, 'torso')
+    # The sensor dm_control's reward reads: the torso subtree's linear velocity, x first.
+    sensor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, 'torso_subtreelinvel')
+    self._torso_linvel_x = int(m.sensor_adr[sensor])
     limited, lo, hi, unlimited_hinge = [], [], [], []
     for j in range(m.njnt):
       adr = m.jnt_qposadr[j]
@@ -176,20 +171,20 @@ class Walker(PixelEnv):
     return self._post_step(data)
 
   def _post_step(self, data: mjx.Data) -> mjx.Data:
-    """Positions and the torso subtree velocity at the current (qpos, qvel).
+    """Positions and the velocity sensors at the current (qpos, qvel).
 
-    mjx.step leaves kinematics from before its integration; reward and pixels need them at
-    the new state, as dm_control's (legacy) step provides.
+    mjx.step leaves kinematics and sensors from before its integration; reward and pixels need
+    them at the new state, as dm_control's (legacy) step provides.
     """
     data = mjx.kinematics(self.model, data)
     data = mjx.com_pos(self.model, data)
     data = mjx.com_vel(self.model, data)
-    return mjx.subtree_vel(self.model, data)
+    return mjx.sensor_vel(self.model, data)
 
   def reward(self, data: mjx.Data) -> jax.Array:
     torso = self._torso
     return walker_reward(data.xpos[torso, 2], data.xmat[torso, 2, 2],
-                         _subtree_linvel(data)[torso, 0], self._move_speed)
+                         data.sensordata[self._torso_linvel_x], self._move_speed)
 
   @with_precision
   def render(self, data: mjx.Data) -> jax.Array:
