@@ -119,7 +119,7 @@ class Walker(PixelEnv):
 
     m = self.mj_model
     self._torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, 'torso')
-    # The sensor dm_control's reward reads: the torso subtree's linear velocity, x first.
+    # dm_control's reward reads the torso subtree's linear velocity sensor; its x in sensordata.
     sensor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, 'torso_subtreelinvel')
     self._torso_linvel_x = int(m.sensor_adr[sensor])
     limited, lo, hi, unlimited_hinge = [], [], [], []
