@@ -239,5 +239,7 @@ def test_the_agents_posterior_scan_gives_the_autodiff_scans_values_and_gradients
       states, post, prior, _ = scan(p, start, prev, embed, obs['is_first'], jax.random.PRNGKey(1))
       return jnp.sum(states.deter ** 2) + jnp.sum(post * prior), (states, post, prior)
     out[impl] = jax.jit(jax.value_and_grad(loss, has_aux=True))(params['rssm'])
+  # float32 round-off grows with a tensor's largest entries, so the absolute tolerance scales
+  # with them: a small entry of a gradient whose entries reach ~360 differs by ~1e-4.
   for r, n in zip(jax.tree_util.tree_leaves(out['autodiff']), jax.tree_util.tree_leaves(out['manual'])):
-    np.testing.assert_allclose(n, r, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(n, r, rtol=1e-4, atol=max(1e-5, 1e-6 * float(np.abs(r).max())))
