@@ -86,23 +86,44 @@ class Conv(nn.Module):
   depth-to-space. The same function of the same parameters; per output pixel 9 taps instead
   of 25, on a quarter of the positions, and the upsampled image is never built (0.36x the
   FLOPs, forward and backward).
+
+  With `pool` the layer is the conv followed by the encoder's 2x2 max-pool, computed in
+  space-to-depth form (`_space_to_depth_kernel`): the input's 2x2 blocks become 4x the input
+  channels, one conv at half resolution (3x3 for k = 5) gives the four phases of each 2x2
+  output block as 4x the output channels, and the max over the phases is the pool. The same
+  values from the same parameters (each tap of the new kernel is one tap of the old or zero),
+  and the same parameter gradients; where outputs of a block tie exactly (a flat image), the
+  phases round apart and the input gradient goes to one of them instead of being shared,
+  which the encoder never uses (the image takes no gradient). For the image's 3 channels the
+  conv reads 12 and writes 4 x features, shapes cuDNN handles better than 3 (1.44x the
+  multiply-adds).
   """
   features: int
   kernel: int = 5
   dtype: Any = jnp.float32
   upsample: bool = False
+  pool: bool = False
 
   @nn.compact
   def __call__(self, x):
     k, cin, cout = self.kernel, x.shape[-1], self.features
     w = self.param('kernel', dreamer_init(), (k, k, cin, cout), jnp.float32)
     b = self.param('bias', nn.initializers.zeros, (cout,), jnp.float32)
+    if self.upsample and self.pool:
+      raise ValueError('nets.Conv: upsample and pool exclude each other')
     if self.upsample:            # taps summed in float32, before the cast
       w = _subpixel_kernel(w)
+    if self.pool:                # [N, H, W, C] -> [N, H/2, W/2, (a, b, C)]: pixel (2i + a, 2j + b)
+      n, h, wd, _ = x.shape
+      x = x.reshape(n, h // 2, 2, wd // 2, 2, cin).transpose(0, 1, 3, 2, 4, 5)
+      x = x.reshape(n, h // 2, wd // 2, 4 * cin)
+      w = _space_to_depth_kernel(w)
     y = seed_conv(x.astype(self.dtype), w.astype(self.dtype))
     if self.upsample:            # [N, H, W, (p, q, C)] -> [N, 2H, 2W, C]: phase p of row 2i + p
       n, h, wd = y.shape[:3]
       y = y.reshape(n, h, wd, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * wd, cout)
+    if self.pool:                # the max over the four phases (p, q) of each output block
+      y = y.reshape(*y.shape[:3], 4, cout).max(-2)
     return y + b.astype(self.dtype)
 
 
@@ -192,6 +213,34 @@ def _subpixel_kernel(w):
   return sub.reshape(*sub.shape[:3], -1)
 
 
+def space_to_depth_taps(kernel: int) -> np.ndarray:
+  """m [2, t, 2, kernel] of 0/1: m[p, u, a, d] = 1 where tap d of a SAME conv `kernel` wide, at
+  output row 2i + p, reads input row 2(i + u - t // 2) + a (row phase a of the block u - t // 2
+  blocks away). Tap d reads row 2i + p + d - kernel // 2; t = 3 for kernel 3 and 5, 5 for 7. The
+  half-resolution conv's SAME padding of t // 2 blocks covers the full-resolution padding."""
+  if kernel % 2 == 0:
+    raise ValueError(f'space-to-depth conv: the kernel size must be odd, got {kernel}')
+  half = kernel // 2
+  reach = -(-half // 2)                                # ceil(half / 2) blocks on each side
+  m = np.zeros((2, 2 * reach + 1, 2, kernel), np.float32)
+  for p in (0, 1):
+    for d in range(kernel):
+      u, a = divmod(p + d - half, 2)
+      m[p, u + reach, a, d] = 1.0
+  return m
+
+
+def _space_to_depth_kernel(w):
+  """The [k, k, I, O] kernel of a SAME conv as the [t, t, 4 I, 4 O] kernel of a SAME conv of
+  the space-to-depth input, whose channel (a, b, c) at block (i, j) is channel c of input
+  pixel (2i + a, 2j + b); output channel (p, q, o) at block (i, j) is channel o of output
+  pixel (2i + p, 2j + q). Each entry is one entry of w or zero."""
+  m = jnp.asarray(space_to_depth_taps(w.shape[0]))
+  s2d = jnp.einsum('puad,qvbe,deio->uvabipqo', m, m, w)
+  t = s2d.shape[0]
+  return s2d.reshape(t, t, 4 * w.shape[2], 4 * w.shape[3])
+
+
 def max_pool2(x):
   """2x2 max-pool, stride 2, as the official encoder writes it (a reshape and a max): its
   gradient is a mask (tied maxima share it), not the scatter of reduce_window's gradient."""
@@ -216,8 +265,12 @@ class ConvEncoder(nn.Module):
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     for i, m in enumerate(self.mults):
-      x = Conv(self.depth * m, self.kernel, self.dtype, name=f'conv{i}')(x)
-      x = max_pool2(x)
+      # The image's stage pools inside its conv, in space-to-depth form (Conv's `pool`): its 3
+      # channels suit cuDNN poorly; the other stages already have tens of channels.
+      first = i == 0
+      x = Conv(self.depth * m, self.kernel, self.dtype, pool=first, name=f'conv{i}')(x)
+      if not first:
+        x = max_pool2(x)
       x = nn.silu(RMSNorm(dtype=self.dtype, name=f'norm{i}')(x))
     return x.reshape(*lead, -1)
 

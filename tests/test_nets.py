@@ -97,6 +97,37 @@ def test_subpixel_conv_is_upsample_then_conv(kernel):
     nets.subpixel_taps(4)
 
 
+@pytest.mark.parametrize('kernel', [5, 3, 7])
+def test_space_to_depth_conv_is_conv_then_pool(kernel):
+  """Conv(pool=True) of x equals the 2x2 max-pool of Conv of x (the encoder's stage as the
+  official code writes it): values and gradients, borders included, same parameters; on a
+  flat image (tied outputs) values and parameter gradients."""
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 12, 8, 3))
+  direct = nets.Conv(4, kernel)
+  s2d = nets.Conv(4, kernel, pool=True)
+  p = direct.init(jax.random.PRNGKey(1), x)
+  p = jax.tree.map(lambda t: t + jax.random.normal(jax.random.PRNGKey(2), t.shape), p)
+  assert jax.tree.map(jnp.shape, s2d.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, p)
+  loss = lambda f: lambda p, x_: jnp.sum(jnp.sin(f(p, x_)))
+  want = jax.value_and_grad(loss(lambda p, x_: nets.max_pool2(direct.apply(p, x_))),
+                            argnums=(0, 1))(p, x)
+  got = jax.value_and_grad(loss(s2d.apply), argnums=(0, 1))(p, x)
+  assert s2d.apply(p, x).shape == (2, 6, 4, 4)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4), got, want)
+  # Each tap of each output phase reads exactly one input phase at one block offset.
+  taps = nets.space_to_depth_taps(kernel)
+  np.testing.assert_array_equal(taps.sum((1, 2)), np.ones((2, kernel)))
+  with pytest.raises(ValueError, match='odd'):
+    nets.space_to_depth_taps(4)
+  with pytest.raises(ValueError, match='exclude'):
+    nets.Conv(4, kernel, upsample=True, pool=True).init(jax.random.PRNGKey(1), x)
+  # A flat image ties the outputs of each block: values and parameter gradients still agree.
+  flat = jnp.full_like(x, 0.3)
+  want = jax.value_and_grad(loss(lambda p, x_: nets.max_pool2(direct.apply(p, x_))))(p, flat)
+  got = jax.value_and_grad(loss(s2d.apply))(p, flat)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4), got, want)
+
+
 def test_cnn_decoder_subpixel_equals_direct():
   """The decoder with its sub-pixel convs is the decoder with upsample + conv: same parameter
   tree, same images (float32)."""
