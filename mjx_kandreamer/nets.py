@@ -188,19 +188,11 @@ seed_conv.defvjp(_seed_conv_fwd, _seed_conv_bwd)
 def subpixel_taps(kernel: int) -> np.ndarray:
   """m [2, t, kernel] of 0/1: m[p, a, d] = 1 where tap d of a SAME conv `kernel` wide over a
   nearest-2x upsampled axis, at output row 2i + p, reads source row i + a - t // 2. Tap d
-  reads upsampled row 2i + p + d - kernel // 2, that is source row i + (p + d - kernel // 2) // 2;
-  for an odd kernel the offsets are symmetric (t = 3 for 5, 5 for 7), so the result is a SAME
-  conv of the source."""
-  if kernel % 2 == 0:
-    raise ValueError(f'sub-pixel conv: the kernel size must be odd, got {kernel}')
-  half = kernel // 2
-  offsets = [[(p + d - half) // 2 for d in range(kernel)] for p in (0, 1)]
-  taps = 2 * max(max(o) for o in offsets) + 1
-  m = np.zeros((2, taps, kernel), np.float32)
-  for p in (0, 1):
-    for d, o in enumerate(offsets[p]):
-      m[p, o + taps // 2, d] = 1.0
-  return m
+  reads upsampled row 2i + p + d - kernel // 2, whose source row is the block that
+  space_to_depth_taps gives for it, so m is that table summed over the row's phase; for an odd
+  kernel the offsets are symmetric (t = 3 for 5, 5 for 7), so the result is a SAME conv of the
+  source."""
+  return space_to_depth_taps(kernel).sum(2)
 
 
 def _subpixel_kernel(w):
@@ -219,7 +211,8 @@ def space_to_depth_taps(kernel: int) -> np.ndarray:
   blocks away). Tap d reads row 2i + p + d - kernel // 2; t = 3 for kernel 3 and 5, 5 for 7. The
   half-resolution conv's SAME padding of t // 2 blocks covers the full-resolution padding."""
   if kernel % 2 == 0:
-    raise ValueError(f'space-to-depth conv: the kernel size must be odd, got {kernel}')
+    raise ValueError(f'2x2-phase conv (sub-pixel, space-to-depth): the kernel size must be odd, '
+                     f'got {kernel}')
   half = kernel // 2
   reach = -(-half // 2)                                # ceil(half / 2) blocks on each side
   m = np.zeros((2, 2 * reach + 1, 2, kernel), np.float32)
