@@ -33,9 +33,18 @@ def _cache(full_run):
 
 @pytest.fixture(scope='module')
 def full_run(tmp_path_factory):
+  # JAX caches only programs that compile in more than its threshold (1 s); a program near it
+  # (the open-loop report's) would be left out here and written by a slower resume. Caching
+  # every program lets the resume test check that nothing is compiled anew.
+  import jax
   logdir = str(tmp_path_factory.mktemp('full') / 'run')
-  assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--compile-cache',
-                            _cache(logdir)]) == 0
+  default = jax.config.jax_persistent_cache_min_compile_time_secs
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
+  try:
+    assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--compile-cache',
+                              _cache(logdir)]) == 0
+  finally:
+    jax.config.update('jax_persistent_cache_min_compile_time_secs', default)
   return logdir
 
 
