@@ -1,13 +1,15 @@
-"""Forward + backward time of MLP, KAN and FastKAN backbones at the paper's widths.
+"""Forward + backward time of one head (backbone + output layer) of each config, at its sizes.
 
 python benchmarks/layers.py --out bench_layers.jsonl
+python benchmarks/layers.py --groups ac --rows 16384 --repeats 50
 
-Shapes: the input is DreamerV3's feature (deter 2048 + stoch 512 = 2560 at size12m); the
-`pred` group is a reward/continue trunk (1 layer; MLP 256, KAN 20, FastKAN 30, Table A1) and
-the `ac` group an actor/critic trunk (3 layers; MLP 256, KAN 24, FastKAN 34), each followed by
-the 255-bin Linear output. Rows: 16 x 64 (a replayed batch) and 1024 x 15 (imagination).
-bf16 compute, float32 parameters; the time is one jitted value-and-grad, warm, synchronised,
-median of repeats.
+Each head is built from its config exactly as the agent builds it (heads.Head with the module's
+kind, width, depth and its kind's [model.KIND] options, the compute dtype): the `pred` group
+times the reward head of baseline, fkan_pred and kan_pred, the `ac` group the actor head of
+baseline, fkan_ac and kan_ac. The input is the feature (deter + stoch x classes, 2560 at the
+paper's sizes); rows 1024 are a replayed batch (16 x 64), 16384 the imagination's (1024 x 16).
+The time is one jitted value-and-grad with respect to the parameters and the input (the
+reward head's input gradient reaches the world model), warm, synchronised, median of repeats.
 """
 
 import argparse
@@ -15,63 +17,66 @@ import datetime
 import os
 import sys
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks.common import commit, device_name, time_fn, write_jsonl
-from mjx_kandreamer import nets
-from mjx_kandreamer.layers import Linear
 
-GROUPS = {
-    'pred': dict(module='reward', depth=1, widths={'mlp': 256, 'kan': 20, 'fastkan': 30}),
-    'ac': dict(module='critic', depth=3, widths={'mlp': 256, 'kan': 24, 'fastkan': 34}),
-}
+GROUPS = {'pred': ('reward', ('baseline', 'fkan_pred', 'kan_pred')),
+          'ac': ('actor', ('baseline', 'fkan_ac', 'kan_ac'))}
+OUTPUTS = {'reward': 255, 'continue': 1, 'critic': 255}     # the actor's: 2 x action size
 
 
-class Head(nn.Module):
-  trunk: nn.Module
+def build_head(config_name: str, module: str, overrides=(), action_size: int = 6):
+  """(heads.Head of `module` as the agent of `config_name` builds it, its input width)."""
+  from mjx_kandreamer import config, heads, nets
+  cfg = config.load(config_name, list(overrides))
+  m = cfg.model
+  dtype = jnp.bfloat16 if cfg.impl.compute_dtype == 'bfloat16' else jnp.float32
+  outputs = OUTPUTS.get(module, 2 * action_size)
+  head = heads.Head(module, m[module].kind, m[module].width, m[module].depth, outputs,
+                    options=nets.options(cfg, m[module].kind), dtype=dtype)
+  return head, m.deter + m.stoch * m.classes
 
-  @nn.compact
-  def __call__(self, x):
-    return Linear(255, jnp.bfloat16)(self.trunk(x))
+
+def run_one(config_name: str, module: str, rows: int, repeats: int, overrides=()) -> dict:
+  """Times one head's value-and-grad on `rows` random features; returns the row."""
+  head, in_dim = build_head(config_name, module, overrides)
+  x = jax.random.normal(jax.random.PRNGKey(rows), (rows, in_dim), jnp.float32)
+  params = head.init(jax.random.PRNGKey(0), x)
+  n_params = sum(int(np.prod(a.shape)) for a in jax.tree_util.tree_leaves(params))
+  loss = lambda p, x: jnp.mean(jnp.square(head.apply(p, x)))
+  fwd_bwd = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+  med, times = time_fn(fwd_bwd, params, x, warmup=3, repeats=repeats)
+  return dict(bench='layers', config=config_name, module=module, kind=head.kind,
+              width=head.width, depth=head.depth, rows=rows, params=n_params, median_s=med,
+              times_s=times)
 
 
 def main():
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument('--in-dim', type=int, default=2560)
-  p.add_argument('--rows', type=int, nargs='+', default=[16 * 64, 1024 * 15])
+  p.add_argument('--groups', nargs='+', choices=sorted(GROUPS), default=['pred', 'ac'])
+  p.add_argument('--rows', type=int, nargs='+', default=[16 * 64, 1024 * 16])
   p.add_argument('--repeats', type=int, default=20)
   p.add_argument('--out', default=None)
   args = p.parse_args()
   dev, rev = device_name(), commit()
   print(f'# device: {dev}  commit: {rev}')
-  print(f'{"group":5s} {"kind":8s} {"rows":>6s} {"params":>9s} {"ms":>8s} {"x mlp":>6s}')
-  for group, spec in GROUPS.items():
+  print(f'{"config":10s} {"module":7s} {"kind":8s} {"rows":>6s} {"params":>9s} {"ms":>8s} '
+        f'{"x base":>6s}')
+  for group in args.groups:
+    module, names = GROUPS[group]
     for rows in args.rows:
-      mlp_ms = None
-      for kind in ('mlp', 'kan', 'fastkan'):
-        trunk = nets.make_backbone(spec['module'], kind, spec['widths'][kind], spec['depth'],
-                                   dtype=jnp.bfloat16)
-        net = Head(trunk)
-        x = jax.random.normal(jax.random.PRNGKey(rows), (rows, args.in_dim), jnp.float32)
-        params = net.init(jax.random.PRNGKey(0), x)
-        n_params = sum(int(np.prod(a.shape)) for a in jax.tree_util.tree_leaves(params))
-
-        @jax.jit
-        def fwd_bwd(params, x):
-          return jax.value_and_grad(lambda p: jnp.mean(jnp.square(net.apply(p, x).astype(jnp.float32))))(params)
-
-        med, times = time_fn(fwd_bwd, params, x, warmup=3, repeats=args.repeats)
-        mlp_ms = mlp_ms or med
-        print(f'{group:5s} {kind:8s} {rows:6d} {n_params:9d} {1e3 * med:8.3f} {med / mlp_ms:6.2f}',
-              flush=True)
-        write_jsonl(args.out, dict(bench='layers', group=group, kind=kind, rows=rows,
-                                   width=spec['widths'][kind], depth=spec['depth'],
-                                   params=n_params, median_s=med, times_s=times, device=dev,
-                                   commit=rev, date=datetime.date.today().isoformat()))
+      base_s = None
+      for name in names:
+        row = run_one(name, module, rows, args.repeats)
+        base_s = base_s or row['median_s']
+        print(f'{name:10s} {module:7s} {row["kind"]:8s} {rows:6d} {row["params"]:9d} '
+              f'{1e3 * row["median_s"]:8.3f} {row["median_s"] / base_s:6.2f}', flush=True)
+        write_jsonl(args.out, dict(row, group=group, device=dev, commit=rev,
+                                   date=datetime.date.today().isoformat()))
 
 
 if __name__ == '__main__':

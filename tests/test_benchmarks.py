@@ -253,6 +253,19 @@ def test_the_loop_and_update_benchmarks_run_and_report_their_figures():
   assert row['finite'] and row['queued_ms'] > 0 and row['single_ms'] > 0
 
 
+def test_the_layer_benchmark_times_each_configs_head_as_the_agent_builds_it():
+  # The heads' parameter counts are the configs' derivations (configs/kan_pred.toml: the KAN
+  # reward head 670,955; configs/fkan_ac.toml: the actor 806,898 + 420) and the baseline's
+  # 721,407 as train.py logs params/reward.
+  from benchmarks import layers
+  for name, module, kind, params in [('kan_pred', 'reward', 'kan', 670_955),
+                                     ('baseline', 'reward', 'mlp', 721_407),
+                                     ('fkan_ac', 'actor', 'fastkan', 807_318)]:
+    row = layers.run_one(name, module, rows=4, repeats=1)
+    assert row['kind'] == kind and row['median_s'] > 0 and len(row['times_s']) == 1, name
+    assert row['params'] == params, (name, row['params'])
+
+
 def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
   """solver_trips.py: one count per world and physics substep, within the solver's cap; the
   summary's batch is the slowest world of each step; jax.lax.while_loop is restored, also
