@@ -1,6 +1,7 @@
 """train.py end to end on the CPU with the smoke config: metrics, checkpoints, resume, --seeds,
 two devices against one, the non-finite guard and the bad-input errors."""
 
+import contextlib
 import json
 import os
 import re
@@ -31,20 +32,28 @@ def _cache(full_run):
   return os.path.join(os.path.dirname(full_run), 'xla_cache')
 
 
-@pytest.fixture(scope='module')
-def full_run(tmp_path_factory):
-  # JAX caches only programs that compile in more than its threshold (1 s); a program near it
-  # (the open-loop report's) would be left out here and written by a slower resume. Caching
-  # every program lets the resume test check that nothing is compiled anew.
+@contextlib.contextmanager
+def _cache_every_program():
+  """JAX's persistent cache takes every program meanwhile, not only those compiling in more
+  than its threshold (1 s)."""
   import jax
-  logdir = str(tmp_path_factory.mktemp('full') / 'run')
   default = jax.config.jax_persistent_cache_min_compile_time_secs
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
   try:
-    assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--compile-cache',
-                              _cache(logdir)]) == 0
+    yield
   finally:
     jax.config.update('jax_persistent_cache_min_compile_time_secs', default)
+
+
+@pytest.fixture(scope='module')
+def full_run(tmp_path_factory):
+  # A program near the threshold (the open-loop report's) would otherwise be left out here and
+  # written by a slower resume; with every program cached the resume test can check that
+  # nothing is compiled anew.
+  logdir = str(tmp_path_factory.mktemp('full') / 'run')
+  with _cache_every_program():
+    assert train.main(TINY + ['--steps', '240', '--logdir', logdir, '--compile-cache',
+                              _cache(logdir)]) == 0
   return logdir
 
 
@@ -323,19 +332,17 @@ def test_the_compile_cache_choice_holds_after_an_earlier_compile(tmp_path):
   # process that compiled before (a second train.main, a test after another).
   import jax
   import jax.numpy as jnp
-  default = jax.config.jax_persistent_cache_min_compile_time_secs
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
   try:
-    for i, folder in enumerate(['first', 'second']):
-      preflight.configure_compile_cache(str(tmp_path / folder))
-      jax.jit(lambda x, i=i: x * (i + 2.5) + jnp.sin(x))(np.arange(7.0 + i)).block_until_ready()
-      assert os.listdir(tmp_path / folder), folder
-    written = sorted(os.listdir(tmp_path / 'second'))
-    preflight.configure_compile_cache('none')
-    jax.jit(lambda x: x - 1.25)(np.arange(5.0)).block_until_ready()
-    assert sorted(os.listdir(tmp_path / 'second')) == written
+    with _cache_every_program():
+      for i, folder in enumerate(['first', 'second']):
+        preflight.configure_compile_cache(str(tmp_path / folder))
+        jax.jit(lambda x, i=i: x * (i + 2.5) + jnp.sin(x))(np.arange(7.0 + i)).block_until_ready()
+        assert os.listdir(tmp_path / folder), folder
+      written = sorted(os.listdir(tmp_path / 'second'))
+      preflight.configure_compile_cache('none')
+      jax.jit(lambda x: x - 1.25)(np.arange(5.0)).block_until_ready()
+      assert sorted(os.listdir(tmp_path / 'second')) == written
   finally:
-    jax.config.update('jax_persistent_cache_min_compile_time_secs', default)
     preflight.configure_compile_cache(None)
 
 
