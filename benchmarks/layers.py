@@ -3,8 +3,8 @@
 python benchmarks/layers.py --out bench_layers.jsonl
 python benchmarks/layers.py --groups ac --rows 16384 --repeats 50
 
-Each head is built from its config exactly as the agent builds it (heads.Head with the module's
-kind, width, depth and its kind's [model.KIND] options, the compute dtype): the `pred` group
+Each head is the agent's own (Agent(cfg).heads: the module's kind, width, depth, its kind's
+[model.KIND] options and the compute dtype, as a run of the config builds it): the `pred` group
 times the reward head of baseline, fkan_pred and kan_pred, the `ac` group the actor head of
 baseline, fkan_ac and kan_ac. The input is the feature (deter + stoch x classes, 2560 at the
 paper's sizes); rows 1024 are a replayed batch (16 x 64), 16384 the imagination's (1024 x 16).
@@ -22,23 +22,19 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks.common import commit, device_name, time_fn, write_jsonl
+from benchmarks.common import action_size, commit, device_name, time_fn, write_jsonl
 
 GROUPS = {'pred': ('reward', ('baseline', 'fkan_pred', 'kan_pred')),
           'ac': ('actor', ('baseline', 'fkan_ac', 'kan_ac'))}
-OUTPUTS = {'reward': 255, 'continue': 1, 'critic': 255}     # the actor's: 2 x action size
 
 
-def build_head(config_name: str, module: str, overrides=(), action_size: int = 6):
-  """(heads.Head of `module` as the agent of `config_name` builds it, its input width)."""
-  from mjx_kandreamer import config, heads, nets
+def build_head(config_name: str, module: str, overrides=()):
+  """(the agent's head `module` for config `config_name`, its input width)."""
+  from mjx_kandreamer import config
+  from mjx_kandreamer.agent import Agent
   cfg = config.load(config_name, list(overrides))
-  m = cfg.model
-  dtype = jnp.bfloat16 if cfg.impl.compute_dtype == 'bfloat16' else jnp.float32
-  outputs = OUTPUTS.get(module, 2 * action_size)
-  head = heads.Head(module, m[module].kind, m[module].width, m[module].depth, outputs,
-                    options=nets.options(cfg, m[module].kind), dtype=dtype)
-  return head, m.deter + m.stoch * m.classes
+  agent = Agent(cfg, action_size(cfg))
+  return agent.heads[module], agent.feat_size
 
 
 def run_one(config_name: str, module: str, rows: int, repeats: int, overrides=()) -> dict:

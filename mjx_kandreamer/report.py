@@ -385,16 +385,15 @@ def _per_seed(entry, row):
                                                            for r in entry.runs]
 
 
-def _last_frames(runs) -> str:
-  """The env frames of the runs' last lines: one number, or the lowest - the highest."""
-  last = [runs_lib.last_frames(r) for r in runs]
+def _frames_range(last: list) -> str:
+  """Env frame counts as one number, or the lowest - the highest."""
   return f'{min(last):,}' if min(last) == max(last) else f'{min(last):,} - {max(last):,}'
 
 
 def _last_cell(runs, goal) -> str:
   """The env frames of the runs' last lines, marked where one stopped short of `goal`."""
-  short = min(runs_lib.last_frames(r) for r in runs) < goal
-  return _last_frames(runs) + (f' (short of {_k(goal)})' if short else '')
+  last = [runs_lib.last_frames(r) for r in runs]
+  return _frames_range(last) + (f' (short of {_k(goal)})' if min(last) < goal else '')
 
 
 def _official_rows(marks, levels):
@@ -487,7 +486,8 @@ def _at_last_mark(entry) -> str:
     values = [a[i] for a in at]
     if any(v is not None for v in values):
       return f'{_cell(values, "{:.1f}".format)} at {_k(MARKS[i])}'
-  return f'no mark reached (its last line at {_last_frames(entry.runs)} frames)'
+  last = [runs_lib.last_frames(r) for r in entry.runs]
+  return f'no mark reached (its last line at {_frames_range(last)} frames)'
 
 
 def _ours(entry) -> list:
