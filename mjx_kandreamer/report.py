@@ -94,6 +94,11 @@ PAPER = {
 READING = ('<!-- reading -->', '<!-- /reading -->')
 REACHED = 'reached by {k} of {n} seeds'      # a frames-to cell where only some seeds got there
 MAX_EDGE_PANELS = 48
+# What a probed layer's curve is (mjx_kandreamer/probe.py), by the module's kind.
+EDGE_CURVES = {
+    'kan': 'phi(x) = w_b silu(x) + w_s sum_j c_j B_j(x), the whole edge',
+    'fastkan': 'the RBF branch sum_k w_k exp(-((u - mu_k)/h)^2) at the normalised input '
+               'u = RMSNorm(x) (the base branch adds a linear map of silu(x))'}
 
 
 # --- figures ---------------------------------------------------------------------------------
@@ -266,6 +271,20 @@ def _kan_curves(evals) -> dict:
   return curves
 
 
+def edge_caption(run, layers) -> str:
+  """What the curves of `layers` (names 'module/index') are, per module kind in the run's
+  config.json (model.MODULE.kind)."""
+  modules = list(dict.fromkeys(name.split('/')[0] for name in layers))
+  model = run.settings.get('model', {})
+  kinds = {m: model.get(m, {}).get('kind') for m in modules}
+  parts = []
+  for kind in dict.fromkeys(kinds.values()):
+    names = ', '.join(m for m in modules if kinds[m] == kind)
+    what = EDGE_CURVES.get(kind, 'the curve as logged (config.json names no kind for it)')
+    parts.append(f'{names} ({kind or "kind unknown"}): {what}')
+  return 'Curves: ' + '; '.join(parts) + '.'
+
+
 def kan_figure(run, evals):
   """(figure, axes): one panel per (layer, edge) of the run's kan_functions.jsonl, phi(x) of
   each evaluation coloured light (early) to dark (late); at most MAX_EDGE_PANELS panels, the
@@ -293,7 +312,9 @@ def kan_figure(run, evals):
       f'; {len(keys)} of {len(curves)} edges, those of largest output variance')
   fig.suptitle(f'{run.label}: KAN edge functions phi(x), one curve per evaluation{shown}',
                fontsize=9)
-  fig.tight_layout(rect=(0, 0, 0.92, 0.96))
+  fig.text(0.46, 0.01, edge_caption(run, [k[0] for k in keys]), ha='center', fontsize=7,
+           wrap=True)
+  fig.tight_layout(rect=(0, 0.05, 0.92, 0.96))
   bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), ax=axes.ravel().tolist(),
                      fraction=0.03)
   bar.set_label('env frames at the evaluation', fontsize=8)

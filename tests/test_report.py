@@ -318,7 +318,8 @@ def _kan_line(frames, scale, phi_len=5):
 
 def test_kan_functions_draw_one_panel_per_edge_light_to_dark(tmp_path, monkeypatch, capsys):
   monkeypatch.chdir(tmp_path)
-  _write_run('runs/fkan_pred-seed0', 'fkan_pred', 0, _lines(30_000, train__return=lambda f: 1.0))
+  _write_run('runs/fkan_pred-seed0', 'fkan_pred', 0, _lines(30_000, train__return=lambda f: 1.0),
+             {'model': {'reward': {'kind': 'fastkan'}, 'continue': {'kind': 'fastkan'}}})
   with open('runs/fkan_pred-seed0/kan_functions.jsonl', 'w') as f:
     for frames, scale in ((30_000, 3.0), (10_000, 1.0), (20_000, 2.0)):   # any order
       f.write(json.dumps(_kan_line(frames, scale)) + '\n')
@@ -336,6 +337,11 @@ def test_kan_functions_draw_one_panel_per_edge_light_to_dark(tmp_path, monkeypat
   # The last evaluation's curve is phi at 30k frames: reward/0's second edge 3 x^2.
   np.testing.assert_allclose(panels[2].lines[-1].get_ydata(), [12.0, 3.0, 0.0, 3.0, 12.0])
   assert 'env frames at the evaluation' in _texts(fig)
+  # The caption says what a FastKAN curve is: the RBF branch at the normalised input.
+  assert ('Curves: continue, reward (fastkan): the RBF branch sum_k w_k exp(-((u - mu_k)/h)^2) '
+          'at the normalised input u = RMSNorm(x)') in _texts(fig)
+  assert report.edge_caption(run, ['actor/0']) == (
+      'Curves: actor (kind unknown): the curve as logged (config.json names no kind for it).')
   assert report.main(['runs', '--out', 'figs', '--results', 'RESULTS.md']) == 0
   assert os.path.isfile('figs/kan_functions_runs_fkan_pred-seed0.png')
   assert '](figs/kan_functions_runs_fkan_pred-seed0.png)' in open('RESULTS.md').read()
