@@ -22,13 +22,17 @@ over inputs: y_o = sum_i phi_oi(x_i).
            the reference fast-kan (which uses LayerNorm there).
 
 Grids and centres are constants, not parameters (w_s too, unless spline_scale='per_edge').
-The basis [N, D, J] is materialised and contracted with the weights in one einsum. Bases are
+The basis [N, D, J] is materialised and contracted with the weights in one einsum. Each basis
+is one elementwise function of x (the B-splines as shifted cardinal splines, in closed form),
+so XLA computes it in one fusion that writes only the compute-dtype basis. Bases are
 computed in float32 whatever the input dtype (a bf16 basis is off by ~1e-2) and cast to the
 compute dtype just before the contraction. Any leading batch dimensions are accepted.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -45,28 +49,80 @@ SPLINE_SCALES = ('fixed', 'per_edge')
 
 
 def bspline_basis(x, lo: float, hi: float, grid_size: int, order: int) -> jax.Array:
-  """Uniform B-spline basis of `order` on [lo, hi] with `grid_size` intervals.
+  """Uniform B-spline basis of `order` k on [lo, hi] with `grid_size` G intervals.
 
-  Knots t_j = lo + j h, h = (hi - lo)/grid_size, j = -order .. grid_size + order; the input is
-  clamped to [lo, hi]. Returns float32 [..., grid_size + order] (Cox-de Boor recursion).
+  Knots t_j = lo + j h, h = (hi - lo)/G, j = -k .. G + k; the input is clamped to [lo, hi].
+  On uniform knots every basis function is the cardinal B-spline shifted,
+  B_j(x) = N_k(s_j), s_j = (x - lo)/h + k - j, j = 0 .. G + k - 1, so the basis is one
+  elementwise function of x and j (no recursion over levels for XLA to store). Order 0 is
+  the indicator of [t_j, t_j+1) (the last interval closed at hi), from the knots themselves.
+  Returns float32 [..., G + k].
+
+  Its gradient is the closed form dB_j/dx = (N_{k-1}(s_j) - N_{k-1}(s_j - 1))/h inside
+  (lo, hi) and 0 where the input is clamped, lo and hi included: the backward pass keeps only
+  x and recomputes it. Being a custom VJP, it has no forward-mode derivative (jax.jvp).
   """
   if grid_size < 1 or order < 0:
     raise ValueError(f'bspline_basis needs grid_size >= 1 and order >= 0, got {grid_size}, {order}')
   if not hi > lo:
     raise ValueError(f'bspline_basis needs hi > lo, got [{lo}, {hi}]')
-  x = jnp.clip(jnp.asarray(x, jnp.float32), lo, hi)[..., None]
-  h = (hi - lo) / grid_size
-  knots = jnp.asarray(lo + h * np.arange(-order, grid_size + order + 1), jnp.float32)
-  basis = ((x >= knots[:-1]) & (x < knots[1:])).astype(jnp.float32)
-  # x == hi lies on the right edge of the last interior interval: close that interval.
-  last = order + grid_size - 1
-  basis = basis.at[..., last].set(jnp.where(x[..., 0] >= hi, 1.0, basis[..., last]))
-  basis = basis.at[..., last + 1].set(jnp.where(x[..., 0] >= hi, 0.0, basis[..., last + 1]))
-  for p in range(1, order + 1):
-    left = (x - knots[:-(p + 1)]) / (knots[p:-1] - knots[:-(p + 1)])
-    right = (knots[p + 1:] - x) / (knots[p + 1:] - knots[1:-p])
-    basis = left * basis[..., :-1] + right * basis[..., 1:]
-  return basis
+  return _bspline(jnp.asarray(x), float(lo), float(hi), grid_size, order)
+
+
+def cardinal_bspline(s, order: int) -> jax.Array:
+  """The cardinal B-spline N_k(s) of order k, supported on [0, k + 1), float32:
+
+      N_k(s) = 1/k! sum_i (-1)^i C(k+1, i) max(0, u - i)^k,   u = min(s, k + 1 - s),
+
+  the truncated-power form evaluated on the nearer half (N_k is symmetric about (k+1)/2), so
+  that its powers max(0, u - i)^k stay below ((k+1)/2)^k and cancel little in float32.
+  N_0 = 1 on [0, 1).
+  """
+  s = jnp.asarray(s, jnp.float32)
+  if order == 0:
+    return ((s >= 0) & (s < 1)).astype(jnp.float32)
+  u = jnp.minimum(s, order + 1 - s)
+  total = jnp.zeros_like(u)
+  for i in range((order + 1) // 2 + 1):
+    total = total + (-1) ** i * math.comb(order + 1, i) * jnp.maximum(u - i, 0.0) ** order
+  return total / math.factorial(order)
+
+
+def _shifts(x, lo, hi, grid_size, order):
+  """(clamped x, s_j = (x - lo)/h + k - j for every basis index j), float32 [..., G + k]."""
+  xc = jnp.clip(x.astype(jnp.float32), lo, hi)
+  j = np.arange(grid_size + order, dtype=np.float32)
+  return xc, (xc[..., None] - lo) * (grid_size / (hi - lo)) + (order - j)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3, 4))
+def _bspline(x, lo, hi, grid_size, order):
+  xc, s = _shifts(x, lo, hi, grid_size, order)
+  if order > 0:                                   # continuous: s's rounding moves it ~1e-7
+    return cardinal_bspline(s, order)
+  # Piecewise constant: compared with the knots, so that a knot opens its own interval.
+  knots = np.asarray(lo + (hi - lo) / grid_size * np.arange(grid_size + 1), np.float32)
+  xc = xc[..., None]
+  inside = (xc >= knots[:-1]) & (xc < knots[1:])
+  return (inside | ((xc >= hi) & (np.arange(grid_size) == grid_size - 1))).astype(jnp.float32)
+
+
+def _bspline_fwd(x, lo, hi, grid_size, order):
+  return _bspline(x, lo, hi, grid_size, order), x
+
+
+def _bspline_bwd(lo, hi, grid_size, order, x, cotangent):
+  if order == 0:                                  # piecewise constant: zero almost everywhere
+    return (jnp.zeros_like(x),)
+  _, s = _shifts(x, lo, hi, grid_size, order)
+  slope = (cardinal_bspline(s, order - 1) - cardinal_bspline(s - 1, order - 1))
+  xf = x.astype(jnp.float32)
+  inside = (xf > lo) & (xf < hi)
+  grad = jnp.sum(cotangent * slope, -1) * (grid_size / (hi - lo))
+  return (jnp.where(inside, grad, 0.0).astype(x.dtype),)
+
+
+_bspline.defvjp(_bspline_fwd, _bspline_bwd)
 
 
 def rbf_basis(x, lo: float, hi: float, grid_size: int) -> jax.Array:
