@@ -406,15 +406,17 @@ def _per_seed(entry, row):
                                                            for r in entry.runs]
 
 
-def _frames_range(last: list) -> str:
-  """Env frame counts as one number, or the lowest - the highest."""
-  return f'{min(last):,}' if min(last) == max(last) else f'{min(last):,} - {max(last):,}'
+def _last_frames(runs) -> tuple[int, str]:
+  """The env frames of the runs' last lines: (the lowest, as one number or lowest - highest)."""
+  last = [runs_lib.last_frames(r) for r in runs]
+  lo, hi = min(last), max(last)
+  return lo, (f'{lo:,}' if lo == hi else f'{lo:,} - {hi:,}')
 
 
 def _last_cell(runs, goal) -> str:
   """The env frames of the runs' last lines, marked where one stopped short of `goal`."""
-  last = [runs_lib.last_frames(r) for r in runs]
-  return _frames_range(last) + (f' (short of {_k(goal)})' if min(last) < goal else '')
+  lowest, text = _last_frames(runs)
+  return text + (f' (short of {_k(goal)})' if lowest < goal else '')
 
 
 def _official_rows(marks, levels):
@@ -507,8 +509,7 @@ def _at_last_mark(entry) -> str:
     values = [a[i] for a in at]
     if any(v is not None for v in values):
       return f'{_cell(values, "{:.1f}".format)} at {_k(MARKS[i])}'
-  last = [runs_lib.last_frames(r) for r in entry.runs]
-  return f'no mark reached (its last line at {_frames_range(last)} frames)'
+  return f'no mark reached (its last line at {_last_frames(entry.runs)[1]} frames)'
 
 
 def _ours(entry) -> list:
