@@ -223,11 +223,25 @@ def write_videos(logdir: str, frames: int, eval_frames, true, model):
   path = os.path.join(logdir, 'videos')
   try:
     os.makedirs(path, exist_ok=True)
-    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), eval_frames)
+    video.write_gif(os.path.join(path, f'eval_{frames:09d}.gif'), np.asarray(eval_frames))
     video.write_gif(os.path.join(path, f'openloop_{frames:09d}.gif'),
-                    video.openloop_grid(true, model), fps=10)
-  except OSError as e:
-    print(f'\ntrain.py: warning: could not write the videos in {path}: {e}', file=sys.stderr)
+                    video.openloop_grid(np.asarray(true), np.asarray(model)), fps=10)
+  except Exception as e:        # noqa: BLE001 (on the writer's thread nothing else would say it)
+    print(f'\ntrain.py: warning: could not write the videos in {path}: {e!r}', file=sys.stderr)
+
+
+class VideoWriter:
+  """write_videos on one background thread, in order: a pair's GIF encoding (seconds; Pillow
+  lets the GIL go) overlaps the training calls after it. close() waits for those queued."""
+
+  def __init__(self):
+    self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='videos')
+
+  def submit(self, logdir: str, frames: int, eval_frames, true, model):
+    self._pool.submit(write_videos, logdir, frames, eval_frames, true, model)
+
+  def close(self):
+    self._pool.shutdown(wait=True)
 
 
 def seed_metrics(run, sums: dict, dt: float, fps: float, wall_s: float, peak_bytes) -> dict:
@@ -258,19 +272,20 @@ def seed_metrics(run, sums: dict, dt: float, fps: float, wall_s: float, peak_byt
   return metrics
 
 
-def _write_logs(logs, frames: int, rows: list, videos, fps: float, finished=()):
-  """Each seed's metric line and videos, then a line per evaluation that finished in the loop
-  (`finished`: (its env frames, per-seed rows, per-seed videos or None)); the progress line
-  with the seeds' means."""
+def _write_logs(logs, writer: VideoWriter, frames: int, rows: list, videos, fps: float,
+               finished=()):
+  """Each seed's metric line and videos (queued on `writer`), then a line per evaluation that
+  finished in the loop (`finished`: (its env frames, per-seed rows, per-seed videos or None));
+  the progress line with the seeds' means."""
   for i, (log, metrics) in enumerate(zip(logs, rows)):
     log.write(frames, metrics)
     if videos is not None:
-      write_videos(log.logdir, frames, *videos[i])
+      writer.submit(log.logdir, frames, *videos[i])
   for at, eval_rows, eval_videos in finished:
     for i, (log, metrics) in enumerate(zip(logs, eval_rows)):
       log.write(frames, metrics)
       if eval_videos is not None:
-        write_videos(log.logdir, at, *eval_videos[i])
+        writer.submit(log.logdir, at, *eval_videos[i])
   shown = [dict(m, **(finished[-1][1][i] if finished else {})) for i, m in enumerate(rows)]
   keys = ('train/return', 'eval/return', 'train/success', 'eval/success')
   logs[0].progress(frames, {k: _mean([m.get(k) for m in shown]) for k in keys
@@ -394,6 +409,7 @@ class Run(NamedTuple):
   seeds: Seeds
   programs: Programs
   logs: list
+  videos: VideoWriter         # the run's videos, written on a thread of their own
   ckpt: checkpoint.Checkpointer
   counts: dict
   stop: Stop
@@ -490,14 +506,15 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop,
   counts = agent.param_counts(seeds.first(state.agent.params))
   logs = [logger.Logger(d, preflight.total_frames(cfg), seed=s)
           for d, s in zip(log_dirs, seeds.ids)]
-  status = 0
+  status, writer = 0, VideoWriter()
   try:
     programs = build_programs(cfg, agent, env, seeds, placement,
                               preflight.call_iterations(cfg), state, stop, on_stop)
-    run = Run(cfg, seeds, programs, logs, ckpt, counts, stop, preflight.log_iterations(cfg),
-              env.has_success, _card())
+    run = Run(cfg, seeds, programs, logs, writer, ckpt, counts, stop,
+              preflight.log_iterations(cfg), env.has_success, _card())
     status = train_lines(run, state, host, deadline)
   finally:
+    writer.close()
     for log in logs:
       log.close()
     ckpt.close()
@@ -561,7 +578,7 @@ def one_log_interval(run: Run, state, host: dict, final: bool = False):
           for seed_sums in run.seeds.sums(sums)]
   for row, extra in zip(rows, evaluated or [{}] * len(rows)):
     row.update(extra)
-  _write_logs(run.logs, frames, rows, videos, fps, finished)
+  _write_logs(run.logs, run.videos, frames, rows, videos, fps, finished)
   if due(cfg.run.checkpoint_every) or last or stop.signum is not None:
     run.ckpt.save(frames, state, host)
   if stop.signum is not None and last:

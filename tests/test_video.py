@@ -96,3 +96,23 @@ def test_openloop_context_is_checked_when_videos_are_on():
   config.load('smoke', ['run.openloop_context=16', 'run.video_every=0'])
   with pytest.raises(config.ConfigError, match='run.video_every'):
     config.load('smoke', ['run.video_every=-1'])
+
+
+def test_video_writer_writes_in_the_background_and_close_waits(tmp_path, capsys):
+  from mjx_kandreamer import trainer
+  rng = np.random.default_rng(0)
+  episode = rng.integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
+  pair = rng.integers(0, 256, (2, 2, 4, 64, 64, 3), dtype=np.uint8)
+  writer = trainer.VideoWriter()
+  for frames in (100, 200):
+    writer.submit(str(tmp_path), frames, jnp.asarray(episode), jnp.asarray(pair[0]),
+                  jnp.asarray(pair[1]))
+  writer.submit(str(tmp_path), 300, episode.astype(np.float32), pair[0], pair[1])   # not uint8
+  writer.close()
+  names = sorted(p.name for p in (tmp_path / 'videos').iterdir())
+  assert names == ['eval_000000100.gif', 'eval_000000200.gif',
+                   'openloop_000000100.gif', 'openloop_000000200.gif']
+  with Image.open(tmp_path / 'videos' / 'openloop_000000200.gif') as im:
+    assert im.size == (2 * 64, 3 * 64) and im.n_frames == 4
+  # A bad video on the writer's thread warns (it raises nothing the run could hear).
+  assert 'could not write the videos' in capsys.readouterr().err
