@@ -282,7 +282,17 @@ def edge_caption(run, layers) -> str:
     names = ', '.join(m for m in modules if kinds[m] == kind)
     what = EDGE_CURVES.get(kind, 'the curve as logged (config.json names no kind for it)')
     parts.append(f'{names} ({kind or "kind unknown"}): {what}')
-  return 'Curves: ' + '; '.join(parts) + '.'
+  return 'Curves: ' + '; '.join(parts) + '.' + _inputs_caption(model)
+
+
+def _inputs_caption(model: dict) -> str:
+  """Which input indices are the deterministic and the one-hot stochastic state (the heads'
+  and actor's input, concat(deter, flat stoch)), where config.json gives the sizes."""
+  if not all(isinstance(model.get(k), int) for k in ('deter', 'stoch', 'classes')):
+    return ''
+  d, n = model['deter'], model['stoch'] * model['classes']
+  return (f' Inputs 0-{d - 1}: the deterministic state; {d}-{d + n - 1}: the stochastic '
+          'state, one-hot (an edge from one is evaluated at 0 and 1 only).')
 
 
 def kan_figure(run, evals):

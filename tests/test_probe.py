@@ -35,8 +35,12 @@ def test_probe_picks_the_most_varying_edges_and_samples_their_phi():
                               **dict(cfg.model.kan))
   np.testing.assert_allclose(out['actor']['top_phi'], np.asarray(full)[:, top[:, 0], top[:, 1]].T,
                              rtol=1e-5, atol=1e-6)
-  var = np.asarray(out['actor']['top_var'])
-  assert np.all(np.diff(var) <= 0) and var.shape == (probe.EDGES,)
+  # The EDGES that vary most, then the DETER_EDGES that vary most of the others from the
+  # deterministic inputs (rows below m.deter), each group in decreasing order.
+  var, n = np.asarray(out['actor']['top_var']), probe.EDGES
+  assert var.shape == (probe.SHOWN,) and len({tuple(e) for e in top}) == probe.SHOWN
+  assert np.all(np.diff(var[:n]) <= 0) and np.all(np.diff(var[n:]) <= 0)
+  assert np.all(top[n:, 0] < m.deter) and var[n:].max() <= var[:n].min()
   # Asked for given edges, it samples those.
   edges = {k: v['top_edges'][::-1] for k, v in out.items()}
   again = probe.make_probe(cfg)(params, r, jax.random.PRNGKey(2), edges)
@@ -55,7 +59,20 @@ def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path):
   assert sorted(lines[0]['layers']) == ['actor/0', 'reward/0']
   for name in ('actor/0', 'reward/0'):
     a, b = lines[0]['layers'][name], lines[1]['layers'][name]
-    assert a['edges'] == b['edges'] and len(a['edges']) == probe.EDGES    # kept for the run
-    assert np.shape(b['phi']) == (probe.EDGES, probe.POINTS) and len(b['output_var']) == probe.EDGES
+    assert a['edges'] == b['edges'] and len(a['edges']) == probe.SHOWN    # kept for the run
+    assert np.shape(b['phi']) == (probe.SHOWN, probe.POINTS) and len(b['output_var']) == probe.SHOWN
     assert a['phi'] != b['phi']                                              # they learn
   assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 20_000
+
+
+
+def test_top_edges_takes_the_deterministic_inputs_edges_after_the_largest():
+  # var [D=40, O=3], deter = 8 (rows 0-7), distinct values: against a sort in numpy.
+  var = np.random.default_rng(0).permutation(120).reshape(40, 3).astype(np.float32)
+  var[:8] /= 4                       # the deterministic rows vary less: most top edges are below
+  var[5, 2] = 1000                   # but for one, the largest of all
+  top = np.asarray(probe.top_edges(jnp.asarray(var), 8)).tolist()
+  order = [list(divmod(int(i), 3)) for i in np.argsort(-var.reshape(-1), kind='stable')]
+  first = order[:probe.EDGES]
+  rest = [e for e in order if e not in first and e[0] < 8][:probe.DETER_EDGES]
+  assert first[0] == [5, 2] and top == first + rest

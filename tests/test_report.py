@@ -1,5 +1,6 @@
 """report.py and mjx_kandreamer.runs on hand-written logdirs."""
 
+import dataclasses
 import json
 import os
 
@@ -342,6 +343,12 @@ def test_kan_functions_draw_one_panel_per_edge_light_to_dark(tmp_path, monkeypat
           'at the normalised input u = RMSNorm(x)') in _texts(fig)
   assert report.edge_caption(run, ['actor/0']) == (
       'Curves: actor (kind unknown): the curve as logged (config.json names no kind for it).')
+  # Where config.json gives the latent sizes, the caption says which inputs are which.
+  sized = dataclasses.replace(run, settings={'model': {'reward': {'kind': 'kan'}, 'deter': 2048,
+                                           'stoch': 32, 'classes': 16}})
+  assert report.edge_caption(sized, ['reward/0']).endswith(
+      ' Inputs 0-2047: the deterministic state; 2048-2559: the stochastic state, one-hot (an '
+      'edge from one is evaluated at 0 and 1 only).')
   assert report.main(['runs', '--out', 'figs', '--results', 'RESULTS.md']) == 0
   assert os.path.isfile('figs/kan_functions_runs_fkan_pred-seed0.png')
   assert '](figs/kan_functions_runs_fkan_pred-seed0.png)' in open('RESULTS.md').read()
