@@ -9,8 +9,8 @@ evaluated at 0 and 1; the deterministic inputs take a continuum of values, where
 phi is used. The edges are kept for the run, so successive lines show the same functions
 change. A KAN edge's phi(x) = w_b silu(x) + w_s spline(x) is sampled at POINTS inputs on the
 layer's grid range; a FastKAN edge's RBF branch (its learned univariate function; the base
-branch is a linear map of silu(x_i)) at POINTS normalised inputs on the centres' range. The trainer writes one JSON line
-per evaluation to FILE in the logdir:
+branch is a linear map of silu(x_i)) at POINTS normalised inputs on the centres' range. The
+trainer writes one JSON line per evaluation to FILE in the logdir:
 
   {"env_frames": F, "layers": {"reward/0": {"x": [POINTS], "edges": [[i, o] x SHOWN],
    "phi": [[POINTS] x SHOWN], "output_var": [SHOWN]}, ...}}    (SHOWN = EDGES + DETER_EDGES)

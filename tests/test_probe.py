@@ -65,11 +65,10 @@ def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path):
   assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 20_000
 
 
-
 def test_top_edges_takes_the_deterministic_inputs_edges_after_the_largest():
   # var [D=40, O=3], deter = 8 (rows 0-7), distinct values: against a sort in numpy.
   var = np.random.default_rng(0).permutation(120).reshape(40, 3).astype(np.float32)
-  var[:8] /= 4                       # the deterministic rows vary less: most top edges are below
+  var[:8] = var[:8] / 4 + 0.125      # the deterministic rows vary less (and tie no other)
   var[5, 2] = 1000                   # but for one, the largest of all
   top = np.asarray(probe.top_edges(jnp.asarray(var), 8)).tolist()
   order = [list(divmod(int(i), 3)) for i in np.argsort(-var.reshape(-1), kind='stable')]
