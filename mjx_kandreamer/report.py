@@ -464,16 +464,21 @@ def measure_table(entries, keys, marks, levels, fmt, level_name, official=False)
   return _markdown(head, rows)
 
 
-MIXED_CARDS = 'cards differ: see each seed'
-
-
 def timed(runs, per_run, fmt, missing='-', some='{k} of {n} seeds') -> str:
-  """A cell of a speed (FPS, minutes, hours): over several runs only where all ran on one
-  recorded card, since timings compare only on one card."""
-  cards = {runs_lib.card(r) for r in runs}
-  if len(runs) > 1 and (len(cards) > 1 or None in cards):
-    return MIXED_CARDS
-  return _cell([per_run(r) for r in runs], fmt, missing, some)
+  """A cell of a speed (FPS, minutes, hours), pooled over runs only on one recorded card, since
+  timings compare only on one card: where the runs' cards differ, one part per card, each
+  naming its card and seeds (a run whose card is not recorded stands alone)."""
+  groups = {}
+  for r in runs:
+    groups.setdefault(runs_lib.card(r) or id(r), []).append(r)
+  if len(groups) == 1:
+    return _cell([per_run(r) for r in runs], fmt, missing, some)
+  parts = []
+  for card, group in groups.items():
+    name = card if isinstance(card, str) else 'card not recorded'
+    seeds = f'{len(group)} seed{"s" if len(group) > 1 else ""}'
+    parts.append(f'{_cell([per_run(r) for r in group], fmt, missing, some)} ({name}: {seeds})')
+  return '; '.join(parts)
 
 
 def _speed_row(entry, name, runs, outcomes):
@@ -571,7 +576,8 @@ NVIDIA A800; ours stop at {_k(OUR_FRAMES)} env frames, so its final score and ou
 Its steps and hours to 900 are read from its text (Sec. 4.3); ours are the frames (and the
 training hours at them) where the training-episode return's window mean first reaches 900. Our
 FPS(Pol.) is env frames per second of training and FPS(Trn.) replayed steps per second
-(README)."""
+(README). A config's speeds are pooled over its seeds only on one card; where its seeds ran
+on different cards, each card's are given apart."""
 
 
 def _walker_tables(walker, reference, outcomes) -> list:

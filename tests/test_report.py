@@ -204,23 +204,26 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
           '180k +- 20k | 180k (reached by 1 of 2 seeds) | 220,000 (short of 250k) |') in text
   assert ('| baseline | runs/baseline-seed0 (seed 0) | eval return (separate envs) | 500.0 | 750.0 | '
           '1000.0 | - | 120k | 160k | 180k | 220,000 (short of 250k) |') in text
-  # Timings of runs on different cards (one not recorded) are not pooled: each seed's stands.
-  mixed = report.MIXED_CARDS
+  # Timings of runs on different cards (one not recorded) are not pooled: given card by card.
+  mixed = lambda seed1, seed0: (f'{seed0} (card not recorded: 1 seed); '
+                                f'{seed1} (NVIDIA H100 80GB HBM3: 1 seed)')
   # Each run names its code (config.json's `code`): a resume on other code from its frames.
   seed1_code = 'aaaaaaa, then bbbbbbb+edits from 150,000'
   # Each names where its evaluations ran: inside the training calls (counted in its FPS and
   # training time) or as a separate program (a config.json from before impl.eval_in_loop).
-  assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | ' f'{mixed} | {mixed} | '
+  assert ('| baseline | baseline: 2 seeds in runs: mean +- sd | '
+          f'{mixed("170.0", "170.0")} | {mixed("45,000", "45,000")} | '
           'NVIDIA H100 80GB HBM3, card not recorded | '
-          f'{seed1_code}; not recorded | in the calls, separate program | {mixed} | '
-          '10,494,158 |') in text
+          f'{seed1_code}; not recorded | in the calls, separate program | '
+          f'{mixed("10.00", "10.00")} | 10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | NVIDIA H100 80GB HBM3 | '
           f'{seed1_code} | in the calls | 10.00 | 10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 | card not recorded | '
           'not recorded | separate program | 10.00 | 10,494,158 |') in text
   assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | '
-          f'{mixed} | 15.9k | {mixed} | ~250k | 180k (reached by 1 of 2 seeds) | ~1.1 h | '
-          f'{mixed} | 10.49M | 10,494,158 |') in text
+          f'{mixed("170.0", "170.0")} | 15.9k | {mixed("45,000", "45,000")} | ~250k | '
+          '180k (reached by 1 of 2 seeds) | ~1.1 h | '
+          f'{mixed("0.30 h", "not reached")} | 10.49M | 10,494,158 |') in text
   assert '| KAN-Vis. (kan_vis) | 940 | not run |' in text and 'ours stop at 250k' in text
   # Baseline alone draws every run: its group links the figures of every run.
   assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
@@ -246,6 +249,7 @@ def test_an_evaluation_line_counts_at_its_parameters_frames(tmp_path):
 
 
 def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
+  # Runs on different cards are given card by card, never pooled.
   for seed, card in [(0, 'NVIDIA H200'), (1, 'NVIDIA H200'), (2, 'NVIDIA H100 80GB HBM3')]:
     _write_run(str(tmp_path / f'b{seed}'), 'baseline', seed,
                [dict(r, **{'perf/fps_policy': 180.0 + 10 * seed, 'perf/card': card})
@@ -253,7 +257,8 @@ def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
   runs = runs_lib.find_runs([str(tmp_path)])
   fps = lambda r: runs_lib.median(r, 'perf/fps_policy')
   assert report.timed(runs[:2], fps, '{:.1f}'.format) == '185.0 +- 5.0'
-  assert report.timed(runs, fps, '{:.1f}'.format) == report.MIXED_CARDS
+  assert report.timed(runs, fps, '{:.1f}'.format) == (
+      '185.0 +- 5.0 (NVIDIA H200: 2 seeds); 200.0 (NVIDIA H100 80GB HBM3: 1 seed)')
   assert report.timed(runs[2:], fps, '{:.1f}'.format) == '200.0'
 
 
