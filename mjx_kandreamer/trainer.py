@@ -421,7 +421,8 @@ class Run(NamedTuple):
 def restore(ckpt, state, logdir: str, placement: Placement, log_dirs):
   """(state, host counters) of the newest readable checkpoint. The lines past it in each
   seed's metrics.jsonl and kan_functions.jsonl are dropped, so that the resumed run writes
-  none twice."""
+  none twice. Probed KAN edges of another count than probe.SHOWN (a run begun by other code)
+  are forgotten, and the next evaluation chooses them anew."""
   try:
     restored = ckpt.restore(state)
   except checkpoint.StateMismatch as e:
@@ -429,6 +430,8 @@ def restore(ckpt, state, logdir: str, placement: Placement, log_dirs):
   if restored is None:
     raise UsageError(f'--resume: no readable checkpoint in {logdir}')
   state, host, step = restored
+  if any(len(e) != probe_lib.SHOWN for seed in host.get('kan_edges') or [] for e in seed.values()):
+    host.pop('kan_edges')       # chosen by a probe of other counts: the next evaluation chooses
   dropped = sum(logger.drop_after(os.path.join(d, 'metrics.jsonl'), step) for d in log_dirs)
   for d in log_dirs:
     logger.drop_after(os.path.join(d, probe_lib.FILE), step)

@@ -47,22 +47,30 @@ def test_probe_picks_the_most_varying_edges_and_samples_their_phi():
   np.testing.assert_allclose(again['reward']['phi'], out['reward']['top_phi'][::-1], rtol=1e-6)
 
 
-def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path):
-  logdir = str(tmp_path / 'run')
-  args = ['--config', 'smoke', '--steps', '160', '--logdir', logdir, '--set', 'run.log_every=80',
+def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path, monkeypatch):
+  # Begun by code that probed 6 edges per layer (its checkpoint keeps them), resumed here: the
+  # next evaluation chooses SHOWN edges anew, kept from then on.
+  logdir, cache = str(tmp_path / 'run'), str(tmp_path / 'xc')
+  args = ['--config', 'smoke', '--logdir', logdir, '--set', 'run.log_every=80',
           '--set', 'run.eval_every=80', '--set', 'run.video_every=0', '--set',
-          'train.replay_capacity=80', '--compile-cache', 'none']
-  assert train.main(args + [f'--set={k}' for k in KINDS]) == 0
+          'train.replay_capacity=240', '--compile-cache', cache]
+  with monkeypatch.context() as m:
+    m.setattr(probe, 'DETER_EDGES', 0)
+    m.setattr(probe, 'SHOWN', probe.EDGES)
+    assert train.main(args + ['--steps', '80'] + [f'--set={k}' for k in KINDS]) == 0
+  assert train.main(['--logdir', logdir, '--resume', '--steps', '240', '--compile-cache',
+                     cache]) == 0
   with open(os.path.join(logdir, probe.FILE)) as f:
     lines = [json.loads(line) for line in f]
-  assert [line['env_frames'] for line in lines] == [80, 160]
+  assert [line['env_frames'] for line in lines] == [80, 160, 240]
   assert sorted(lines[0]['layers']) == ['actor/0', 'reward/0']
   for name in ('actor/0', 'reward/0'):
-    a, b = lines[0]['layers'][name], lines[1]['layers'][name]
+    old, a, b = (line['layers'][name] for line in lines)
+    assert len(old['edges']) == probe.EDGES
     assert a['edges'] == b['edges'] and len(a['edges']) == probe.SHOWN    # kept for the run
     assert np.shape(b['phi']) == (probe.SHOWN, probe.POINTS) and len(b['output_var']) == probe.SHOWN
     assert a['phi'] != b['phi']                                              # they learn
-  assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 20_000
+  assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 40_000
 
 
 def test_top_edges_takes_the_deterministic_inputs_edges_after_the_largest():
