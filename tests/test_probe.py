@@ -47,30 +47,42 @@ def test_probe_picks_the_most_varying_edges_and_samples_their_phi():
   np.testing.assert_allclose(again['reward']['phi'], out['reward']['top_phi'][::-1], rtol=1e-6)
 
 
-def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path, monkeypatch):
-  # Begun by code that probed 6 edges per layer (its checkpoint keeps them), resumed here: the
-  # next evaluation chooses SHOWN edges anew, kept from then on.
-  logdir, cache = str(tmp_path / 'run'), str(tmp_path / 'xc')
-  args = ['--config', 'smoke', '--logdir', logdir, '--set', 'run.log_every=80',
+def test_a_kan_run_writes_its_edge_functions_at_every_evaluation(tmp_path):
+  logdir = str(tmp_path / 'run')
+  args = ['--config', 'smoke', '--steps', '160', '--logdir', logdir, '--set', 'run.log_every=80',
           '--set', 'run.eval_every=80', '--set', 'run.video_every=0', '--set',
-          'train.replay_capacity=240', '--compile-cache', cache]
-  with monkeypatch.context() as m:
-    m.setattr(probe, 'DETER_EDGES', 0)
-    m.setattr(probe, 'SHOWN', probe.EDGES)
-    assert train.main(args + ['--steps', '80'] + [f'--set={k}' for k in KINDS]) == 0
-  assert train.main(['--logdir', logdir, '--resume', '--steps', '240', '--compile-cache',
-                     cache]) == 0
+          'train.replay_capacity=80', '--compile-cache', 'none']
+  assert train.main(args + [f'--set={k}' for k in KINDS]) == 0
   with open(os.path.join(logdir, probe.FILE)) as f:
     lines = [json.loads(line) for line in f]
-  assert [line['env_frames'] for line in lines] == [80, 160, 240]
+  assert [line['env_frames'] for line in lines] == [80, 160]
   assert sorted(lines[0]['layers']) == ['actor/0', 'reward/0']
   for name in ('actor/0', 'reward/0'):
-    old, a, b = (line['layers'][name] for line in lines)
-    assert len(old['edges']) == probe.EDGES
+    a, b = lines[0]['layers'][name], lines[1]['layers'][name]
     assert a['edges'] == b['edges'] and len(a['edges']) == probe.SHOWN    # kept for the run
     assert np.shape(b['phi']) == (probe.SHOWN, probe.POINTS) and len(b['output_var']) == probe.SHOWN
     assert a['phi'] != b['phi']                                              # they learn
   assert os.path.getsize(os.path.join(logdir, probe.FILE)) < 40_000
+
+
+def test_a_resume_forgets_probed_edges_of_another_count(tmp_path):
+  # A checkpoint of a run begun by a probe of 6 edges per layer: the resumed run's next
+  # evaluation chooses SHOWN anew (its probe program takes SHOWN); SHOWN edges are kept.
+  from mjx_kandreamer import checkpoint, trainer
+
+  class Placement:                 # one device: the restored state stays where it is
+    put = staticmethod(lambda state: state)
+
+  ckpt = checkpoint.Checkpointer(str(tmp_path / 'checkpoints'), keep=2)
+  state = {'w': jnp.arange(3.0)}
+  for frames, count in ((80, probe.EDGES), (160, probe.SHOWN)):
+    host = {'iterations': frames // 8, 'evals': 1, 'kan_edges': [{'reward': [[0, 1]] * count}]}
+    ckpt.save(frames, state, host)
+    restored, got = trainer.restore(ckpt, state, str(tmp_path), Placement, [str(tmp_path)])
+    np.testing.assert_array_equal(restored['w'], state['w'])
+    assert got['iterations'] == frames // 8
+    assert got.get('kan_edges') == (None if count != probe.SHOWN else host['kan_edges'])
+  ckpt.close()
 
 
 def test_top_edges_takes_the_deterministic_inputs_edges_after_the_largest():
