@@ -1,8 +1,9 @@
 """Checkpoints of the whole TrainState with orbax-checkpoint's CheckpointManager.
 
-`save` writes the state and a small JSON of host-side counters, waits until the write is
-complete (so a crash right after keeps it), then writes a manifest of the step's files and
-their sizes, and keeps the last `keep`. Orbax writes a step into a temporary folder and renames
+`save` writes the state and a small JSON of host-side counters synchronously (orbax's
+asynchronous mode is off: `save` returns once the step is complete, so a crash right after
+keeps it, and orbax never reports that wait as a slow "previous save"), then writes a manifest
+of the step's files and their sizes, and keeps the last `keep`. Orbax writes a step into a temporary folder and renames
 it when complete, so a kill during a save leaves no step that restores wrong. `restore` tries
 the newest checkpoint first; one whose files do not match its manifest, or that orbax cannot
 read, is moved aside into `<checkpoints>_corrupt/` (never deleted), reported in one line, and
@@ -72,7 +73,8 @@ class Checkpointer:
 
   def __init__(self, directory: str, keep: int):
     self.directory = os.path.abspath(directory)
-    self.options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+    self.options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                                enable_async_checkpointing=False)
     self.manager = ocp.CheckpointManager(self.directory, options=self.options)
     self.seconds = 0.0              # wall seconds this process has spent in save()
 
@@ -85,7 +87,6 @@ class Checkpointer:
     meta = dict(meta, _leaves=len(leaves), _structure=structure_digest(state))
     self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(payload),
                                                     meta=ocp.args.JsonSave(meta)), force=True)
-    self.manager.wait_until_finished()
     folder = self._folder(step)
     if os.path.isdir(folder):
       files, tmp = _files(folder), os.path.join(folder, MANIFEST + '.tmp')

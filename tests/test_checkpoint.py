@@ -54,3 +54,26 @@ def test_a_step_orbax_cannot_read_is_moved_aside_and_a_half_written_one_is_never
   state, meta, step = ckpt.restore(template)
   assert (step, meta) == (1, {'frames': 1})
   assert capsys.readouterr().err.count('checkpoint: step 2 is corrupt') == 1
+
+
+def test_a_save_is_complete_when_it_returns_and_orbax_reports_no_wait(tmp_path, monkeypatch,
+                                                                        caplog):
+  """Saves are synchronous: each step is on disk, manifest and all, when save() returns, and
+  orbax's warning for a long wait on a previous save (which an asynchronous save followed by
+  an explicit wait set off at every later save of a run) never fires, here with its threshold
+  lowered to 1 ms."""
+  import orbax.checkpoint as ocp
+  monkeypatch.setattr(ocp.checkpoint_manager, '_WAIT_FOR_PREV_SAVE_WARNING_THRESHOLD_SECS', 1e-3)
+  ckpt = checkpoint.Checkpointer(str(tmp_path), keep=2)
+  state = {'a': jnp.arange(2_000_000, dtype=jnp.float32), 'b': jnp.ones((3, 3))}
+  with caplog.at_level('WARNING'):
+    for step in (1, 2, 3):
+      ckpt.save(step, state, {'frames': step})
+      folder = os.path.join(str(tmp_path), str(step))
+      assert os.path.isfile(os.path.join(folder, checkpoint.MANIFEST))
+      assert checkpoint.intact(folder)
+  assert not [r for r in caplog.records if 'previous save' in r.getMessage()]
+  assert ckpt.steps() == [2, 3]
+  restored, meta, step = ckpt.restore(state)
+  assert (step, meta) == (3, {'frames': 3})
+  np.testing.assert_array_equal(restored['a'], state['a'])
