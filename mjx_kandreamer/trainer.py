@@ -112,9 +112,9 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   print('train.py: compiling the training program (a later run of the same shapes on this '
         'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
-  train_step, cached = stop.wait(compiling, 'compiling', on_stop)
+  train_step, cached, lower_s = stop.wait(compiling, 'compiling', on_stop)
   print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
-        f' in {time.time() - t0:.0f} s', flush=True)
+        f' in {time.time() - t0:.0f} s ({lower_s:.0f} s of it tracing and lowering)', flush=True)
   return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused,
                   eval_start, eval_drain)
 
@@ -146,11 +146,14 @@ jax.monitoring.register_event_listener(_note_cache_event)
 
 def _compile(jitted, specs):
   """(jitted compiled for `specs`, whether JAX's persistent cache held it: a cache hit and no
-  miss in this thread while compiling)."""
-  me, start = threading.get_ident(), len(_CACHE_EVENTS)
-  compiled = jitted.lower(*specs).compile()
+  miss in this thread while compiling, the seconds that tracing and lowering to StableHLO
+  took before XLA's compile or the cache's load)."""
+  me, start, t0 = threading.get_ident(), len(_CACHE_EVENTS), time.perf_counter()
+  lowered = jitted.lower(*specs)
+  lower_s = time.perf_counter() - t0
+  compiled = lowered.compile()
   mine = [e for tid, e in _CACHE_EVENTS[start:] if tid == me]
-  return compiled, bool(mine) and all(e.endswith('cache_hits') for e in mine)
+  return compiled, bool(mine) and all(e.endswith('cache_hits') for e in mine), lower_s
 
 
 def _compile_in_background(jitted, *example_args):
@@ -170,7 +173,7 @@ def _run_compiled(jitted, future):
   failed (the plain jit path then reports the error)."""
   def call(*args):
     try:
-      compiled, _ = future.result()
+      compiled = future.result()[0]
     except Exception:                     # noqa: BLE001
       return jitted(*args)
     return compiled(*args)

@@ -97,7 +97,8 @@ def test_resume_past_a_truncated_checkpoint_reproduces_the_uninterrupted_run(ful
   out = capsys.readouterr()
   assert 'checkpoint: step 240 is corrupt (its files differ from its manifest); moved to' in out.err
   assert 'resumed from checkpoint at 160 env frames (1 metric lines past it dropped)' in out.out
-  assert 'training program loaded from the compilation cache' in out.out
+  assert re.search(r'training program loaded from the compilation cache in \d+ s \(\d+ s of it '
+                   r'tracing and lowering\)', out.out)
   assert os.path.isdir(os.path.join(logdir, 'checkpoints_corrupt', '240'))
   a, b = _metrics(full_run)[-1], _metrics(logdir)[-1]
   assert [r['env_frames'] for r in _metrics(logdir)] == [80, 160, 240]
