@@ -2,13 +2,13 @@
 
 `save` writes the state and a small JSON of host-side counters synchronously (orbax's
 asynchronous mode is off: `save` returns once the step is complete, so a crash right after
-keeps it, and orbax never reports that wait as a slow "previous save"), then writes a manifest
-of the step's files and their sizes, and keeps the last `keep`. Orbax writes a step into a temporary folder and renames
-it when complete, so a kill during a save leaves no step that restores wrong. `restore` tries
-the newest checkpoint first; one whose files do not match its manifest, or that orbax cannot
-read, is moved aside into `<checkpoints>_corrupt/` (never deleted), reported in one line, and
-the previous one is tried. A non-finite state is never saved (the loop refuses before calling
-`save`).
+keeps it, and orbax never reports that wait as a slow "previous save"), then writes a
+manifest of the step's files and their sizes, and keeps the last `keep`. Orbax writes a step
+into a temporary folder and renames it when complete, so a kill during a save leaves no step
+that restores wrong. `restore` tries the newest checkpoint first; one whose files do not
+match its manifest, or that orbax cannot read, is moved aside into `<checkpoints>_corrupt/`
+(never deleted), reported in one line, and the previous one is tried. A non-finite state is
+never saved (the loop refuses before calling `save`).
 
 The state is stored as its non-empty leaves keyed by position (orbax cannot store zero-size
 arrays, and mjx.Data has some); restoring fills them into a template state of the same
