@@ -113,8 +113,9 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
         'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
   train_step, cached, lower_s = stop.wait(compiling, 'compiling', on_stop)
-  print(f'train.py: training program {"loaded from the compilation cache" if cached else "compiled"}'
-        f' in {time.time() - t0:.0f} s ({lower_s:.0f} s of it tracing and lowering)', flush=True)
+  how = 'loaded from the compilation cache' if cached else 'compiled'
+  print(f'train.py: training program {how} in {time.time() - t0:.0f} s ({lower_s:.0f} s of it '
+        'tracing and lowering)', flush=True)
   return Programs(train_step, update_step, evaluate, openloop, probe, chunk, fused,
                   eval_start, eval_drain)
 
