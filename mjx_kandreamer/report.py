@@ -490,18 +490,30 @@ def _speed_row(entry, name, runs, outcomes):
            ', '.join(cards), '; '.join(code),
            ', '.join(sorted({runs_lib.evaluations(r) for r in runs})),
            timed(runs, runs_lib.minutes_per_100k, '{:.2f}'.format),
+           _start_to_end(runs),
            _cell([runs_lib.params(r) for r in runs], '{:,.0f}'.format)]
   if outcomes:
     cells.append(_outcome(runs[0], outcomes) if len(runs) == 1 else '-')
   return cells
 
 
+def _start_to_end(runs) -> str:
+  """One run's minutes from its start to its last line and its seconds outside the training
+  calls (runs_lib.time_outside_calls): in all / before the first line / at the last; '-' for
+  several (their last lines are at different frames, so a mean would mix budgets)."""
+  t = runs_lib.time_outside_calls(runs[0]) if len(runs) == 1 else None
+  return '-' if t is None else f'{t[0] / 60:.1f} ({t[1]:.0f} / {t[2]:.0f} / {t[3]:.0f})'
+
+
 def speed_table(entries, outcomes=None) -> str:
   """Per entry and seed: median FPS(Pol.) and FPS(Trn.), the card, the code's commit, where
-  its evaluations ran (runs_lib.evaluations), training minutes per 100k env frames,
-  parameters; with `outcomes` ({abs logdir: outcome}) sweep.py's outcome."""
+  its evaluations ran (runs_lib.evaluations), training minutes per 100k env frames, minutes
+  from the start to the last line with the time outside the calls, parameters; with
+  `outcomes` ({abs logdir: outcome}) sweep.py's outcome."""
   head = ['config', 'runs', 'FPS(Pol.), median', 'FPS(Trn.), median', 'card', 'commit',
-          'evaluations', 'training minutes per 100k env frames', 'parameters']
+          'evaluations', 'training minutes per 100k env frames',
+          'minutes from start to last line (s outside the training calls: all / before the '
+          'first line / at the last line)', 'parameters']
   if outcomes:
     head.append('sweep outcome')
   rows = []

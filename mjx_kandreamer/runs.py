@@ -255,6 +255,23 @@ def minutes_per_100k(run: Run):
   return float(100_000 * hours[-1] * 60.0 / frames[-1])
 
 
+def time_outside_calls(run: Run):
+  """(seconds from the process's start to the run's last training line, of them outside the
+  training calls in all, before the first line, at the last line) from perf/elapsed_s minus
+  perf/wall_s between consecutive lines: compiling, a separate evaluation program,
+  checkpoints, the last line's drain. None where the lines lack either key or the clock
+  restarts (a resumed run: each process's clock starts at its own logs)."""
+  lines = [r for r in run.rows if _finite(r, 'perf/elapsed_s') and _finite(r, 'perf/wall_s')]
+  if not lines:
+    return None
+  elapsed = np.array([r['perf/elapsed_s'] for r in lines], np.float64)
+  wall = np.array([r['perf/wall_s'] for r in lines], np.float64)
+  if np.any(np.diff(elapsed) < 0):
+    return None
+  gaps = np.diff(elapsed, prepend=0.0) - np.diff(wall, prepend=0.0)
+  return float(elapsed[-1]), float(elapsed[-1] - wall[-1]), float(gaps[0]), float(gaps[-1])
+
+
 def params(run: Run):
   """params/total of the run's last line that logged it; None where none did."""
   values = series(run, 'params/total')[2]

@@ -215,11 +215,11 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
           f'{mixed("170.0", "170.0")} | {mixed("45,000", "45,000")} | '
           'NVIDIA H100 80GB HBM3, card not recorded | '
           f'{seed1_code}; not recorded | in the calls, separate program | '
-          f'{mixed("10.00", "10.00")} | 10,494,158 |') in text
+          f'{mixed("10.00", "10.00")} | - | 10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | NVIDIA H100 80GB HBM3 | '
-          f'{seed1_code} | in the calls | 10.00 | 10,494,158 |') in text
+          f'{seed1_code} | in the calls | 10.00 | - | 10,494,158 |') in text
   assert ('| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 | card not recorded | '
-          'not recorded | separate program | 10.00 | 10,494,158 |') in text
+          'not recorded | separate program | 10.00 | - | 10,494,158 |') in text
   assert ('| Baseline (baseline: 2 seeds in runs) | 977 | 900.0 +- 100.0 at 200k | 62 | '
           f'{mixed("170.0", "170.0")} | 15.9k | {mixed("45,000", "45,000")} | ~250k | '
           '180k (reached by 1 of 2 seeds) | ~1.1 h | '
@@ -260,6 +260,25 @@ def test_timings_pool_over_seeds_only_on_one_recorded_card(tmp_path):
   assert report.timed(runs, fps, '{:.1f}'.format) == (
       '185.0 +- 5.0 (NVIDIA H200: 2 seeds); 200.0 (NVIDIA H100 80GB HBM3: 1 seed)')
   assert report.timed(runs[2:], fps, '{:.1f}'.format) == '200.0'
+
+
+def test_time_outside_the_calls_is_elapsed_less_training_time_between_lines(tmp_path):
+  # Lines at 5k, 10k, 15k: 60 s before the first line's 10 s of calls, 2 s between the next
+  # two, 30 s at the last (its drain). A resumed process's clock restarts: no figure then.
+  rows = [{'env_frames': f, 'perf/wall_s': w, 'perf/elapsed_s': e}
+          for f, w, e in [(5_000, 10.0, 70.0), (10_000, 20.0, 82.0), (15_000, 30.0, 122.0)]]
+  rows.insert(2, {'env_frames': 10_000, 'eval/env_frames': 10_000, 'eval/return': 5.0})
+  _write_run(str(tmp_path / 'one'), 'baseline', 0, rows)
+  _write_run(str(tmp_path / 'resumed'), 'baseline', 1,
+             rows[:2] + [{'env_frames': 15_000, 'perf/wall_s': 30.0, 'perf/elapsed_s': 25.0}])
+  _write_run(str(tmp_path / 'old'), 'baseline', 2, [{'env_frames': 5_000}])
+  one, resumed, old = runs_lib.find_runs([str(tmp_path / n) for n in ('one', 'resumed', 'old')])
+  assert runs_lib.time_outside_calls(one) == pytest.approx((122.0, 92.0, 60.0, 30.0))
+  assert runs_lib.time_outside_calls(resumed) is None
+  assert runs_lib.time_outside_calls(old) is None
+  table = report.speed_table(runs_lib.entries([one]))
+  assert '| 2.0 (92 / 60 / 30) |' in table
+  assert '| 10.00 | - | 10,494,158 |' in report.speed_table(runs_lib.entries([old]))
 
 
 def test_results_md_keeps_the_reading_section(tmp_path, monkeypatch, capsys):
@@ -374,7 +393,7 @@ def test_report_marks_runs_the_sweep_saw_diverge(tmp_path, monkeypatch):
   assert report.main(['runs', '--out', 'figs']) == 0
   table = open('figs/table.md').read()
   assert ('| baseline | runs/baseline-seed1 (seed 1) | 170.0 | 45,000 | card not recorded | '
-          'not recorded | separate program | 10.00 | 10,494,158 | diverged (non-finite loss) |'
+          'not recorded | separate program | 10.00 | - | 10,494,158 | diverged (non-finite loss) |'
           ) in table
   assert '| baseline | runs/baseline-seed0 (seed 0) | 170.0 | 45,000 |' in table
   assert 'finished |' in table
