@@ -256,8 +256,8 @@ def minutes_per_100k(run: Run):
 
 
 def time_outside_calls(run: Run):
-  """(seconds from the process's start to the run's last training line, of them outside the
-  training calls in all, before the first line, at the last line) from perf/elapsed_s minus
+  """(seconds from the opening of the run's logs to its last training line, of them outside
+  the training calls in all, before the first line, at the last line) from perf/elapsed_s minus
   perf/wall_s between consecutive lines: compiling, a separate evaluation program,
   checkpoints, the last line's drain. None where the lines lack either key or the clock
   restarts (a resumed run: each process's clock starts at its own logs)."""
