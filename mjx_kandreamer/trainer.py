@@ -79,7 +79,9 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
                    stop: Stop, on_stop) -> Programs:
   """Jits the run's programs and compiles them in background threads, so that a signal stops
   the run while it compiles: waits for the training call; on one device evaluation and the
-  open-loop video finish compiling while the first training calls run."""
+  open-loop video, the probe and the in-loop evaluation's start and drain finish compiling
+  while the first training calls run (the drain's program, first called at the run's last
+  line, is then ready there)."""
   b, fused = seeds.batched, cfg.impl.fuse_updates
   train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, chunk, fused,
                                               placement.constrain)),
@@ -109,6 +111,10 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
     if probe is not None:
       probe = _run_compiled(probe, _compile_in_background(
           probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None)))
+    if in_loop:
+      eval_start = _run_compiled(eval_start, _compile_in_background(
+          eval_start, state.evaluation, state.agent.params, np.int32(0), key))
+      eval_drain = _run_compiled(eval_drain, _compile_in_background(eval_drain, state.evaluation))
   print('train.py: compiling the training program (a later run of the same shapes on this '
         'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
@@ -349,7 +355,7 @@ def _evaluate_in_loop(run, state, host: dict, frames: int, start: bool, last: bo
     s, k = slots.index(None), seeds.fold_in(seeds.k_eval, host['evals'])
     host['evals'] += 1
     state = state._replace(evaluation=programs.eval_start(state.evaluation, state.agent.params,
-                                                          s, k))
+                                                          np.int32(s), k))
     slots[s] = [frames, host['evals']]
     if programs.probe is not None:
       _probe(run, state, host, seeds.fold_in(k, 2))

@@ -292,13 +292,27 @@ def test_a_signal_in_the_last_call_still_finishes_the_run(full_run, tmp_path, mo
       stop.signum = signal.SIGTERM
     return real(programs, cfg, state, iterations, stop)
   monkeypatch.setattr(trainer, 'run_calls', run_calls)
+  # The in-loop evaluation's programs compile in the background while the run trains: this
+  # thread compiles (or loads) neither the slot's start nor the last line's drain.
+  import threading
+  import jax
+  here = []
+  def note(event, seconds, fun_name='', **_):
+    if (event == '/jax/core/compile/backend_compile_duration'
+        and threading.current_thread() is threading.main_thread()):
+      here.append(fun_name)
+  jax.monitoring.register_event_duration_secs_listener(note)
   logdir = str(tmp_path / 'run')
   # run.eval_every past the run's end: its one evaluation is the last line's, in one slot
   # (two would be stepped, one idle, through the 500-step drain).
   args = TINY[:4] + ['--set', 'run.eval_every=4000', '--set', 'run.video_every=1',
                      '--set', 'impl.eval_in_loop=true'] + TINY[6:]
-  assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache',
-                            _cache(full_run)]) == 0
+  try:
+    assert train.main(args + ['--steps', '160', '--logdir', logdir, '--compile-cache',
+                              _cache(full_run)]) == 0
+  finally:
+    jax.monitoring.unregister_event_duration_listener(note)
+  assert not {'jit(start)', 'jit(drain)'} & set(here), here
   assert 'came in the last call: the run finished' in capsys.readouterr().err
   rows = _metrics(logdir)
   assert [r['env_frames'] for r in rows] == [80, 160, 160] and 'eval/return' not in rows[1]
