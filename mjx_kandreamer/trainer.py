@@ -79,14 +79,15 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
                    stop: Stop, on_stop) -> Programs:
   """Jits the run's programs and compiles them in background threads, so that a signal stops
   the run while it compiles: waits for the training call; on one device evaluation and the
-  open-loop video, the probe and the in-loop evaluation's start and drain finish compiling
-  while the first training calls run (the drain's program, first called at the run's last
-  line, is then ready there)."""
+  open-loop video, the probe and the in-loop evaluation's start and drain compile after it,
+  while the first training calls run (their tracing would hold the GIL that the training
+  program's tracing needs; the drain's program, first called at the run's last line, is then
+  ready there)."""
   b, fused = seeds.batched, cfg.impl.fuse_updates
   train_step = jax.jit(b(loop.make_train_step(agent, env, cfg, chunk, fused,
                                               placement.constrain)),
                        donate_argnums=0, **placement.train_jit)
-  compiling = _compile_in_background(train_step, state)
+  compiling = compile_in_background(train_step, state)
   update_step = (None if fused else jax.jit(
       b(loop.make_update_step(agent, cfg, placement.constrain)), donate_argnums=0,
       **placement.update_jit))
@@ -103,18 +104,20 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
   if placement.mesh is None:
     key = seeds.fold_in(seeds.k_eval, 0)
     if evaluate is not None:
-      evaluate = _run_compiled(evaluate, _compile_in_background(
-          evaluate, state.agent.params, key))
+      evaluate = _run_compiled(evaluate, compile_in_background(
+          evaluate, state.agent.params, key, after=compiling))
     if openloop is not None:
-      openloop = _run_compiled(openloop, _compile_in_background(
-          openloop, state.agent.params, state.replay, key))
+      openloop = _run_compiled(openloop, compile_in_background(
+          openloop, state.agent.params, state.replay, key, after=compiling))
     if probe is not None:
-      probe = _run_compiled(probe, _compile_in_background(
-          probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None)))
+      probe = _run_compiled(probe, compile_in_background(
+          probe, state.agent.params, state.replay, key, _edges(cfg, seeds, None),
+          after=compiling))
     if in_loop:
-      eval_start = _run_compiled(eval_start, _compile_in_background(
-          eval_start, state.evaluation, state.agent.params, np.int32(0), key))
-      eval_drain = _run_compiled(eval_drain, _compile_in_background(eval_drain, state.evaluation))
+      eval_start = _run_compiled(eval_start, compile_in_background(
+          eval_start, state.evaluation, state.agent.params, np.int32(0), key, after=compiling))
+      eval_drain = _run_compiled(eval_drain, compile_in_background(
+          eval_drain, state.evaluation, after=compiling))
   print('train.py: compiling the training program (a later run of the same shapes on this '
         'machine loads it from the compilation cache)', flush=True)
   t0 = time.time()
@@ -163,14 +166,20 @@ def _compile(jitted, specs):
   return compiled, bool(mine) and all(e.endswith('cache_hits') for e in mine), lower_s
 
 
-def _compile_in_background(jitted, *example_args):
-  """A future of (`jitted` compiled ahead of time for arguments shaped like `example_args`,
-  loaded from the cache or not), in a background thread (XLA releases the GIL while it
-  compiles)."""
+def compile_in_background(jitted, *example_args, after=None):
+  """A future of _compile's (`jitted` compiled ahead of time for arguments shaped like
+  `example_args`, ...), in a background thread (XLA releases the GIL while it compiles) that
+  first waits for the future `after`, where one is given."""
   specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(
       x, 'sharding', None)), example_args)
   pool = concurrent.futures.ThreadPoolExecutor(1)
-  future = pool.submit(_compile, jitted, specs)
+
+  def work():
+    if after is not None:
+      after.exception()         # waits for it; a failure there is reported where it is used
+    return _compile(jitted, specs)
+
+  future = pool.submit(work)
   pool.shutdown(wait=False)
   return future
 

@@ -361,6 +361,26 @@ def test_the_compile_cache_choice_holds_after_an_earlier_compile(tmp_path):
     preflight.configure_compile_cache(None)
 
 
+def test_a_background_compile_given_another_future_starts_after_it():
+  # The programs other than the training program trace only once it is compiled: tracing
+  # holds the GIL, so beside them the training program's own tracing takes longer.
+  import concurrent.futures
+  import jax
+  traced = []
+  def double(x):
+    traced.append('traced')
+    return 2 * x
+  first = concurrent.futures.Future()
+  future = trainer.compile_in_background(jax.jit(double), np.arange(3.0), after=first)
+  with pytest.raises(concurrent.futures.TimeoutError):
+    future.result(timeout=0.5)
+  assert traced == []
+  first.set_result(None)
+  compiled, cached, lower_s = future.result(timeout=60)
+  assert traced == ['traced'] and lower_s >= 0
+  np.testing.assert_array_equal(compiled(np.arange(3.0)), [0.0, 2.0, 4.0])
+
+
 def test_a_run_too_short_to_train_says_so():
   from mjx_kandreamer import config
   cfg = config.load('smoke', ['run.steps=100'])
