@@ -47,8 +47,8 @@ LOSS_UNITS = {'loss/image': 'squared error, summed over pixels', 'loss/reward': 
               'loss/value': 'NLL (nats)'}
 WINDOW = '+-10k-frame centred window mean'
 CAPTION = ('Bold: the mean of the values logged within +-10k env frames of each point (centred). '
-           "Several seeds: each seed's faint, their mean bold with a +-1 sd band. One run: its "
-           'logged values faint.')
+           "Several seeds: each seed's faint, their mean bold with a +-1 sd band (dashed where a short "
+           'seed has stopped: the mean of the seeds that got there). One run: its logged values faint.')
 
 WALKER_KEYS = (('train/return', 'training-episode return (sampled actions)'),
                ('eval/return', 'eval return (separate envs)'))
@@ -146,18 +146,32 @@ def _draw_run(ax, run, key, colour, unit, label):
 
 
 def _draw_seeds(ax, entry, key, colour, unit):
+  """Each seed's window means faint; their mean bold with a +-1 sd band where every seed has a
+  value, dashed (with a fainter band) where two or more do but not all: the seeds that got
+  there, once a short seed has stopped."""
   for run in entry.runs:
     frames, _, y = runs_lib.series(run, key)
     x = _x(run, frames, unit)
     if len(y) and x is not None:
       ax.plot(x, runs_lib.centred_mean(frames, y), color=colour, alpha=0.35, linewidth=0.8)
-  frames, mean, sd = runs_lib.seed_mean(entry.runs, key)
+  frames, mean, sd, have = runs_lib.seed_mean(entry.runs, key, least=2)
   xs = [_x(r, frames, unit) for r in entry.runs]
   if not len(frames) or any(x is None for x in xs):
     return
-  x = np.mean(xs, 0)                 # on a time axis, the seeds' mean time at those frames
-  ax.fill_between(x, mean - sd, mean + sd, color=colour, alpha=0.2, linewidth=0)
-  ax.plot(x, mean, color=colour, linewidth=1.8, label=f'{entry.label}: mean, band +-1 sd')
+  x = (np.stack(xs) * have).sum(0) / have.sum(0)   # on a time axis, the seeds' mean time there
+  whole = have.all(0)
+  if whole.any():
+    _mean_line(ax, x, mean, sd, whole, colour, '-', 0.2, f'{entry.label}: mean, band +-1 sd')
+  if not whole.all():               # one point either side, so that the two lines meet
+    near = ~whole | np.r_[~whole[1:], False] | np.r_[False, ~whole[:-1]]
+    _mean_line(ax, x, mean, sd, near, colour, '--', 0.1,
+               f'{entry.label}: mean of the seeds that got there (dashed)')
+
+
+def _mean_line(ax, x, mean, sd, where, colour, style, band, label):
+  ax.fill_between(x, mean - sd, mean + sd, where=where, color=colour, alpha=band, linewidth=0)
+  ax.plot(x, np.where(where, mean, np.nan), color=colour, linewidth=1.8, linestyle=style,
+          label=label)
 
 
 def _reference(ax, xmax: float) -> None:

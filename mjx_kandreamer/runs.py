@@ -321,17 +321,25 @@ def hours_at(run: Run, frames):
                    [r['perf/wall_s'] / 3600.0 for r in lines])
 
 
-def seed_mean(runs, key: str):
-  """(frames, mean, sd) over the seeds' centred window means m_s of `key`: at every frame f any
-  seed logged `key` at where each seed has a value within +-10k, mean_f = (1/S) sum_s m_s(f)
-  and sd_f their population sd. Empty arrays where the seeds share no such frame."""
+def seed_mean(runs, key: str, least: int | None = None):
+  """(frames, mean, sd, have) over the seeds' centred window means m_s of `key`: at every frame
+  f any seed logged `key` at where at least `least` seeds (default: all) have a value within
+  +-10k (have[s, f]), mean_f = (1/n_f) sum_s m_s(f) over those n_f seeds and sd_f their
+  population sd. Empty arrays where no frame has that many."""
   data = [series(r, key) for r in runs]
-  if any(not len(d[0]) for d in data):
-    return np.zeros(0), np.zeros(0), np.zeros(0)
+  least = len(runs) if least is None else least
+  if sum(len(d[0]) > 0 for d in data) < max(least, 1):
+    return np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((len(runs), 0), bool)
   at = np.unique(np.concatenate([d[0] for d in data]))
-  means = np.stack([centred_mean(d[0], d[2], at) for d in data])
-  keep = np.isfinite(means).all(0)
-  return at[keep], means[:, keep].mean(0), means[:, keep].std(0)
+  means = np.stack([centred_mean(d[0], d[2], at) if len(d[0]) else np.full(len(at), np.nan)
+                    for d in data])
+  have = np.isfinite(means)
+  keep = have.sum(0) >= least
+  means, have = np.where(have, means, 0.0)[:, keep], have[:, keep]
+  n = have.sum(0)
+  mean = means.sum(0) / n
+  sd = np.sqrt((have * (means - mean) ** 2).sum(0) / n)
+  return at[keep], mean, sd, have
 
 
 KAN_FUNCTIONS = 'kan_functions.jsonl'    # a KAN run's edge functions (probe.py writes them)

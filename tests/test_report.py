@@ -100,12 +100,31 @@ def test_seed_mean_is_the_mean_of_the_seeds_window_means(tmp_path):
     _write_run(tmp_path / 'runs' / f's{seed}', 'baseline', seed,
                _lines(last, 10_000, eval__return=lambda f, s=slope: f / s))
   (entry,) = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'runs')]))
-  frames, mean, sd = runs_lib.seed_mean(entry.runs, 'eval/return')
+  frames, mean, sd, have = runs_lib.seed_mean(entry.runs, 'eval/return')
   # s0's window means at 10k-40k: 150, 200, 300, 350; s1's: 300, 400, 500 and at 40k, whose
   # window holds only its 30k line, 600.
   np.testing.assert_allclose(frames, [10_000, 20_000, 30_000, 40_000])
   np.testing.assert_allclose(mean, [225.0, 300.0, 400.0, 475.0])
   np.testing.assert_allclose(sd, [75.0, 100.0, 100.0, 125.0])
+  assert have.all()
+  # A third seed that stops at 10k: all three share only 10k and 20k (its window there holds
+  # its 10k line); with `least` 2 the other two go on.
+  _write_run(tmp_path / 'runs' / 's2', 'baseline', 2,
+             _lines(10_000, 10_000, eval__return=lambda f: 3 * f / 100))
+  (entry,) = runs_lib.entries(runs_lib.find_runs([str(tmp_path / 'runs')]))
+  frames, mean, sd, have = runs_lib.seed_mean(entry.runs, 'eval/return')
+  np.testing.assert_allclose(frames, [10_000, 20_000])
+  np.testing.assert_allclose(mean, [250.0, 300.0])
+  frames, mean, sd, have = runs_lib.seed_mean(entry.runs, 'eval/return', least=2)
+  np.testing.assert_allclose(frames, [10_000, 20_000, 30_000, 40_000])
+  np.testing.assert_allclose(mean, [250.0, 300.0, 400.0, 475.0])
+  np.testing.assert_array_equal(have.sum(0), [3, 3, 2, 2])
+  # The figure draws both: solid where all three seeds are, dashed where two go on.
+  _, axes = report.measure_figure([entry], (('eval/return', 'eval'),),
+                                  report.run_colours([entry]), False, False, 'seeds')
+  assert _legend_matches_drawing(axes[0, 0]) == {
+      f'{entry.label}: mean, band +-1 sd',
+      f'{entry.label}: mean of the seeds that got there (dashed)'}
 
 
 def test_two_runs_of_one_seed_in_two_folders_are_two_entries(tmp_path, monkeypatch):
