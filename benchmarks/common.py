@@ -42,16 +42,38 @@ def commit() -> str:
   return provenance.short(provenance.code_version())
 
 
-def time_fn(fn, *args, warmup=2, repeats=10):
-  """Median wall seconds of fn(*args), each call synchronised with block_until_ready."""
-  for _ in range(warmup):
-    jax.block_until_ready(fn(*args))
+def time_fn(fn, *args, warmup=2, repeats=10, make_args=None):
+  """Median wall seconds of fn(*args), each call synchronised with block_until_ready. With
+  `make_args`, call i takes make_args(i) instead, made and ready before its clock starts (for
+  a fn that donates its arguments)."""
+  call_args = (lambda i: args) if make_args is None else make_args
+  for i in range(warmup):
+    jax.block_until_ready(fn(*call_args(i)))
   times = []
-  for _ in range(repeats):
+  for i in range(warmup, warmup + repeats):
+    a = jax.block_until_ready(call_args(i))
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    jax.block_until_ready(fn(*a))
     times.append(time.perf_counter() - t0)
   return statistics.median(times), times
+
+
+def random_steps(env, states, key, steps: int):
+  """(states, per-step pixel sums) after `steps` steps of the environments `states` (batched
+  over their leading axes: [N], or [S, E] nested) with uniform random actions, in one
+  lax.scan; every pixel is summed so that no render is skipped: the environments' share of a
+  program, timed alone."""
+  import jax.numpy as jnp
+  lead, step = states.reward.shape, env.step
+  for _ in lead:
+    step = jax.vmap(step)
+
+  def body(s, k):
+    a = jax.random.uniform(k, lead + (env.action_size,), minval=-1, maxval=1)
+    s = step(s, a)
+    return s, jnp.sum(s.obs, dtype=jnp.int32)
+
+  return jax.lax.scan(body, states, jax.random.split(key, steps))
 
 
 _barrier_passed = False

@@ -13,7 +13,9 @@ set of parameters in a scan. Per config, warm and synchronised, the median of
   env_nested     the drain's environments alone: a scan of vmap(vmap(env.step)) over [S, E]
   env_flat       the evaluation's alone: a scan of vmap(env.step) over [E]
 each with its milliseconds per agent step. The env rows' actions are uniform random and every
-pixel is summed, so that no render is skipped. With --trace DIR a device trace of one drain.
+pixel is summed, so that no render is skipped. No trace: a whole drain launches ~10k kernels
+per agent step (gpu_hlo.py's count), ~5M in 500 steps, and a CPU profile of one runs out of
+memory on a 24 GiB host.
 """
 
 import argparse
@@ -21,45 +23,11 @@ import json
 import math
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _timed(fn, make_args, repeats: int) -> list:
-  """Wall seconds of `repeats` synchronised calls fn(*make_args(i)), after one warm call;
-  the arguments are made (and made ready) before each call's clock starts."""
-  import jax
-  jax.block_until_ready(fn(*make_args(0)))
-  times = []
-  for i in range(repeats):
-    args = jax.block_until_ready(make_args(i + 1))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - t0)
-  return times
-
-
-def _env_scan(env, lead: tuple, steps: int):
-  """(env states of shape `lead`, key) -> pixel sum, after `steps` vmapped steps (random
-  actions) in one jitted scan: the environments' share of an evaluation."""
-  import jax
-  import jax.numpy as jnp
-  step = env.step
-  for _ in lead:
-    step = jax.vmap(step)
-
-  def run(s, key):
-    def body(s, k):
-      a = jax.random.uniform(k, lead + (env.action_size,), minval=-1, maxval=1)
-      s = step(s, a)
-      return s, jnp.sum(s.obs, dtype=jnp.int32)
-    return jax.lax.scan(body, s, jax.random.split(key, steps))[1].sum()
-
-  return jax.jit(run)
-
-
-def run_one(name: str, overrides: list, repeats: int, trace_dir=None) -> dict:
+def run_one(name: str, overrides: list, repeats: int) -> dict:
   """The JSON line of one config: each row's median seconds, range and ms per agent step."""
   import jax
   from benchmarks import common
@@ -83,47 +51,38 @@ def run_one(name: str, overrides: list, repeats: int, trace_dir=None) -> dict:
     return (ev,)
 
   evaluate = jax.jit(loop.make_evaluate(agent, env, episodes, record_video=True))
+  env_scan = jax.jit(lambda s, k: common.random_steps(env, s, k, steps))
   shaped = lambda lead, i: jax.tree_util.tree_map(
       lambda x: x.reshape(lead + x.shape[1:]),
       jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(i), math.prod(lead))))
   rows = {
       'drain': (drain, started),
       'evaluate': (evaluate, lambda i: (params, jax.random.PRNGKey(i))),
-      'env_nested': (_env_scan(env, (slots, episodes), steps),
-                     lambda i: (shaped((slots, episodes), i), jax.random.PRNGKey(i))),
-      'env_flat': (_env_scan(env, (episodes,), steps),
-                   lambda i: (shaped((episodes,), i), jax.random.PRNGKey(i))),
+      'env_nested': (env_scan, lambda i: (shaped((slots, episodes), i), jax.random.PRNGKey(i))),
+      'env_flat': (env_scan, lambda i: (shaped((episodes,), i), jax.random.PRNGKey(i))),
   }
   record = dict(config=name, overrides=overrides, device=common.device_name(),
                 commit=common.commit(), slots=slots, envs_per_slot=episodes, steps=steps)
   for row, (fn, make_args) in rows.items():
-    times = _timed(fn, make_args, repeats)
-    med = sorted(times)[len(times) // 2]
+    med, times = common.time_fn(fn, warmup=1, repeats=repeats, make_args=make_args)
     record[row] = dict(median_s=round(med, 3), range_s=[round(min(times), 3),
                                                         round(max(times), 3)],
                        ms_per_step=round(1000 * med / steps, 2))
-  if trace_dir:
-    args = started(repeats + 1)
-    with jax.profiler.trace(trace_dir):
-      jax.block_until_ready(drain(*args))
   return record
 
 
 def main(argv=None) -> int:
+  from benchmarks import common
   p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   p.add_argument('--configs', nargs='+', default=['baseline'])
   p.add_argument('--set', dest='overrides', action='append', default=[])
   p.add_argument('--repeats', type=int, default=3, help='timed calls of each row')
-  p.add_argument('--trace', default=None, metavar='DIR', help='a device trace of one drain')
   p.add_argument('--out', default=None)
   a = p.parse_args(argv)
   for name in a.configs:
-    record = run_one(name, a.overrides, a.repeats, a.trace and os.path.join(a.trace, name))
-    line = json.dumps(record)
-    print(line, flush=True)
-    if a.out:
-      with open(a.out, 'a') as f:
-        f.write(line + '\n')
+    record = run_one(name, a.overrides, a.repeats)
+    print(json.dumps(record), flush=True)
+    common.write_jsonl(a.out, record)
   return 0
 
 

@@ -22,7 +22,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs
 from envs.walker import RENDER_BACKENDS
 from benchmarks.common import (add_matmul_precision_flag, commit, device_name, device_trace,
-                               matmul_precision_option, time_fn, timing_lock, write_jsonl)
+                               matmul_precision_option, random_steps, time_fn, timing_lock,
+                               write_jsonl)
 
 
 def render_loop(env, states, length: int):
@@ -82,15 +83,9 @@ def _parts(env, scan: int) -> dict:
       return data, r.sum()
     return jax.lax.scan(body, states.pipeline_state, jax.random.split(key, scan))
 
-  def run_step(states, key):
-    def body(s, k):
-      a = jax.random.uniform(k, (s.reward.shape[0], env.action_size), minval=-1, maxval=1)
-      s = jax.vmap(env.step)(s, a)
-      return s, jnp.sum(s.obs, dtype=jnp.int32)
-    return jax.lax.scan(body, states, jax.random.split(key, scan))
-
   return {'render': jax.jit(lambda states: render_loop(env, states, scan)),
-          'physics': jax.jit(run_physics), 'step': jax.jit(run_step)}
+          'physics': jax.jit(run_physics),
+          'step': jax.jit(lambda states, key: random_steps(env, states, key, scan))}
 
 
 def _compiled(env, args) -> list:

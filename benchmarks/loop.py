@@ -60,16 +60,8 @@ def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int)
   """Median seconds of `iterations` vmapped env steps alone (random actions, every pixel
   summed so that none is skipped) in one jitted scan: the environment's share of a call."""
   import jax
-  import jax.numpy as jnp
-  n = cfg.train.num_envs
-
-  def env_only(s, key):
-    def body(s, k):
-      a = jax.random.uniform(k, (n, env.action_size), minval=-1, maxval=1)
-      s = jax.vmap(env.step)(s, a)
-      return s, jnp.sum(s.obs, dtype=jnp.int32)
-    return jax.lax.scan(body, s, jax.random.split(key, iterations))
-
+  from benchmarks.common import random_steps
+  env_only = lambda s, key: random_steps(env, s, key, iterations)
   env_fn = jax.jit(jax.vmap(env_only) if seeds > 1 else env_only)
   times = []
   for i in range(repeats + 1):
