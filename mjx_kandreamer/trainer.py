@@ -677,6 +677,10 @@ def _main(config_name, overrides, logdir, steps, seed, resume, seeds, compile_ca
     return 0
   created = preflight.prepare_logdir(logdir)
   try:
+    # JAX's lowering shares a private function between programs of one process, so a program
+    # traced after other runs' differs in its names and misses the compilation cache; traced
+    # afresh, each run's programs are a new process's.
+    jax.clear_caches()
     env = make_env(cfg)
     agent = Agent(cfg, env.action_size)
     facts = preflight.run_facts(cfg, logdir, resume, seeds)
