@@ -31,8 +31,7 @@ from mjx_kandreamer import replay as replay_lib
 from mjx_kandreamer.agent import features
 from mjx_kandreamer.rssm import RSSMState
 
-PROBED = ('reward', 'continue', 'actor')     # modules whose first KAN layer is probed
-KINDS = ('kan', 'fastkan')
+PROBED, KINDS = runs.PROBED, runs.KAN_KINDS   # the file's modules, and the kinds it probes
 EDGES, DETER_EDGES, POINTS, ROWS = 6, 6, 33, 512
 SHOWN = EDGES + DETER_EDGES      # edges per probed layer
 FILE = runs.KAN_FUNCTIONS     # the file report.py reads

@@ -21,7 +21,8 @@ Writes into --out:
   groups that has runs (baseline; prediction; actor-critic; vision), each with the baseline and
   the official band; a group that would draw exactly every walker_walk run uses the files above;
 - metaworld_vs_frames.png: success rate and return of the MetaWorld Reach runs;
-- kan_functions_LABEL.png for each run with a kan_functions.jsonl: its KAN edges' phi(x);
+- kan_functions_LABEL.png for each run with a kan_functions.jsonl: its KAN edges' phi(x) (FILE
+  names the runs whose config makes a probed module KAN or FastKAN but that have no such file);
 - table.md: the tables (also printed), unless --results FILE is given: then FILE gets them, with
   the paper's Table 1 beside them, the figures, and a reading section: the text between
   READING's two markers in an existing FILE is kept verbatim.
@@ -660,6 +661,12 @@ def results(command, entries, body, sections, figure_dir, reading) -> str:
     figures += [f'![{section}: {n}]({figure_dir}/{n})' for n in names]
   if 'KAN edge functions' not in sections:
     figures += ['### KAN edge functions', 'No run here has a kan_functions.jsonl.']
+  lacking = [f'{r.label} ({", ".join(runs_lib.probed_modules(r))})' for e in entries
+             for r in e.runs if runs_lib.probed_modules(r)
+             and not os.path.isfile(os.path.join(r.path, runs_lib.KAN_FUNCTIONS))]
+  if lacking:
+    figures.append('Runs with KAN or FastKAN predictors or actor but no kan_functions.jsonl: '
+                   + '; '.join(lacking) + '.')
   return '\n\n'.join([
       '# Results', f'Written by `{command}` from the runs under {", ".join(roots)}; '
       'everything but the reading section is rewritten each time.', body, '## Figures',

@@ -343,6 +343,15 @@ def seed_mean(runs, key: str, least: int | None = None):
 
 
 KAN_FUNCTIONS = 'kan_functions.jsonl'    # a KAN run's edge functions (probe.py writes them)
+PROBED = ('reward', 'continue', 'actor')   # modules whose first KAN layer the file holds
+KAN_KINDS = ('kan', 'fastkan')              # model.MODULE.kind of a KAN or FastKAN stack
+
+
+def probed_modules(run: Run) -> list[str]:
+  """The PROBED modules that the run's config.json makes KAN or FastKAN stacks: those its
+  kan_functions.jsonl holds a layer of."""
+  model = run.settings.get('model', {})
+  return [m for m in PROBED if model.get(m, {}).get('kind') in KAN_KINDS]
 
 
 def read_kan_functions(run: Run):

@@ -248,7 +248,7 @@ def test_results_md_holds_table_1_like_with_like(tmp_path, monkeypatch):
   assert '![baseline: return_vs_frames.png](figures/return_vs_frames.png)' in text
   assert sorted(os.listdir('docs/figures')) == ['losses.png', 'return_vs_frames.png',
                                                 'return_vs_hours.png']
-  assert 'No run here has a kan_functions.jsonl.' in text
+  assert 'No run here has a kan_functions.jsonl.' in text and 'but no kan_functions' not in text
   assert 'No MetaWorld Reach run here.' in text
 
 
@@ -392,9 +392,16 @@ def test_kan_functions_draw_one_panel_per_edge_light_to_dark(tmp_path, monkeypat
   assert report.edge_caption(sized, ['reward/0']).endswith(
       ' Inputs 0-2047: the deterministic state; 2048-2559: the stochastic state, one-hot (an '
       'edge from one is evaluated at 0 and 1 only).')
+  # A run whose config makes a probed module a KAN stack but has no file is named under the
+  # figures, with those modules.
+  _write_run('runs/kan_pred-seed1', 'kan_pred', 1, _lines(30_000, train__return=lambda f: 1.0),
+             {'model': {'reward': {'kind': 'kan'}, 'actor': {'kind': 'mlp'}}})
   assert report.main(['runs', '--out', 'figs', '--results', 'RESULTS.md']) == 0
   assert os.path.isfile('figs/kan_functions_runs_fkan_pred-seed0.png')
-  assert '](figs/kan_functions_runs_fkan_pred-seed0.png)' in open('RESULTS.md').read()
+  text = open('RESULTS.md').read()
+  assert '](figs/kan_functions_runs_fkan_pred-seed0.png)' in text
+  assert ('Runs with KAN or FastKAN predictors or actor but no kan_functions.jsonl: '
+          'runs/kan_pred-seed1 (reward).') in text
   with open('runs/fkan_pred-seed0/kan_functions.jsonl', 'a') as f:
     f.write(json.dumps(_kan_line(40_000, 4.0, phi_len=4)) + '\n')
   assert report.main(['runs', '--out', 'figs']) == 2
