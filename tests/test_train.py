@@ -329,8 +329,8 @@ def test_a_time_budget_ends_the_run_as_its_last_line_would(full_run, tmp_path, c
   # checkpointed as a run's last line is (its evaluations too: the last-call test above), and
   # the run exits 4 short of --steps (the full run's programs, from the cache). A budget that
   # is not positive is refused before anything is made.
-  # The run after the last-call test's (another program) in this process: it compiles nothing
-  # anew, as a new process would not (the driver clears JAX's in-memory caches at its start).
+  # The run after the last-call test's (another program) in this process: it loads the full
+  # run's programs, as a new process does (the driver clears JAX's in-memory caches first).
   logdir, cached = str(tmp_path / 'run'), sorted(os.listdir(_cache(full_run)))
   assert train.main(TINY + ['--steps', '320', '--minutes', '0.001', '--logdir', logdir,
                             '--compile-cache', _cache(full_run)]) == 4
