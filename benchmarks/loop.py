@@ -56,20 +56,16 @@ def _keys(i: int, seeds: int):
   return jax.random.split(jax.random.PRNGKey(i), seeds) if seeds > 1 else jax.random.PRNGKey(i)
 
 
-def _env_seconds(env, cfg, env_state, seeds: int, iterations: int, repeats: int) -> float:
+def _env_seconds(env, env_state, seeds: int, iterations: int, repeats: int) -> float:
   """Median seconds of `iterations` vmapped env steps alone (random actions, every pixel
-  summed so that none is skipped) in one jitted scan: the environment's share of a call."""
+  summed so that none is skipped) in one jitted scan, after one warm call: the environment's
+  share of a call."""
   import jax
-  from benchmarks.common import random_steps
+  from benchmarks.common import random_steps, time_fn
   env_only = lambda s, key: random_steps(env, s, key, iterations)
   env_fn = jax.jit(jax.vmap(env_only) if seeds > 1 else env_only)
-  times = []
-  for i in range(repeats + 1):
-    k = _keys(i, seeds)
-    t0 = time.perf_counter()
-    jax.block_until_ready(env_fn(env_state, k))
-    times.append(time.perf_counter() - t0)
-  return statistics.median(times[1:])
+  return time_fn(env_fn, warmup=1, repeats=repeats,
+                 make_args=lambda i: (env_state, _keys(i, seeds)))[0]
 
 
 def _evaluation(agent, env, cfg, state, seeds: int) -> tuple:
@@ -176,7 +172,7 @@ def run_one(name, overrides, iterations, calls, seeds=1, trace_dir=None, hlo_out
     if trace_dir:                  # one more call, traced
       with device_trace(trace_dir):
         state, sums = call(state)
-    env_s = _env_seconds(env, cfg, state.env_state, seeds, iterations, max(3, calls))
+    env_s = _env_seconds(env, state.env_state, seeds, iterations, max(3, calls))
   return dict(_record(name, overrides, cfg, seeds, iterations, calls, compile_s, times, updates,
                       env_s, eval_s), replay_steps_per_env=loop.replay_capacity(cfg, total))
 

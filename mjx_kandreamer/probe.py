@@ -31,15 +31,14 @@ from mjx_kandreamer import replay as replay_lib
 from mjx_kandreamer.agent import features
 from mjx_kandreamer.rssm import RSSMState
 
-PROBED, KINDS = runs.PROBED, runs.KAN_KINDS   # the file's modules, and the kinds it probes
 EDGES, DETER_EDGES, POINTS, ROWS = 6, 6, 33, 512
 SHOWN = EDGES + DETER_EDGES      # edges per probed layer
 FILE = runs.KAN_FUNCTIONS     # the file report.py reads
 
 
 def probed(cfg) -> tuple[str, ...]:
-  """The modules of PROBED that the config makes KAN or FastKAN stacks."""
-  return tuple(m for m in PROBED if cfg.model[m].kind in KINDS)
+  """The modules of runs.PROBED that the config makes KAN or FastKAN stacks."""
+  return tuple(m for m in runs.PROBED if cfg.model[m].kind in runs.KAN_KINDS)
 
 
 def _curves(kind: str, params, options: dict):

@@ -651,9 +651,10 @@ def kept_reading(path: str) -> str:
   return text[text.index(start):text.index(end) + len(end)]
 
 
-def results(command, entries, body, sections, figure_dir, reading) -> str:
+def results(command, entries, body, sections, figure_dir, reading, lacking=()) -> str:
   """RESULTS.md: how it was made, the tables, the figures (linked from `figure_dir`, relative
-  to the file) and the kept reading section."""
+  to the file), the KAN runs `lacking` their kan_functions.jsonl (runs_lib.Run) and the kept
+  reading section."""
   roots = sorted({r.root for e in entries for r in e.runs})
   figures = []
   for section, names in sections.items():
@@ -661,12 +662,10 @@ def results(command, entries, body, sections, figure_dir, reading) -> str:
     figures += [f'![{section}: {n}]({figure_dir}/{n})' for n in names]
   if 'KAN edge functions' not in sections:
     figures += ['### KAN edge functions', 'No run here has a kan_functions.jsonl.']
-  lacking = [f'{r.label} ({", ".join(runs_lib.probed_modules(r))})' for e in entries
-             for r in e.runs if runs_lib.probed_modules(r)
-             and not os.path.isfile(os.path.join(r.path, runs_lib.KAN_FUNCTIONS))]
   if lacking:
     figures.append('Runs with KAN or FastKAN predictors or actor but no kan_functions.jsonl: '
-                   + '; '.join(lacking) + '.')
+                   + '; '.join(f'{r.label} ({", ".join(runs_lib.probed_modules(r))})'
+                               for r in lacking) + '.')
   return '\n\n'.join([
       '# Results', f'Written by `{command}` from the runs under {", ".join(roots)}; '
       'everything but the reading section is rewritten each time.', body, '## Figures',
@@ -713,8 +712,11 @@ def main(argv=None) -> int:
   print(body)
   if args.results:             # the tables go into FILE, not a second copy beside the figures
     figure_dir = os.path.relpath(args.out, os.path.dirname(os.path.abspath(args.results)))
+    drawn = {id(r) for r, _ in kan}
+    lacking = [r for e in entries for r in e.runs
+               if runs_lib.probed_modules(r) and id(r) not in drawn]
     text = results('python report.py ' + ' '.join(argv), entries, body, sections, figure_dir,
-                   reading)
+                   reading, lacking)
     path = args.results
   else:
     text, path = body + '\n', os.path.join(args.out, 'table.md')
