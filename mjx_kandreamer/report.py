@@ -60,7 +60,7 @@ MW_KEYS = MW_SUCCESS + (('train/return', 'training-episode return'),
 # Env frames at which the tables give window means, and the levels they time.
 MARKS = (100_000, 150_000, 200_000, 250_000)
 LEVELS = (600, 800, 900)
-MW_MARKS = (100_000, 250_000, 500_000)
+MW_MARKS = (50_000, 100_000, 150_000, 200_000)  # Appendix C's runs: 200k env frames each
 MW_LEVEL = 0.9
 # The paper's budget (Sec. 4.1: the final score after 1.1M env steps) and ours.
 PAPER_FRAMES, OUR_FRAMES = 1_100_000, MARKS[-1]

@@ -344,9 +344,10 @@ def test_metaworld_runs_get_their_own_section(tmp_path, monkeypatch):
   assert report.main(['mw', '--out', 'figs', '--results', 'RESULTS.md']) == 0
   text = open('RESULTS.md').read()
   assert ('| mw_reach_baseline | mw_reach_baseline: 2 seeds in mw: mean +- sd | '
-          'training-episode success rate | 100% | - | - | 85k +- 15k | 150,000 (short of 500k) |'
-          ) in text
-  assert '| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (separate envs) | 100% |' in text
+          'training-episode success rate | 20% +- 20% | 100% | 100% | - | 85k +- 15k | '
+          '150,000 (short of 200k) |') in text
+  assert ('| mw_reach_baseline | mw/seed1 (seed 1) | eval success rate (separate envs) | 0% | 100% |'
+          in text)
   assert 'No walker_walk run here.' in text and 'DreamerV3 official' not in text
   assert sorted(os.listdir('figs')) == ['metaworld_vs_frames.png']
 
