@@ -134,8 +134,13 @@ def arm_geoms(model) -> np.ndarray:
 
 def test_frames_match_mujocos_render_of_metaworld(env, ref):
   """Mean absolute error <= 12/255 per frame and the arm's silhouette IoU >= 0.8 (median; no
-  frame under 0.75) against MuJoCo's render of the same 48 states."""
+  frame under 0.75) against MuJoCo's render of the same 48 states; the sites (the goal and the
+  fingertips: 0-3 pixels a frame at 64x64, the whole of what the agent sees of its goal) on
+  the pixels where MuJoCo draws them, all but at most 2 of the 48 frames' site pixels."""
   img, geoms = frames_and_geoms(env, ref)
+  sites, their_sites = geoms == -2, ref['seg_geom'] == -2
+  assert their_sites.sum() >= 48 and (sites ^ their_sites).sum() <= 2, (
+      their_sites.sum(), (sites ^ their_sites).sum())
   arm = arm_geoms(env.mj_model)
   ours = (geoms >= 0) & arm[np.maximum(geoms, 0)]
   seg = ref['seg_geom']
