@@ -294,3 +294,30 @@ def test_solver_trips_counts_every_worlds_trips_at_every_physics_step():
   with pytest.raises(RuntimeError, match='no physics'):
     solver_trips.trips(Broken(), 'zero', num_envs=1, num_steps=1)
   assert jax.lax.while_loop is while_loop
+
+
+def test_mw_goal_view_measures_the_goal_ray_and_the_two_blind_hands():
+  """mw_goal_view.py: the ray's segment in a box by the slab method; a hand that knows the
+  goal's ray succeeds at least as often as one at the box's centre; a goal on the centre of
+  its ray's segment counts, one 6 cm along the ray from it does not."""
+  from benchmarks import mw_goal_view as gv
+  lo, hi = np.zeros(3), np.ones(3)
+  cam = np.array([-1.0, 0.5, 0.5])
+  seg = gv.ray_segments(cam, np.array([[0.5, 0.5, 0.5], [0.5, 0.75, 0.5]]), lo, hi)
+  np.testing.assert_allclose(seg[0], [1.0, 2.0])
+  np.testing.assert_allclose(seg[1], [np.hypot(1.0, 1 / 6), 2 * np.hypot(1.0, 1 / 6)])  # slope 1/6
+  box_lo, box_hi = np.asarray(gv.mw.GOAL_LOW), np.asarray(gv.mw.GOAL_HIGH)
+  centre = (box_lo + box_hi) / 2
+  far = np.array([3.0, centre[1], centre[2]])      # looks along x through the box's middle
+  off = centre + np.array([0.06, 0.0, 0.0])
+  v = gv.view(np.stack([centre, off]), far, 55.0, 0.02)
+  assert v['success_ray_known_depth_unknown'] == 0.5      # the centre goal only
+  assert v['success_goal_unknown_box_centre'] == 0.5
+  np.testing.assert_allclose(v['ray_segment_m']['median'], box_hi[0] - box_lo[0])
+  np.testing.assert_allclose(v['sphere_diameter_px_median'],
+                             np.median([0.04 * 55.0 / (3.0 - x) for x in (centre[0], off[0])]))
+  out = gv.view(np.random.default_rng(0).uniform(box_lo, box_hi, (500, 3)), *gv.camera(
+      gv.mw.build_model()), 0.02)
+  assert out['success_ray_known_depth_unknown'] > out['success_goal_unknown_box_centre'] > 0
+  assert 0 < out['ray_segment_m']['p10'] <= out['ray_segment_m']['p90'] <= np.linalg.norm(
+      box_hi - box_lo)
