@@ -6,7 +6,8 @@ python benchmarks/mw_goal_view.py --goals 2000
 The goal is a 2 cm sphere floating in a 20 x 10 x 25 cm box, seen from one camera. Its image is
 a dot of a pixel or two; where it lies in the image fixes a ray from the camera, not a point,
 and little in the frame says where on the ray the goal is (in our render the goal, its shadow
-included, changes 1-2 pixels; its size barely changes with depth). This prints, for goals drawn by the env's own reset:
+included, changes 1-2 pixels; its size barely changes with depth). This prints, for goals
+drawn by the env's own reset:
 
 - the sphere's diameter in pixels at its distance from the camera (pinhole: d f / z, f the
   focal length in pixels from the camera's fovy);
