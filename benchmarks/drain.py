@@ -50,7 +50,7 @@ def run_one(name: str, overrides: list, repeats: int) -> dict:
       ev = start(ev, params, s, jax.random.PRNGKey(100 * i + s))
     return (ev,)
 
-  evaluate = jax.jit(loop.make_evaluate(agent, env, episodes, record_video=True))
+  evaluate = jax.jit(loop.make_evaluate(agent, env, episodes, record=loop.video_frame))
   env_scan = jax.jit(lambda s, k: common.random_steps(env, s, k, steps))
   shaped = lambda lead, i: jax.tree_util.tree_map(
       lambda x: x.reshape(lead + x.shape[1:]),

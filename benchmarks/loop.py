@@ -82,7 +82,7 @@ def _evaluation(agent, env, cfg, state, seeds: int) -> tuple:
     for s in range(ev.t.shape[-1]):
       ev = start(ev, params, s, _keys(100 + s, seeds))
     return state._replace(evaluation=jax.block_until_ready(ev)), 0.0
-  evaluate = loop.make_evaluate(agent, env, cfg.run.eval_episodes, record_video=True)
+  evaluate = loop.make_evaluate(agent, env, cfg.run.eval_episodes, record=loop.video_frame)
   evaluate = jax.jit(jax.vmap(evaluate) if seeds > 1 else evaluate)
   times = []
   for i in range(4):

@@ -254,10 +254,16 @@ def _eval_record(stepped, returns, success, running):
   return returns, success, running & ~stepped.info['is_last']
 
 
-def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
+def video_frame(env_state):
+  """make_evaluate's `record` for an evaluation's video: env 0's observation."""
+  return env_state.obs[0]
+
+
+def make_evaluate(agent: Agent, env, num_envs: int, record=None):
   """(params, key) -> (episode returns [num_envs], successes [num_envs] (bool: the task's
-  success at any step; all False for a task without one), frames [steps, H, W, 3] of env 0 or
-  None): one full episode per environment with the sampled policy, on separate environments.
+  success at any step; all False for a task without one), `record(env_state)` of the state
+  each step acts on, stacked over the steps (e.g. video_frame: [steps, H, W, 3]), or None):
+  one full episode per environment with the sampled policy, on separate environments.
   The scan runs the time limit's steps; an episode that ends sooner (a terminal state) counts
   up to its last step, not the episode that the auto-reset starts after it."""
   steps = env.agent_steps_per_episode
@@ -269,16 +275,16 @@ def make_evaluate(agent: Agent, env, num_envs: int, record_video: bool = False):
       env_state, policy_carry, returns, success, running = carry
       action, policy_carry = agent.policy(params, policy_carry, env_state.obs,
                                           env_state.info['is_first'], k)
-      frame = env_state.obs[0] if record_video else None
+      recorded = record(env_state) if record else None
       env_state = jax.vmap(env.step)(env_state, jnp.clip(action, -1.0, 1.0))
       returns, success, running = _eval_record(env_state, returns, success, running)
-      return (env_state, policy_carry, returns, success, running), frame
+      return (env_state, policy_carry, returns, success, running), recorded
 
     zeros = jnp.zeros((num_envs,), jnp.float32)
     init = (env_state, agent.initial_carry(num_envs), zeros, zeros > 0, zeros == 0)
-    (_, _, returns, success, _), frames = jax.lax.scan(body, init,
-                                                       jax.random.split(k_run, steps))
-    return returns, success, frames
+    (_, _, returns, success, _), recorded = jax.lax.scan(body, init,
+                                                         jax.random.split(k_run, steps))
+    return returns, success, recorded
 
   return evaluate
 

@@ -93,7 +93,7 @@ def build_programs(cfg, agent, env, seeds: Seeds, placement: Placement, chunk: i
       **placement.update_jit))
   in_loop = state.evaluation is not None
   evaluate = (jax.jit(b(loop.make_evaluate(agent, env, cfg.run.eval_episodes,
-                                           record_video=True)))
+                                           record=loop.video_frame)))
               if cfg.run.eval_every and not in_loop else None)
   slots_sharding = None if placement.mesh is None else placement.shardings.evaluation
   eval_start, eval_drain = (eval_programs(cfg, agent, env, seeds, slots_sharding) if in_loop

@@ -122,11 +122,14 @@ class _Constant:
 def test_evaluation_counts_one_episode_even_when_a_terminal_ends_it_early():
   # Action 1: +2 a step, terminal at qpos 4 after two of the time limit's four steps; the
   # auto-reset's next episode (reward 2 at its first step) is not counted.
-  returns, success, frames = jax.jit(loop.make_evaluate(_Constant(1.0), Line(), 3,
-                                                        record_video=True))(None,
-                                                                            jax.random.PRNGKey(0))
+  returns, success, (frames, qpos) = jax.jit(loop.make_evaluate(
+      _Constant(1.0), Line(), 3, record=lambda s: (loop.video_frame(s), s.pipeline_state.qpos)))(
+          None, jax.random.PRNGKey(0))
   np.testing.assert_allclose(returns, [4.0] * 3)
   assert frames.shape == (4, 2, 2, 3) and not bool(success.any())
+  # `record` sees the state each step acts on: the reset's, then each step's, then the
+  # auto-reset's next episode (qpos back to 0 after the terminal at 4).
+  np.testing.assert_array_equal(np.asarray(qpos)[..., 0], [[0.0] * 3, [2.0] * 3, [4.0] * 3, [0.0] * 3])
   # Without a terminal the whole time limit counts; success is the episode's, at its end.
   returns, success, _ = jax.jit(loop.make_evaluate(_Constant(0.1), Reach(), 2))(
       None, jax.random.PRNGKey(0))

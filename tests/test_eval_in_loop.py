@@ -43,7 +43,7 @@ def test_slots_play_make_evaluates_episodes_beside_training_envs_and_when_draine
   params = [{'w': jnp.array(0.5), 'b': jnp.array(0.08)},
             {'w': jnp.array(-0.2), 'b': jnp.array(0.12)}]
   keys = [jax.random.PRNGKey(7), jax.random.PRNGKey(8)]
-  evaluate = jax.jit(loop.make_evaluate(agent, env, n_eval, record_video=True))
+  evaluate = jax.jit(loop.make_evaluate(agent, env, n_eval, record=loop.video_frame))
   want = [evaluate(p, k) for p, k in zip(params, keys)]
   assert len({float(w[0].sum()) for w in want}) == 2          # the two evaluations differ
 
