@@ -3,6 +3,7 @@ counts) and the goal benchmarks at the smoke sizes on the CPU."""
 
 import gzip
 import json
+import os
 
 import numpy as np
 import pytest
@@ -321,3 +322,41 @@ def test_mw_goal_view_measures_the_goal_ray_and_the_two_blind_hands():
   assert out['success_ray_known_depth_unknown'] > out['success_goal_unknown_box_centre'] > 0
   assert 0 < out['ray_segment_m']['p10'] <= out['ray_segment_m']['p90'] <= np.linalg.norm(
       box_hi - box_lo)
+
+
+def test_mw_reach_probe_splits_the_closest_miss_along_and_across_the_camera_ray():
+  """mw_reach_probe.py: at each episode's closest approach, the error's part along the ray
+  from the camera through the goal and the part across it; success = within the radius."""
+  from benchmarks import mw_reach_probe as probe
+  camera, goal = np.zeros(3), np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+  tcp = np.array([[[0.5, 0.0, 1.0], [0.03, 0.0, 1.04], [0.2, 0.0, 1.0]],    # closest: step 1
+                  [[0.0, 1.10, 0.0], [0.0, 1.08, 0.01], [0.0, 1.2, 0.0]]])  # along y, 8 cm
+  parts = probe.split_errors(tcp, goal, camera)
+  np.testing.assert_allclose(parts['distance'], [0.05, np.hypot(0.08, 0.01)])
+  np.testing.assert_allclose(parts['along'], [0.04, 0.08])
+  np.testing.assert_allclose(parts['across'], [0.03, 0.01], atol=1e-12)
+  out = probe.summary(parts, 0.06)
+  assert out['episodes'] == 2 and out['success'] == 0.5
+  assert out['failed']['along_cm'] == {'median': 8.0, 'p90': 8.0}
+  assert out['failed']['across_cm']['median'] == 1.0
+  assert out['all']['distance_cm']['median'] == round(100 * (0.05 + np.hypot(0.08, 0.01)) / 2, 2)
+  none_failed = probe.summary({k: v[:1] for k, v in parts.items()}, 0.06)
+  assert none_failed['success'] == 1.0 and none_failed['failed']['along_cm']['median'] is None
+
+
+def test_mw_reach_probe_refuses_what_it_cannot_probe(tmp_path):
+  """A logdir without config.json, a walker run and a run without checkpoints: one line each,
+  and nothing is created in the logdir."""
+  from benchmarks import mw_reach_probe as probe
+  from mjx_kandreamer import config
+  with pytest.raises(SystemExit):
+    probe.main([str(tmp_path / 'none')])
+  for task in ('walker_walk', 'metaworld_reach'):
+    logdir = tmp_path / task
+    logdir.mkdir()
+    cfg = config.load('smoke', [f'env.task={task}'])
+    (logdir / 'config.json').write_text(config.to_json(cfg, code=[]))
+    expected = 'not metaworld_reach' if task == 'walker_walk' else 'no checkpoint'
+    with pytest.raises(SystemExit, match=expected):
+      probe.restore_policy(str(logdir))
+    assert os.listdir(logdir) == ['config.json']
