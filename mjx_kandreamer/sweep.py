@@ -22,9 +22,10 @@ resumes.
 
 With --minutes, the plan also gives each run's expected minutes and the env frames it reaches
 within the sweep's budget, one run after another: each config's measured speed is, over its
-runs under --fps-from (the baseline's where a config has none yet, marked), the median of the
-env frames per elapsed second after the first line (evaluations and checkpoints included),
-or where the lines lack perf/elapsed_s the median FPS(Pol.) of the training calls, plus
+runs under --fps-from (where a config has none yet, its task's baseline's, marked: baseline
+for walker_walk, mw_reach_baseline for MetaWorld Reach), the median of the env frames per
+elapsed second after the first line (evaluations and checkpoints included), or where the lines
+lack perf/elapsed_s the median FPS(Pol.) of the training calls, plus
 --startup-min per run for building and compiling.
 """
 
@@ -131,22 +132,40 @@ def _elapsed_rate(run):
   return float(df[keep].sum() / de[keep].sum()) if keep.any() else None
 
 
-def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float) -> list[str]:
+def task_baselines(names, overrides=()) -> dict:
+  """{config: the config of configs/ that trains the baseline's model on that config's task
+  (env.task)}: whose measured rate a config without one borrows (a variant's env costs what
+  its task's baseline's does; its model may cost more or less)."""
+  from mjx_kandreamer import config
+  model = config.load('baseline').model
+  by_task = {}
+  for name in config.available():            # sorted: 'baseline' before any other of its task
+    cfg = config.load(name)
+    if cfg.model == model:
+      by_task.setdefault(cfg.env.task, name)
+  return {n: by_task.get(config.load(n, overrides).env.task) for n in names}
+
+
+def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float,
+             baselines: dict | None = None) -> list[str]:
   """One line per entry: the minutes it needs and the frames it reaches within `minutes`
-  when the entries run one after another."""
+  when the entries run one after another. A config with no measured rate takes its task's
+  baseline's (`baselines`, task_baselines'; default: 'baseline' for every config)."""
+  baselines = baselines or {}
   left, lines = minutes, []
   for e in entries:
     done = _last_frames(e['logdir']) if e['action'] == 'resume' else 0
     if e['action'] == 'skip':
       lines.append(f'{e["logdir"]}: finished')
       continue
-    rate, card, elapsed = fps.get(e['config']) or fps.get('baseline') or (None, None, False)
+    borrowed = baselines.get(e['config'], 'baseline')
+    rate, card, elapsed = fps.get(e['config']) or fps.get(borrowed) or (None, None, False)
     if rate is None:
       lines.append(f'{e["logdir"]}: no measured FPS under --fps-from')
       continue
     # K vmapped seeds share one run's rate: a lower bound, since packing raises the total.
     rate *= 1 / len(e['seeds'])
-    guess = '' if e['config'] in fps else ' (the baseline\'s FPS: none measured for it)'
+    guess = '' if e['config'] in fps else f' ({borrowed}\'s FPS: none measured for it)'
     if len(e['seeds']) > 1:
       guess += f' per seed (one run\'s / {len(e["seeds"])}: at least)'
     need = startup_min + (steps - done) / rate / 60
@@ -208,7 +227,7 @@ def main(argv=None, runner=call_train) -> int:
     print(f'{e["action"]:>6}  {e["logdir"]}')
   if args.minutes is not None:
     for line in estimate(entries, args.steps, args.minutes, measured_fps(args.fps_from),
-                         args.startup_min):
+                         args.startup_min, task_baselines(args.configs, args.overrides)):
       print(f'  {line}')
   if args.dry_run:
     return 0

@@ -80,7 +80,7 @@ def test_dry_run_gives_each_runs_expected_frames_at_the_measured_fps(tmp_path, c
   # 60k frames at 100 FPS: 10 min + 2 to start; the second run has 4 of its 12 minutes left.
   assert ('baseline-seed0: 100 FPS(Pol.) on H100: 12.0 min to 60,000 frames; reaches 60,000 '
           'frames (training calls only: evaluations and checkpoints add to it)') in out
-  assert ("smoke-seed0: 100 FPS(Pol.) (the baseline's FPS: none measured for it) on H100: 12.0 min to "
+  assert ("smoke-seed0: 100 FPS(Pol.) (baseline's FPS: none measured for it) on H100: 12.0 min to "
           '60,000 frames; reaches 12,000 frames (short)') in out
   assert not os.path.exists(root)
   # Three seeds in one program: each gets a third of one run's rate, a lower bound.
@@ -174,3 +174,26 @@ def test_a_signal_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tm
   _, err = proc.communicate(timeout=60)
   assert proc.returncode == status, err
   assert got.read_text() == f'{int(to_run)}\n' and 'Traceback' not in err
+
+
+def test_a_config_without_a_measured_rate_borrows_its_tasks_baselines(tmp_path, capsys):
+  # MetaWorld Reach's FastKAN predictor takes mw_reach_baseline's rate, not the walker's.
+  assert sweep.task_baselines(['smoke', 'kan_ac', 'mw_reach_fkan_pred', 'mw_reach_baseline']) == {
+      'smoke': 'baseline', 'kan_ac': 'baseline', 'mw_reach_fkan_pred': 'mw_reach_baseline',
+      'mw_reach_baseline': 'mw_reach_baseline'}
+  assert sweep.task_baselines(['smoke'], ['env.task=metaworld_reach']) == {
+      'smoke': 'mw_reach_baseline'}
+  for name, fps in (('baseline', 100.0), ('mw_reach_baseline', 200.0)):
+    run = tmp_path / 'measured' / f'{name}-seed0'
+    os.makedirs(run)
+    (run / 'config.json').write_text(json.dumps({'name': name, 'run': {'seed': 0}}))
+    rows = [{'env_frames': 5000 * i, 'perf/fps_policy': fps, 'perf/card': 'H200'}
+            for i in range(1, 4)]
+    (run / 'metrics.jsonl').write_text(''.join(json.dumps(r) + '\n' for r in rows))
+  assert sweep.main(['--configs', 'mw_reach_fkan_pred', 'fkan_pred', '--seeds', '0', '--steps',
+                     '60000', '--root', str(tmp_path / 'sw'), '--dry-run', '--minutes', '30',
+                     '--fps-from', str(tmp_path / 'measured'), '--startup-min', '0']) == 0
+  out = capsys.readouterr().out
+  assert ("mw_reach_fkan_pred-seed0: 200 FPS(Pol.) (mw_reach_baseline's FPS: none measured for "
+          'it) on H200: 5.0 min') in out
+  assert "fkan_pred-seed0: 100 FPS(Pol.) (baseline's FPS: none measured for it) on H200" in out
