@@ -32,13 +32,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from envs import metaworld_reach as mw  # noqa: E402
 
 
-def camera(model) -> tuple:
-  """(world position, focal length in pixels at 64 px) of the `corner2` camera."""
-  import mujoco
-  data = mujoco.MjData(model)
-  mujoco.mj_forward(model, data)
-  cam = model.camera('corner2').id
-  return data.cam_xpos[cam].copy(), 32.0 / np.tan(np.radians(model.cam_fovy[cam]) / 2)
+def camera(scene, size: int) -> tuple:
+  """(world position, focal length in pixels) of the camera a frame of `size` pixels is drawn
+  from: the env's render_primitives.Scene."""
+  return (np.asarray(scene.cam_pos, np.float64),
+          size / 2 / float(scene.tan_half_fovy))
 
 
 def ray_segments(cam, goals, lo, hi) -> np.ndarray:
@@ -77,7 +75,7 @@ def main(argv=None) -> int:
   env = mw.MetaWorldReach()
   keys = jax.random.split(jax.random.PRNGKey(args.seed), args.goals)
   _, goals = jax.jit(jax.vmap(env.sample_obj_goal))(keys)
-  cam, focal = camera(env.mj_model)
+  cam, focal = camera(env.scene, env.image_size)
   radius = float(env.mj_model.site('goal').size[0])
   print(json.dumps(view(np.asarray(goals, np.float64), cam, focal, radius)))
   return 0

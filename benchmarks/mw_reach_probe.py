@@ -7,7 +7,7 @@ Restores the run's newest readable checkpoint as `train.py --resume` would and p
 `--episodes` episodes with its policy as an evaluation does (sampled actions, fresh goals),
 recording the hand (the fingertips' midpoint, reach-v3's tcp) and the goal at every agent
 step. At each episode's closest approach the hand's error e = tcp - goal splits into the part
-along the `corner2` camera's ray through the goal, |e . u| with u = (goal - camera) / |goal -
+along the env's camera's ray (`corner2`) through the goal, |e . u| with u = (goal - camera) / |goal -
 camera| (the goal's depth, which its 1-2 pixels barely show: benchmarks/mw_goal_view.py), and
 the part across it, |e - (e . u) u| (its place in the image). An agent that sees where the goal
 is in the image but not how far reaches it across the ray and misses along it.
@@ -60,7 +60,7 @@ def restore_policy(logdir: str):
   """(env, agent, params, env frames) of the run's newest readable checkpoint, restored into
   a state of the run's structure as `train.py --resume` restores it."""
   import jax
-  from mjx_kandreamer import checkpoint, config, loop, preflight, trainer
+  from mjx_kandreamer import checkpoint, config, parallel, preflight, trainer
   from mjx_kandreamer.agent import Agent
   try:
     cfg = preflight.load_config(None, [], resume_logdir=logdir)
@@ -75,9 +75,9 @@ def restore_policy(logdir: str):
     _fail(f'{logdir}: no checkpoint')
   env = trainer.make_env(cfg)
   agent = Agent(cfg, env.action_size)
-  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
-  template = jax.eval_shape(lambda k: loop.init_state(
-      agent, env, cfg, facts['replay_capacity_per_env'], k, slots), jax.random.PRNGKey(0))
+  init = trainer.state_init(cfg, agent, env, parallel.Seeds([cfg.run.seed]),
+                            facts['replay_capacity_per_env'])
+  template = jax.eval_shape(init, jax.random.PRNGKey(0))
   ckpt = checkpoint.Checkpointer(os.path.join(logdir, 'checkpoints'), cfg.run.keep_checkpoints)
   restored = ckpt.restore(template)
   ckpt.close()
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
   preflight.configure_compile_cache(args.compile_cache)
   env, agent, params, step = restore_policy(args.logdir)
   tcp, goal, returns, success = play(env, agent, params, args.episodes, args.seed)
-  camera, _ = mw_goal_view.camera(env.mj_model)
+  camera, _ = mw_goal_view.camera(env.scene, env.image_size)
   out = summary(split_errors(tcp, goal, camera), mw.TARGET_RADIUS)
   print(json.dumps(dict(logdir=args.logdir, env_frames=step, success_env=float(success.mean()),
                         return_median=float(np.median(returns)), **out)))

@@ -132,10 +132,11 @@ def _elapsed_rate(run):
   return float(df[keep].sum() / de[keep].sum()) if keep.any() else None
 
 
-def task_baselines(names, overrides=()) -> dict:
-  """{config: the config of configs/ that trains the baseline's model on that config's task
-  (env.task)}: whose measured rate a config without one borrows (a variant's env costs what
-  its task's baseline's does; its model may cost more or less)."""
+def task_baselines(cfgs: dict) -> dict:
+  """{name: the config of configs/ that trains the baseline's model on that config's task
+  (env.task), or None} for loaded configs {name: Config}: whose measured rate a config
+  without one borrows (a variant's env costs what its task's baseline's does; its model may
+  cost more or less)."""
   from mjx_kandreamer import config
   model = config.load('baseline').model
   by_task = {}
@@ -143,22 +144,21 @@ def task_baselines(names, overrides=()) -> dict:
     cfg = config.load(name)
     if cfg.model == model:
       by_task.setdefault(cfg.env.task, name)
-  return {n: by_task.get(config.load(n, overrides).env.task) for n in names}
+  return {n: by_task.get(cfg.env.task) for n, cfg in cfgs.items()}
 
 
 def estimate(entries, steps: int, minutes: float, fps: dict, startup_min: float,
-             baselines: dict | None = None) -> list[str]:
+             baselines: dict) -> list[str]:
   """One line per entry: the minutes it needs and the frames it reaches within `minutes`
   when the entries run one after another. A config with no measured rate takes its task's
-  baseline's (`baselines`, task_baselines'; default: 'baseline' for every config)."""
-  baselines = baselines or {}
+  baseline's (`baselines`: task_baselines')."""
   left, lines = minutes, []
   for e in entries:
     done = _last_frames(e['logdir']) if e['action'] == 'resume' else 0
     if e['action'] == 'skip':
       lines.append(f'{e["logdir"]}: finished')
       continue
-    borrowed = baselines.get(e['config'], 'baseline')
+    borrowed = baselines[e['config']]
     rate, card, elapsed = fps.get(e['config']) or fps.get(borrowed) or (None, None, False)
     if rate is None:
       lines.append(f'{e["logdir"]}: no measured FPS under --fps-from')
@@ -217,8 +217,7 @@ def main(argv=None, runner=call_train) -> int:
   args = p.parse_args(argv)
   from mjx_kandreamer import config
   try:                                       # every config and override checked before any run
-    for name in args.configs:
-      config.load(name, args.overrides)
+    cfgs = {name: config.load(name, args.overrides) for name in args.configs}
     entries = plan(args.configs, args.seeds, args.steps, args.root, not args.separate)
   except (config.ConfigError, ValueError) as e:
     print(f'sweep.py: {e}', file=sys.stderr)
@@ -227,7 +226,7 @@ def main(argv=None, runner=call_train) -> int:
     print(f'{e["action"]:>6}  {e["logdir"]}')
   if args.minutes is not None:
     for line in estimate(entries, args.steps, args.minutes, measured_fps(args.fps_from),
-                         args.startup_min, task_baselines(args.configs, args.overrides)):
+                         args.startup_min, task_baselines(cfgs)):
       print(f'  {line}')
   if args.dry_run:
     return 0

@@ -485,6 +485,14 @@ def _write_config(cfg, logdir: str, resume: bool, env_frames: int):
     f.write(config.to_json(cfg, code=code))
 
 
+def state_init(cfg, agent, env, seeds: Seeds, capacity: int):
+  """key(s) -> the run's first state (a replay of `capacity` steps per env, the in-loop
+  evaluation's slots), vmapped over the seeds where there are several: the structure its
+  checkpoints hold."""
+  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
+  return seeds.batched(lambda k: loop.init_state(agent, env, cfg, capacity, k, slots))
+
+
 def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop,
           deadline: float | None = None) -> int:
   """Trains facts['seeds'] independent agents (seeds run.seed, run.seed + 1, ...) in one
@@ -493,8 +501,7 @@ def train(cfg, env, agent, logdir: str, resume: bool, facts: dict, stop: Stop,
   status (the module docstring)."""
   seeds = Seeds([cfg.run.seed + i for i in range(facts['seeds'])])
   held = facts.get('restored_capacity_per_env', facts['replay_capacity_per_env'])
-  slots = preflight.eval_slots(cfg, env.agent_steps_per_episode)
-  init = seeds.batched(lambda k: loop.init_state(agent, env, cfg, held, k, slots))
+  init = state_init(cfg, agent, env, seeds, held)
   try:
     placement = Placement(cfg, seeds, init)
   except ValueError as e:

@@ -317,8 +317,11 @@ def test_mw_goal_view_measures_the_goal_ray_and_the_two_blind_hands():
   np.testing.assert_allclose(v['ray_segment_m']['median'], box_hi[0] - box_lo[0])
   np.testing.assert_allclose(v['sphere_diameter_px_median'],
                              np.median([0.04 * 55.0 / (3.0 - x) for x in (centre[0], off[0])]))
-  out = gv.view(np.random.default_rng(0).uniform(box_lo, box_hi, (500, 3)), *gv.camera(
-      gv.mw.build_model()), 0.02)
+  from envs import render_primitives
+  scene = render_primitives.make_scene(gv.mw.build_model(), 'corner2', 'ellipsoid')
+  cam, focal = gv.camera(scene, 64)
+  np.testing.assert_allclose(focal, 32 / np.tan(np.radians(60) / 2), rtol=1e-6)  # fovy 60
+  out = gv.view(np.random.default_rng(0).uniform(box_lo, box_hi, (500, 3)), cam, focal, 0.02)
   assert out['success_ray_known_depth_unknown'] > out['success_goal_unknown_box_centre'] > 0
   assert 0 < out['ray_segment_m']['p10'] <= out['ray_segment_m']['p90'] <= np.linalg.norm(
       box_hi - box_lo)

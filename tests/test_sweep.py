@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from mjx_kandreamer import sweep
+from mjx_kandreamer import config, sweep
 
 
 def _fake_run(logdir, frames, checkpoint=False):
@@ -178,10 +178,11 @@ def test_a_signal_reaches_the_run_once_and_the_sweep_waits_for_its_checkpoint(tm
 
 def test_a_config_without_a_measured_rate_borrows_its_tasks_baselines(tmp_path, capsys):
   # MetaWorld Reach's FastKAN predictor takes mw_reach_baseline's rate, not the walker's.
-  assert sweep.task_baselines(['smoke', 'kan_ac', 'mw_reach_fkan_pred', 'mw_reach_baseline']) == {
+  names = ['smoke', 'kan_ac', 'mw_reach_fkan_pred', 'mw_reach_baseline']
+  assert sweep.task_baselines({n: config.load(n) for n in names}) == {
       'smoke': 'baseline', 'kan_ac': 'baseline', 'mw_reach_fkan_pred': 'mw_reach_baseline',
       'mw_reach_baseline': 'mw_reach_baseline'}
-  assert sweep.task_baselines(['smoke'], ['env.task=metaworld_reach']) == {
+  assert sweep.task_baselines({'smoke': config.load('smoke', ['env.task=metaworld_reach'])}) == {
       'smoke': 'mw_reach_baseline'}
   for name, fps in (('baseline', 100.0), ('mw_reach_baseline', 200.0)):
     run = tmp_path / 'measured' / f'{name}-seed0'
